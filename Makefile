@@ -1,0 +1,18 @@
+# The two commands of README.md: `make demo` and `make test`.
+PY := .venv/bin/python
+export HF_HUB_OFFLINE := 1
+export WANDB_MODE := disabled
+export MUJOCO_GL := egl
+
+.PHONY: setup demo test bench
+setup:
+	bash scripts/setup.sh
+
+demo: setup
+	$(PY) examples/demo.py
+
+test: setup
+	$(PY) -m pytest -q
+
+bench: setup
+	$(PY) examples/bench_latency.py

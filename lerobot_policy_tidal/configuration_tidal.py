@@ -1,0 +1,216 @@
+"""Configuration of the TIDAL policy (paper §III): schedules, misaligned training, flow matching, model size.
+
+Registered as `tidal`, so `lerobot-train --policy.type=tidal` and `--policy.<field>=...` reach every field.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from lerobot.configs import NormalizationMode, PreTrainedConfig
+from lerobot.configs.types import FeatureType
+from lerobot.optim import AdamWConfig
+from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
+
+from lerobot_policy_tidal.scheduler import SCHEDULES, Schedule
+
+ALIGNMENTS = ("misaligned", "aligned")
+FLOW_TIME_SAMPLINGS = ("beta", "uniform")
+BACKBONES = ("conv_transformer", "transformers")
+MOTION_SOURCES = ("none", "predicted", "privileged")
+
+
+@PreTrainedConfig.register_subclass("tidal")
+@dataclass
+class TidalConfig(PreTrainedConfig):
+    """TIDAL: a cached intent (macro loop) and one-step flow chunks on the latest state (micro loop).
+
+    Inputs: one or more `observation.image*` cameras (intent), `observation.state` (proprioception).
+    Output: `action`. With `motion_source="privileged"`, `observation.environment_state` is also read.
+    Every field is documented in README.md ("Configuration").
+    """
+
+    # Chunking and scheduling (§III-A). H, N, K of the paper.
+    chunk_size: int = 16  # H: actions predicted per chunk
+    n_action_steps: int = 4  # N: actions executed before the next micro update
+    latency_stages: int = 4  # K: micro updates under one cached intent (training stages k = 0..K-1)
+    schedule: str = "tidal"  # tidal | open_loop | replan
+    intent_refresh_steps: int | None = None  # control steps per macro cycle; None means chunk_size
+    num_flow_steps: int | None = None  # Euler steps per chunk; None: 1 for tidal, 4 for the baselines
+
+    # Training (§III-B).
+    training_alignment: str = "misaligned"  # misaligned (k ~ U{0..K-1}) | aligned (k = 0)
+    flow_time_sampling: str = "beta"  # beta: tau = 1 - u, u ~ Beta(alpha, beta) | uniform
+    flow_beta_alpha: float = 5.0
+    flow_beta_beta: float = 1.0
+    horizon_prefix_weight: float = 2.0  # loss weight w_i for i < N
+    horizon_tail_weight: float = 1.0  # loss weight w_i for i >= N
+
+    # Intent backbone (images + task text -> intent tokens).
+    backbone: str = "conv_transformer"  # conv_transformer (trains from scratch) | transformers (issue #6)
+    backbone_dim: int = 128
+    backbone_layers: int = 3
+    backbone_heads: int = 4
+    max_task_tokens: int = 48  # task strings are byte-tokenized and truncated to this length
+
+    # Action head v_theta(x_tau, tau, s~, E): a DiT over the H action tokens.
+    dim_model: int = 128
+    n_heads: int = 4
+    n_head_layers: int = 3
+    dim_feedforward: int = 384
+    dropout: float = 0.0
+
+    # Motion cue fused into the state (§III-C); `none` until the motion predictor is configured.
+    motion_source: str = "none"  # none | predicted | privileged
+
+    normalization_mapping: dict[str, NormalizationMode] = field(
+        default_factory=lambda: {
+            "VISUAL": NormalizationMode.IDENTITY,
+            "STATE": NormalizationMode.MEAN_STD,
+            "ENV": NormalizationMode.MEAN_STD,
+            "ACTION": NormalizationMode.MEAN_STD,
+        }
+    )
+
+    # Optimizer / LR presets (used with lerobot-train's default use_policy_training_preset=true).
+    optimizer_lr: float = 3e-4
+    optimizer_betas: tuple[float, float] = (0.9, 0.95)
+    optimizer_weight_decay: float = 1e-4
+    optimizer_grad_clip_norm: float = 10.0
+    scheduler_warmup_steps: int = 200
+    scheduler_decay_steps: int = 20_000
+    scheduler_decay_lr: float = 3e-5
+
+    def __post_init__(self):
+        super().__post_init__()
+        _require(self.chunk_size >= 1, "chunk_size", f"must be >= 1, got {self.chunk_size}")
+        _require(
+            self.n_action_steps >= 1, "n_action_steps", f"must be >= 1, got {self.n_action_steps}"
+        )
+        _require(
+            self.n_action_steps <= self.chunk_size,
+            "n_action_steps",
+            f"({self.n_action_steps}) must not exceed chunk_size ({self.chunk_size}): "
+            "a micro step executes a prefix of the chunk",
+        )
+        _require(self.latency_stages >= 1, "latency_stages", f"must be >= 1, got {self.latency_stages}")
+        _require_choice(self.schedule, "schedule", SCHEDULES)
+        _require_choice(self.training_alignment, "training_alignment", ALIGNMENTS)
+        _require_choice(self.flow_time_sampling, "flow_time_sampling", FLOW_TIME_SAMPLINGS)
+        _require_choice(self.backbone, "backbone", BACKBONES)
+        _require_choice(self.motion_source, "motion_source", MOTION_SOURCES)
+        refresh = self.refresh_steps
+        _require(
+            refresh >= self.n_action_steps and refresh % self.n_action_steps == 0,
+            "intent_refresh_steps",
+            f"({refresh}) must be a positive multiple of n_action_steps ({self.n_action_steps}), "
+            "so that every macro refresh falls on a micro boundary",
+        )
+        if self.num_flow_steps is not None:
+            _require(self.num_flow_steps >= 1, "num_flow_steps", f"must be >= 1, got {self.num_flow_steps}")
+        _require(
+            self.flow_beta_alpha > 0 and self.flow_beta_beta > 0,
+            "flow_beta_alpha/flow_beta_beta",
+            f"Beta parameters must be > 0, got ({self.flow_beta_alpha}, {self.flow_beta_beta})",
+        )
+        _require(
+            self.horizon_prefix_weight >= 0 and self.horizon_tail_weight >= 0,
+            "horizon_prefix_weight/horizon_tail_weight",
+            "loss weights must be >= 0",
+        )
+        for name in ("backbone_dim", "dim_model"):
+            heads = self.backbone_heads if name == "backbone_dim" else self.n_heads
+            _require(
+                getattr(self, name) % heads == 0,
+                name,
+                f"({getattr(self, name)}) must be divisible by its number of attention heads ({heads})",
+            )
+        if self.n_obs_steps != 1:
+            raise ValueError(
+                f"`n_obs_steps` must be 1 for TIDAL (got {self.n_obs_steps}); the observation window is "
+                "derived from chunk_size, n_action_steps and latency_stages."
+            )
+
+    # Derived quantities.
+    @property
+    def window_size(self) -> int:
+        """L = H + (K - 1) N: the action window that gives every stage k an H-step target (Eq. 3)."""
+        return self.chunk_size + (self.training_stages - 1) * self.n_action_steps
+
+    @property
+    def training_stages(self) -> int:
+        return self.latency_stages if self.training_alignment == "misaligned" else 1
+
+    @property
+    def refresh_steps(self) -> int:
+        return self.chunk_size if self.intent_refresh_steps is None else self.intent_refresh_steps
+
+    @property
+    def flow_steps(self) -> int:
+        if self.num_flow_steps is not None:
+            return self.num_flow_steps
+        return 1 if Schedule(self.schedule) is Schedule.TIDAL else 4
+
+    # lerobot's dataset windows: one list for every `observation.*` key, one for `action`.
+    @property
+    def observation_delta_indices(self) -> list[int]:
+        return [k * self.n_action_steps for k in range(self.training_stages)]
+
+    @property
+    def action_delta_indices(self) -> list[int]:
+        return list(range(self.window_size))
+
+    @property
+    def reward_delta_indices(self) -> None:
+        return None
+
+    def get_optimizer_preset(self) -> AdamWConfig:
+        return AdamWConfig(
+            lr=self.optimizer_lr,
+            betas=self.optimizer_betas,
+            weight_decay=self.optimizer_weight_decay,
+            grad_clip_norm=self.optimizer_grad_clip_norm,
+        )
+
+    def get_scheduler_preset(self) -> CosineDecayWithWarmupSchedulerConfig:
+        return CosineDecayWithWarmupSchedulerConfig(
+            num_warmup_steps=self.scheduler_warmup_steps,
+            num_decay_steps=self.scheduler_decay_steps,
+            peak_lr=self.optimizer_lr,
+            decay_lr=self.scheduler_decay_lr,
+        )
+
+    def validate_features(self) -> None:
+        if not self.image_features:
+            raise ValueError(
+                "TIDAL needs at least one camera (`observation.image` or `observation.images.<name>`) "
+                f"for its intent backbone; the input features are {sorted(self.input_features)}."
+            )
+        if self.robot_state_feature is None:
+            raise ValueError(
+                "TIDAL needs `observation.state` (proprioception for the micro loop); "
+                f"the input features are {sorted(self.input_features)}."
+            )
+        if self.action_feature is None:
+            raise ValueError("TIDAL needs an `action` output feature.")
+        if self.motion_source == "privileged" and self.env_state_feature is None:
+            raise ValueError(
+                "motion_source='privileged' reads `observation.environment_state`, which the dataset/env "
+                "does not provide; use motion_source='predicted' or 'none'."
+            )
+        shapes = {tuple(f.shape) for f in self.image_features.values()}
+        if len(shapes) != 1:
+            raise ValueError(f"All cameras must share one shape, got {sorted(shapes)}.")
+
+    @property
+    def visual_keys(self) -> list[str]:
+        return sorted(k for k, f in self.input_features.items() if f.type is FeatureType.VISUAL)
+
+
+def _require(ok: bool, name: str, message: str) -> None:
+    if not ok:
+        raise ValueError(f"TidalConfig.{name} {message}.")
+
+
+def _require_choice(value: str, name: str, choices: tuple[str, ...]) -> None:
+    _require(value in choices, name, f"must be one of {list(choices)}, got {value!r}")

@@ -1,0 +1,72 @@
+"""Horizon-weighted, time-biased conditional flow matching (paper §III-B, Eq. 4).
+
+Convention of the paper (and GR00T): noise x0 at tau = 0, data x1 at tau = 1, OT path
+psi_tau = (1 - tau) x0 + tau x1, target velocity x1 - x0. lerobot's pi0/SmolVLA helpers run the
+other way (noise at t = 1), so none of them is used here.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import torch
+from torch import Tensor
+
+VelocityField = Callable[[Tensor, Tensor], Tensor]  # (x_tau (B, H, A), tau (B,)) -> v (B, H, A)
+
+
+def sample_flow_time(
+    batch_size: int,
+    *,
+    mode: str,
+    alpha: float = 5.0,
+    beta: float = 1.0,
+    device: torch.device | str = "cpu",
+) -> Tensor:
+    """tau in [0, 1], shape (B,). `beta`: tau = 1 - u, u ~ Beta(alpha, beta), mass near the noise source."""
+    if mode == "uniform":
+        return torch.rand(batch_size, device=device)
+    if mode == "beta":
+        concentration = torch.tensor([float(alpha), float(beta)], device=device)
+        u = torch.distributions.Beta(concentration[0], concentration[1]).sample((batch_size,))
+        return 1.0 - u
+    raise ValueError(f"Unknown flow-time sampling {mode!r}; use 'beta' or 'uniform'.")
+
+
+def interpolate(x0: Tensor, x1: Tensor, tau: Tensor) -> Tensor:
+    """psi_tau(x0, x1) = (1 - tau) x0 + tau x1, with tau of shape (B,)."""
+    tau = tau.view(-1, *([1] * (x0.dim() - 1)))
+    return (1.0 - tau) * x0 + tau * x1
+
+
+def horizon_weights(
+    chunk_size: int, prefix: int, prefix_weight: float, tail_weight: float, device=None
+) -> Tensor:
+    """w_i = prefix_weight for i < prefix (the executed part of the chunk), tail_weight otherwise. (H,)"""
+    w = torch.full((chunk_size,), float(tail_weight), device=device)
+    w[:prefix] = prefix_weight
+    return w
+
+
+def flow_matching_loss(v_pred: Tensor, x0: Tensor, x1: Tensor, weights: Tensor) -> Tensor:
+    """Weighted mean of ||v - (x1 - x0)||^2 over action dims; `weights` (B, H) already holds the pad mask.
+
+    Normalised by the total weight so that padded steps neither count nor dilute the loss.
+    """
+    per_step = (v_pred - (x1 - x0)).pow(2).mean(dim=-1)  # (B, H)
+    return (per_step * weights).sum() / weights.sum().clamp_min(1e-8)
+
+
+def euler_integrate(velocity: VelocityField, x0: Tensor, num_steps: int) -> Tensor:
+    """Integrate dx/dtau = v(x, tau) from tau = 0 to 1 in `num_steps` equal Euler steps.
+
+    With one step this is exactly x0 + v(x0, 0), the micro loop's one-step flow map (Alg. 1 line 14).
+    """
+    if num_steps < 1:
+        raise ValueError(f"num_steps must be >= 1, got {num_steps}")
+    x = x0
+    dt = 1.0 / num_steps
+    for i in range(num_steps):
+        tau = torch.full((x.shape[0],), i * dt, device=x.device, dtype=x.dtype)
+        x = x + dt * velocity(x, tau)
+    return x

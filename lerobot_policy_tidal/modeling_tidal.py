@@ -1,0 +1,238 @@
+"""TIDAL policy for LeRobot: Algorithm 1 at inference, Eq. 3-4 in training (paper §III).
+
+`TidalPolicy` calls the rooms of the paper: `scheduler` (macro/micro loops), `latency_sampler`
+(misaligned samples), `flow_matching` (loss and Euler integration), `backbones` (intent).
+The action head `FlowActionHead` is a small DiT over the H action tokens.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F  # noqa: N812
+from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.utils.constants import ACTION, OBS_STATE
+from torch import Tensor, nn
+
+from lerobot_policy_tidal.backbones import make_backbone
+from lerobot_policy_tidal.configuration_tidal import TidalConfig
+from lerobot_policy_tidal.flow_matching import (
+    euler_integrate,
+    flow_matching_loss,
+    horizon_weights,
+    interpolate,
+    sample_flow_time,
+)
+from lerobot_policy_tidal.latency_sampler import pick_misaligned, sample_stages
+from lerobot_policy_tidal.scheduler import CallCounts, InterleavedScheduler
+
+
+class TidalPolicy(PreTrainedPolicy):
+    config_class = TidalConfig
+    name = "tidal"
+
+    def __init__(self, config: TidalConfig, dataset_stats=None, dataset_meta=None, **kwargs):
+        if not isinstance(config, TidalConfig):
+            raise TypeError(
+                f"TidalPolicy needs a TidalConfig, got {type(config).__name__} (type "
+                f"{getattr(config, 'type', '?')!r}): this checkpoint belongs to another policy type."
+            )
+        super().__init__(config)
+        config.validate_features()
+        self.config = config
+        self.image_keys = config.visual_keys
+        action_dim = config.action_feature.shape[0]
+
+        self.backbone = make_backbone(config, num_cameras=len(self.image_keys))
+        self.intent_proj = nn.Linear(self.backbone.out_dim, config.dim_model)
+        self.head = FlowActionHead(config, action_dim=action_dim, state_dim=self.fused_state_dim)
+        self.register_buffer(
+            "loss_weights",
+            horizon_weights(
+                config.chunk_size,
+                config.n_action_steps,
+                config.horizon_prefix_weight,
+                config.horizon_tail_weight,
+            ),
+            persistent=False,
+        )
+        self._scheduler = InterleavedScheduler(
+            self.encode_intent,
+            self.generate_chunk,
+            schedule=config.schedule,
+            chunk_size=config.chunk_size,
+            n_action_steps=config.n_action_steps,
+            intent_refresh_steps=config.refresh_steps,
+            flow_steps=config.flow_steps,
+        )
+
+    # State fusion slot (Eq. 5): s~ = concat(s_prop, (1 - c) m). The motion part arrives with issue #4.
+    @property
+    def fused_state_dim(self) -> int:
+        return self.config.robot_state_feature.shape[0]
+
+    def fuse_state(self, obs: dict[str, Tensor]) -> Tensor:
+        return obs[OBS_STATE]  # (B, D_s)
+
+    # Macro loop: backbone once per cycle, intent cached by the scheduler.
+    def encode_intent(self, obs: dict) -> Tensor:
+        images = [obs[key] for key in self.image_keys]
+        tasks = _task_strings(obs.get("task"), images[0].shape[0])
+        return self.intent_proj(self.backbone(images, tasks))  # (B, S, D)
+
+    # Micro loop: fresh noise, `flow_steps` head evaluations on the latest state; the full chunk.
+    def generate_chunk(self, intent: Tensor, obs: dict, flow_steps: int) -> Tensor:
+        state = self.fuse_state(obs)
+        x0 = torch.randn(
+            state.shape[0], self.config.chunk_size, self.head.action_dim, device=state.device, dtype=state.dtype
+        )
+        return euler_integrate(lambda x, tau: self.head(x, tau, state, intent), x0, flow_steps)  # (B, H, A)
+
+    def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
+        cfg = self.config
+        actions = batch[ACTION]  # (B, L, A)
+        stage = sample_stages(actions.shape[0], cfg.training_stages, device=actions.device)
+        sample = pick_misaligned(
+            batch,
+            stage=stage,
+            chunk_size=cfg.chunk_size,
+            n_action_steps=cfg.n_action_steps,
+            intent_keys=self.image_keys,
+            state_keys=self.state_keys,
+        )
+        obs = {**sample.observations, "task": batch.get("task")}
+        intent = self.encode_intent(obs)  # E_0 from the image at offset 0
+        state = self.fuse_state(obs)  # s~ at offset kN
+
+        x1 = sample.actions  # (B, H, A)
+        x0 = torch.randn_like(x1)
+        tau = sample_flow_time(
+            x1.shape[0], mode=cfg.flow_time_sampling, alpha=cfg.flow_beta_alpha, beta=cfg.flow_beta_beta,
+            device=x1.device,
+        )
+        v = self.head(interpolate(x0, x1, tau), tau, state, intent)
+        weights = self.loss_weights[None] * sample.valid  # (B, H): horizon weights, zero on padding
+        info = {"stage_mean": stage.float().mean().item(), "tau_mean": tau.mean().item()}
+        if reduction == "none":
+            per_step = (v - (x1 - x0)).pow(2).mean(-1)
+            return (per_step * weights).sum(-1) / weights.sum(-1).clamp_min(1e-8), info
+        loss = flow_matching_loss(v, x0, x1, weights)
+        info["loss"] = loss.item()
+        return loss, info
+
+    @property
+    def state_keys(self) -> list[str]:
+        return [OBS_STATE]
+
+    @torch.no_grad()
+    def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
+        """One full inference on single-step observations: backbone + `flow_steps` Euler steps. (B, H, A)"""
+        return self.generate_chunk(self.encode_intent(batch), batch, self.config.flow_steps)
+
+    @torch.no_grad()
+    def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
+        """Algorithm 1: the scheduler decides between backbone, head and queue. (B, A)"""
+        return self._scheduler.step(batch)
+
+    def reset(self) -> None:
+        self._scheduler.reset()
+
+    @property
+    def call_counts(self) -> CallCounts:
+        """Backbone calls and head evaluations since the last `reset()` (one eval episode batch)."""
+        return self._scheduler.counts
+
+    def get_optim_params(self):
+        return self.parameters()
+
+    @classmethod
+    def _load_as_safetensor(cls, model, model_file: str, map_location: str, strict: bool):
+        # lerobot loads with strict=False and only logs missing keys; a TIDAL checkpoint must match exactly.
+        from safetensors.torch import load_file
+
+        state = load_file(model_file, device=str(map_location))
+        expected = model.state_dict()
+        missing = sorted(set(expected) - set(state))
+        unexpected = sorted(set(state) - set(expected))
+        wrong = sorted(k for k in set(state) & set(expected) if state[k].shape != expected[k].shape)
+        if missing or unexpected or wrong:
+            detail = "; ".join(
+                f"{label}: {keys[:5]}{' ...' if len(keys) > 5 else ''}"
+                for label, keys in (("missing", missing), ("unexpected", unexpected), ("shape mismatch", wrong))
+                if keys
+            )
+            raise RuntimeError(
+                f"{model_file} does not match this TidalConfig ({detail}). Load it with the config.json "
+                "saved beside it, or retrain after changing model dimensions."
+            )
+        model.load_state_dict(state, strict=True)
+        return model
+
+
+class FlowActionHead(nn.Module):
+    """v_theta(x_tau, tau, s~, E): DiT blocks (adaLN-Zero on tau + s~, cross-attention to E). (B, H, A)"""
+
+    def __init__(self, config: TidalConfig, action_dim: int, state_dim: int):
+        super().__init__()
+        d = config.dim_model
+        self.action_dim = action_dim
+        self.action_in = nn.Linear(action_dim, d)
+        self.pos = nn.Parameter(torch.randn(1, config.chunk_size, d) * 0.02)
+        self.time_mlp = nn.Sequential(nn.Linear(d, d), nn.SiLU(), nn.Linear(d, d))
+        self.state_mlp = nn.Sequential(nn.Linear(state_dim, d), nn.SiLU(), nn.Linear(d, d))
+        self.blocks = nn.ModuleList(
+            DiTBlock(d, config.n_heads, config.dim_feedforward, config.dropout) for _ in range(config.n_head_layers)
+        )
+        self.final_mod = nn.Linear(d, 2 * d)
+        self.final_norm = nn.LayerNorm(d, elementwise_affine=False)
+        self.action_out = nn.Linear(d, action_dim)
+        for layer in (self.final_mod, self.action_out):
+            nn.init.zeros_(layer.weight)
+            nn.init.zeros_(layer.bias)
+
+    def forward(self, x: Tensor, tau: Tensor, state: Tensor, intent: Tensor) -> Tensor:
+        cond = F.silu(self.time_mlp(timestep_embedding(tau, self.pos.shape[-1])) + self.state_mlp(state))  # (B, D)
+        h = self.action_in(x) + self.pos  # (B, H, D)
+        for block in self.blocks:
+            h = block(h, cond, intent)
+        shift, scale = self.final_mod(cond).unsqueeze(1).chunk(2, dim=-1)
+        return self.action_out(self.final_norm(h) * (1 + scale) + shift)  # (B, H, A)
+
+
+class DiTBlock(nn.Module):
+    def __init__(self, dim: int, heads: int, ff: int, dropout: float):
+        super().__init__()
+        self.norm1 = nn.LayerNorm(dim, elementwise_affine=False)
+        self.self_attn = nn.MultiheadAttention(dim, heads, dropout=dropout, batch_first=True)
+        self.norm2 = nn.LayerNorm(dim)
+        self.cross_attn = nn.MultiheadAttention(dim, heads, dropout=dropout, batch_first=True)
+        self.norm3 = nn.LayerNorm(dim, elementwise_affine=False)
+        self.mlp = nn.Sequential(nn.Linear(dim, ff), nn.GELU(), nn.Dropout(dropout), nn.Linear(ff, dim))
+        self.modulation = nn.Linear(dim, 6 * dim)
+        nn.init.zeros_(self.modulation.weight)
+        nn.init.zeros_(self.modulation.bias)
+
+    def forward(self, h: Tensor, cond: Tensor, intent: Tensor) -> Tensor:
+        shift1, scale1, gate1, shift2, scale2, gate2 = self.modulation(cond).unsqueeze(1).chunk(6, dim=-1)
+        x = self.norm1(h) * (1 + scale1) + shift1
+        h = h + gate1 * self.self_attn(x, x, x, need_weights=False)[0]
+        h = h + self.cross_attn(self.norm2(h), intent, intent, need_weights=False)[0]
+        x = self.norm3(h) * (1 + scale2) + shift2
+        return h + gate2 * self.mlp(x)
+
+
+def timestep_embedding(tau: Tensor, dim: int, max_period: float = 100.0) -> Tensor:
+    """Sinusoidal embedding of flow time tau in [0, 1]. (B,) -> (B, dim)"""
+    half = dim // 2
+    freqs = torch.exp(-math.log(max_period) * torch.arange(half, device=tau.device) / half)
+    angles = tau[:, None].float() * freqs[None] * max_period
+    return torch.cat([torch.cos(angles), torch.sin(angles)], dim=-1)
+
+
+def _task_strings(task, batch_size: int) -> list[str]:
+    if task is None:
+        return [""] * batch_size
+    if isinstance(task, str):
+        return [task] * batch_size
+    return [str(t) for t in task]

@@ -1,0 +1,56 @@
+"""Shared fixtures: offline environment, a tiny synthetic LeRobotDataset on disk, CLI runner."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("WANDB_MODE", "disabled")
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+BIN = Path(sys.executable).parent
+
+
+def write_synthetic_dataset(root: Path, episodes: int = 4, frames: int = 40, image_size: int = 32, fps: int = 50):
+    """A point moving on a line: the image shows it, the state is its position, the action its next position."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    features = {
+        "observation.image": {"dtype": "image", "shape": (image_size, image_size, 3),
+                              "names": ["height", "width", "channels"]},
+        "observation.state": {"dtype": "float32", "shape": (2,), "names": ["x", "y"]},
+        "action": {"dtype": "float32", "shape": (2,), "names": ["x", "y"]},
+    }
+    ds = LeRobotDataset.create("local/synthetic", fps=fps, features=features, root=root, use_videos=False)
+    rng = np.random.default_rng(0)
+    for _ in range(episodes):
+        start, vel = rng.uniform(-1, 1, 2), rng.uniform(-0.05, 0.05, 2)
+        for t in range(frames):
+            pos = start + vel * t
+            img = np.zeros((image_size, image_size, 3), dtype=np.uint8)
+            px = np.clip(((pos + 2) / 4 * image_size).astype(int), 0, image_size - 1)
+            img[px[1], px[0]] = 255
+            ds.add_frame({"observation.image": img, "observation.state": pos.astype(np.float32),
+                          "action": (pos + vel).astype(np.float32), "task": "follow the point"})
+        ds.save_episode()
+    ds.finalize()
+    return root
+
+
+@pytest.fixture(scope="session")
+def synthetic_dataset(tmp_path_factory) -> Path:
+    return write_synthetic_dataset(tmp_path_factory.mktemp("data") / "synthetic")
+
+
+def run_cli(name: str, *args: str, timeout: float = 600, cwd: Path | None = None) -> subprocess.CompletedProcess:
+    """Run a lerobot console script of this venv; fail with its output if it exits non-zero."""
+    proc = subprocess.run([str(BIN / name), *args], capture_output=True, text=True, timeout=timeout, cwd=cwd)
+    if proc.returncode != 0:
+        raise AssertionError(f"{name} exited {proc.returncode}\n--- stdout\n{proc.stdout[-4000:]}\n--- stderr\n{proc.stderr[-8000:]}")
+    return proc

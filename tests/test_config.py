@@ -1,0 +1,53 @@
+import pytest
+
+from lerobot_policy_tidal import TidalConfig
+
+
+def test_window_derived_from_h_n_k():
+    cfg = TidalConfig(device="cpu")
+    assert (cfg.chunk_size, cfg.n_action_steps, cfg.latency_stages) == (16, 4, 4)
+    assert cfg.window_size == 16 + 3 * 4 == 28
+    assert cfg.observation_delta_indices == [0, 4, 8, 12]
+    assert cfg.action_delta_indices == list(range(28))
+    cfg = TidalConfig(device="cpu", chunk_size=8, n_action_steps=2, latency_stages=3)
+    assert cfg.window_size == 12 and cfg.observation_delta_indices == [0, 2, 4]
+
+
+def test_aligned_mode_uses_one_stage():
+    cfg = TidalConfig(device="cpu", training_alignment="aligned")
+    assert cfg.training_stages == 1 and cfg.window_size == 16 and cfg.observation_delta_indices == [0]
+
+
+def test_schedule_dependent_defaults():
+    assert TidalConfig(device="cpu").flow_steps == 1
+    assert TidalConfig(device="cpu", schedule="replan").flow_steps == 4
+    assert TidalConfig(device="cpu", schedule="open_loop").flow_steps == 4
+    assert TidalConfig(device="cpu", schedule="open_loop", num_flow_steps=2).flow_steps == 2
+    assert TidalConfig(device="cpu").refresh_steps == 16
+    assert TidalConfig(device="cpu", intent_refresh_steps=48).refresh_steps == 48
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"n_action_steps": 20}, "TidalConfig.n_action_steps (20) must not exceed chunk_size (16)"),
+        ({"n_action_steps": 0}, "TidalConfig.n_action_steps must be >= 1, got 0"),
+        ({"latency_stages": 0}, "TidalConfig.latency_stages must be >= 1, got 0"),
+        ({"chunk_size": 0}, "TidalConfig.chunk_size must be >= 1"),
+        ({"schedule": "fast"}, "TidalConfig.schedule must be one of ['tidal', 'open_loop', 'replan'], got 'fast'"),
+        ({"intent_refresh_steps": 18}, "TidalConfig.intent_refresh_steps (18) must be a positive multiple of n_action_steps (4)"),
+        ({"intent_refresh_steps": 0}, "TidalConfig.intent_refresh_steps (0) must be a positive multiple"),
+        ({"training_alignment": "late"}, "TidalConfig.training_alignment must be one of ['misaligned', 'aligned']"),
+        ({"flow_time_sampling": "logit"}, "TidalConfig.flow_time_sampling must be one of ['beta', 'uniform']"),
+        ({"flow_beta_alpha": 0.0}, "TidalConfig.flow_beta_alpha/flow_beta_beta Beta parameters must be > 0"),
+        ({"num_flow_steps": 0}, "TidalConfig.num_flow_steps must be >= 1, got 0"),
+        ({"horizon_prefix_weight": -1.0}, "loss weights must be >= 0"),
+        ({"backbone": "resnet"}, "TidalConfig.backbone must be one of"),
+        ({"dim_model": 130}, "TidalConfig.dim_model (130) must be divisible by its number of attention heads (4)"),
+        ({"motion_source": "optical_flow"}, "TidalConfig.motion_source must be one of"),
+    ],
+)
+def test_validation_names_field_and_fix(kwargs, message):
+    with pytest.raises(ValueError) as err:
+        TidalConfig(device="cpu", **kwargs)
+    assert message in str(err.value)
