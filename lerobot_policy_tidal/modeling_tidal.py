@@ -58,8 +58,8 @@ class TidalPolicy(PreTrainedPolicy):
             persistent=False,
         )
         self._scheduler = InterleavedScheduler(
-            self.encode_intent,
-            self.generate_chunk,
+            torch.no_grad()(self.encode_intent),
+            torch.no_grad()(self.generate_chunk),
             schedule=config.schedule,
             chunk_size=config.chunk_size,
             n_action_steps=config.n_action_steps,
@@ -130,9 +130,8 @@ class TidalPolicy(PreTrainedPolicy):
         """One full inference on single-step observations: backbone + `flow_steps` Euler steps. (B, H, A)"""
         return self.generate_chunk(self.encode_intent(batch), batch, self.config.flow_steps)
 
-    @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
-        """Algorithm 1: the scheduler decides between backbone, head and queue. (B, A)"""
+        """Algorithm 1: the scheduler decides between backbone, head and queue (both run without grad). (B, A)"""
         return self._scheduler.step(batch)
 
     def reset(self) -> None:

@@ -7,6 +7,7 @@ and `replan`. Pure Python over two callables, so it is testable without a networ
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass
 from enum import Enum
@@ -99,12 +100,19 @@ class InterleavedScheduler:
         self.encode = encode
         self.generate = generate
         self.schedule = Schedule(schedule)
-        self._plan_kwargs = dict(
-            chunk_size=chunk_size,
-            n_action_steps=n_action_steps,
-            intent_refresh_steps=intent_refresh_steps,
-            flow_steps=flow_steps,
-        )
+        # Plans repeat with this period; precomputing them keeps queued steps nearly free.
+        period = math.lcm(chunk_size, n_action_steps, intent_refresh_steps)
+        self._plans = [
+            plan_step(
+                self.schedule,
+                step,
+                chunk_size=chunk_size,
+                n_action_steps=n_action_steps,
+                intent_refresh_steps=intent_refresh_steps,
+                flow_steps=flow_steps,
+            )
+            for step in range(period)
+        ]
         self.reset()
 
     def reset(self) -> None:
@@ -114,7 +122,7 @@ class InterleavedScheduler:
         self.last_plan: StepPlan | None = None
 
     def plan(self, step: int) -> StepPlan:
-        return plan_step(self.schedule, step, **self._plan_kwargs)
+        return self._plans[step % len(self._plans)]
 
     def step(self, obs: Any) -> Any:
         plan = self.plan(self.counts.steps)
