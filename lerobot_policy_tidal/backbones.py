@@ -84,6 +84,8 @@ def make_backbone(config, num_cameras: int) -> IntentBackbone:
             heads=config.backbone_heads,
             max_task_tokens=config.max_task_tokens,
         )
-    raise ValueError(
-        f"TidalConfig.backbone={config.backbone!r} is not available yet; use 'conv_transformer'."
-    )
+    if config.backbone == "transformers":
+        from lerobot_policy_tidal.hf_backbone import TransformersBackbone  # optional extra `hf`
+
+        return TransformersBackbone(config, num_cameras=num_cameras)
+    raise ValueError(f"TidalConfig.backbone={config.backbone!r} is unknown; use 'conv_transformer' or 'transformers'.")

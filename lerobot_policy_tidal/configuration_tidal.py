@@ -52,6 +52,9 @@ class TidalConfig(PreTrainedConfig):
     backbone_layers: int = 3
     backbone_heads: int = 4
     max_task_tokens: int = 48  # task strings are byte-tokenized and truncated to this length
+    # `transformers` backbone only: a local dir or Hub repo id loadable with `from_pretrained`.
+    backbone_path: str | None = None
+    backbone_trainable: bool = False  # False freezes the pretrained weights (the projection still trains)
 
     # Action head v_theta(x_tau, tau, s~, E): a DiT over the H action tokens.
     dim_model: int = 128
@@ -98,6 +101,11 @@ class TidalConfig(PreTrainedConfig):
         _require_choice(self.training_alignment, "training_alignment", ALIGNMENTS)
         _require_choice(self.flow_time_sampling, "flow_time_sampling", FLOW_TIME_SAMPLINGS)
         _require_choice(self.backbone, "backbone", BACKBONES)
+        _require(
+            self.backbone != "transformers" or bool(self.backbone_path),
+            "backbone_path",
+            "must name a local directory or Hub repo id when backbone='transformers'",
+        )
         _require_choice(self.motion_source, "motion_source", MOTION_SOURCES)
         refresh = self.refresh_steps
         _require(

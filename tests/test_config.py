@@ -45,6 +45,7 @@ def test_schedule_dependent_defaults():
         ({"backbone": "resnet"}, "TidalConfig.backbone must be one of"),
         ({"dim_model": 130}, "TidalConfig.dim_model (130) must be divisible by its number of attention heads (4)"),
         ({"motion_source": "optical_flow"}, "TidalConfig.motion_source must be one of"),
+        ({"backbone": "transformers"}, "TidalConfig.backbone_path must name a local directory or Hub repo id"),
     ],
 )
 def test_validation_names_field_and_fix(kwargs, message):
