@@ -12,6 +12,7 @@ from lerobot.configs.types import FeatureType
 from lerobot.optim import AdamWConfig
 from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 
+from lerobot_policy_tidal.latency_sampler import observation_offsets
 from lerobot_policy_tidal.scheduler import SCHEDULES, Schedule
 
 ALIGNMENTS = ("misaligned", "aligned")
@@ -63,8 +64,15 @@ class TidalConfig(PreTrainedConfig):
     dim_feedforward: int = 384
     dropout: float = 0.0
 
-    # Motion cue fused into the state (§III-C); `none` until the motion predictor is configured.
-    motion_source: str = "none"  # none | predicted | privileged
+    # Motion cue fused into the state (§III-C, Eq. 5): s~ = concat(s_prop, (1 - c) m).
+    motion_source: str = "none"  # none | predicted (φ_motion on frame differences) | privileged (true target)
+    motion_dim: int = 64  # size of m for `predicted`
+    motion_image_size: int = 64  # T(I): frames are resized to this before differencing
+    motion_camera: str | None = None  # camera for the frame differences; None means the first one
+    motion_pretrained_path: str | None = None  # φ_motion weights from `python -m lerobot_policy_tidal.motion`
+    motion_trainable: bool = False  # also train φ_motion through the flow loss (always on without weights)
+    privileged_motion_indices: list[int] = field(default_factory=lambda: [0, 1, 2, 3, 4, 5])  # env-state entries
+    contact_key: str | None = "observation.contact"  # binary gripper contact c; None disables the gate
 
     normalization_mapping: dict[str, NormalizationMode] = field(
         default_factory=lambda: {
@@ -133,6 +141,11 @@ class TidalConfig(PreTrainedConfig):
                 name,
                 f"({getattr(self, name)}) must be divisible by its number of attention heads ({heads})",
             )
+        _require(
+            self.motion_image_size % 16 == 0 and self.motion_image_size >= 16,
+            "motion_image_size",
+            f"must be a positive multiple of 16 (four stride-2 convolutions), got {self.motion_image_size}",
+        )
         if self.n_obs_steps != 1:
             raise ValueError(
                 f"`n_obs_steps` must be 1 for TIDAL (got {self.n_obs_steps}); the observation window is "
@@ -162,7 +175,8 @@ class TidalConfig(PreTrainedConfig):
     # lerobot's dataset windows: one list for every `observation.*` key, one for `action`.
     @property
     def observation_delta_indices(self) -> list[int]:
-        return [k * self.n_action_steps for k in range(self.training_stages)]
+        """kN for every stage; with the predicted motion cue also kN - N (the frame-difference partner)."""
+        return observation_offsets(self.n_action_steps, self.training_stages, self.motion_source == "predicted")
 
     @property
     def action_delta_indices(self) -> list[int]:
@@ -201,11 +215,26 @@ class TidalConfig(PreTrainedConfig):
             )
         if self.action_feature is None:
             raise ValueError("TIDAL needs an `action` output feature.")
-        if self.motion_source == "privileged" and self.env_state_feature is None:
+        if self.motion_source == "privileged":
+            if self.env_state_feature is None:
+                raise ValueError(
+                    "motion_source='privileged' reads `observation.environment_state`, which the dataset/env "
+                    "does not provide; use motion_source='predicted' or 'none'."
+                )
+            size = self.env_state_feature.shape[0]
+            bad = [i for i in self.privileged_motion_indices if not 0 <= i < size]
+            if bad or not self.privileged_motion_indices:
+                raise ValueError(
+                    f"privileged_motion_indices {self.privileged_motion_indices} must be non-empty indices into "
+                    f"observation.environment_state (size {size})."
+                )
+        if self.motion_source != "none" and self.contact_key and self.contact_key not in self.input_features:
             raise ValueError(
-                "motion_source='privileged' reads `observation.environment_state`, which the dataset/env "
-                "does not provide; use motion_source='predicted' or 'none'."
+                f"contact_key={self.contact_key!r} is not among the input features {sorted(self.input_features)}; "
+                "record the gripper contact (gym_intercept does) or set --policy.contact_key=null to disable the gate."
             )
+        if self.motion_source == "predicted" and self.motion_camera not in (None, *self.image_features):
+            raise ValueError(f"motion_camera={self.motion_camera!r} is not one of {sorted(self.image_features)}.")
         shapes = {tuple(f.shape) for f in self.image_features.values()}
         if len(shapes) != 1:
             raise ValueError(f"All cameras must share one shape, got {sorted(shapes)}.")
@@ -213,6 +242,17 @@ class TidalConfig(PreTrainedConfig):
     @property
     def visual_keys(self) -> list[str]:
         return sorted(k for k, f in self.input_features.items() if f.type is FeatureType.VISUAL)
+
+    @property
+    def motion_camera_key(self) -> str:
+        return self.motion_camera or self.visual_keys[0]
+
+    @property
+    def motion_slot_dim(self) -> int:
+        """Size of the motion part of s~."""
+        return {"none": 0, "predicted": self.motion_dim, "privileged": len(self.privileged_motion_indices)}[
+            self.motion_source
+        ]
 
 
 def _require(ok: bool, name: str, message: str) -> None:

@@ -12,7 +12,7 @@ import math
 import torch
 import torch.nn.functional as F  # noqa: N812
 from lerobot.policies.pretrained import PreTrainedPolicy
-from lerobot.utils.constants import ACTION, OBS_STATE
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 from torch import Tensor, nn
 
 from lerobot_policy_tidal.backbones import make_backbone
@@ -25,7 +25,11 @@ from lerobot_policy_tidal.flow_matching import (
     sample_flow_time,
 )
 from lerobot_policy_tidal.latency_sampler import pick_misaligned, sample_stages
+from lerobot_policy_tidal.motion import MicroCamBuffer, MotionPredictor, fuse_state, load_motion_weights
 from lerobot_policy_tidal.scheduler import CallCounts, InterleavedScheduler
+
+# Batch key of the micro-cam frame N steps back, paired with the current frame for ΔI.
+MOTION_PREV_FRAME = "motion.previous_frame"
 
 
 class TidalPolicy(PreTrainedPolicy):
@@ -46,6 +50,11 @@ class TidalPolicy(PreTrainedPolicy):
 
         self.backbone = make_backbone(config, num_cameras=len(self.image_keys))
         self.intent_proj = nn.Linear(self.backbone.out_dim, config.dim_model)
+        self.motion = self._make_motion_predictor(config)
+        self._micro_cam = MicroCamBuffer()
+        self.register_buffer(
+            "privileged_index", torch.tensor(config.privileged_motion_indices, dtype=torch.long), persistent=False
+        )
         self.head = FlowActionHead(config, action_dim=action_dim, state_dim=self.fused_state_dim)
         self.register_buffer(
             "loss_weights",
@@ -67,13 +76,32 @@ class TidalPolicy(PreTrainedPolicy):
             flow_steps=config.flow_steps,
         )
 
-    # State fusion slot (Eq. 5): s~ = concat(s_prop, (1 - c) m). The motion part arrives with issue #4.
+    @staticmethod
+    def _make_motion_predictor(config: TidalConfig) -> MotionPredictor | None:
+        if config.motion_source != "predicted":
+            return None
+        motion = MotionPredictor(config.motion_dim, config.motion_image_size, len(config.privileged_motion_indices))
+        if config.motion_pretrained_path:
+            load_motion_weights(motion, config.motion_pretrained_path)
+            motion.requires_grad_(config.motion_trainable)
+        return motion
+
+    # State fusion (Eq. 5): s~ = concat(s_prop, (1 - c) m), m from φ_motion or the privileged target state.
     @property
     def fused_state_dim(self) -> int:
-        return self.config.robot_state_feature.shape[0]
+        return self.config.robot_state_feature.shape[0] + self.config.motion_slot_dim
 
     def fuse_state(self, obs: dict[str, Tensor]) -> Tensor:
-        return obs[OBS_STATE]  # (B, D_s)
+        cfg = self.config
+        if cfg.motion_source == "none":
+            return obs[OBS_STATE]  # (B, D_s)
+        if cfg.motion_source == "privileged":
+            motion = obs[OBS_ENV_STATE][:, self.privileged_index]
+        else:
+            current = obs[cfg.motion_camera_key]
+            motion = self.motion(obs.get(MOTION_PREV_FRAME, current), current)  # no buffered frame: ΔI = 0
+        contact = (obs[cfg.contact_key] > 0.5).to(motion.dtype) if cfg.contact_key else None  # (B, 1)
+        return fuse_state(obs[OBS_STATE], motion, contact)  # (B, D_s + D_m)
 
     # Macro loop: backbone once per cycle, intent cached by the scheduler.
     def encode_intent(self, obs: dict) -> Tensor:
@@ -96,14 +124,18 @@ class TidalPolicy(PreTrainedPolicy):
         sample = pick_misaligned(
             batch,
             stage=stage,
+            offsets=cfg.observation_delta_indices,
             chunk_size=cfg.chunk_size,
             n_action_steps=cfg.n_action_steps,
             intent_keys=self.image_keys,
             state_keys=self.state_keys,
+            motion_keys=(cfg.motion_camera_key,) if self.motion is not None else (),
         )
-        obs = {**sample.observations, "task": batch.get("task")}
-        intent = self.encode_intent(obs)  # E_0 from the image at offset 0
-        state = self.fuse_state(obs)  # s~ at offset kN
+        intent = self.encode_intent({**sample.intent, "task": batch.get("task")})  # E_0 from the image at 0
+        micro_obs = dict(sample.state)
+        for key, (previous, current) in sample.motion.items():
+            micro_obs[key], micro_obs[MOTION_PREV_FRAME] = current, previous
+        state = self.fuse_state(micro_obs)  # s~ at offset kN
 
         x1 = sample.actions  # (B, H, A)
         x0 = torch.randn_like(x1)
@@ -123,7 +155,14 @@ class TidalPolicy(PreTrainedPolicy):
 
     @property
     def state_keys(self) -> list[str]:
-        return [OBS_STATE]
+        """Keys read at the stage's offset kN."""
+        cfg = self.config
+        keys = [OBS_STATE]
+        if cfg.motion_source != "none" and cfg.contact_key:
+            keys.append(cfg.contact_key)
+        if cfg.motion_source == "privileged":
+            keys.append(OBS_ENV_STATE)
+        return keys
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
@@ -132,10 +171,23 @@ class TidalPolicy(PreTrainedPolicy):
 
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
         """Algorithm 1: the scheduler decides between backbone, head and queue (both run without grad). (B, A)"""
+        if self.motion is not None and self._scheduler.counts.steps % self.config.n_action_steps == 0:
+            # Micro-cam: every N steps the buffer swaps in the current frame, whatever the schedule computes.
+            batch = {**batch, MOTION_PREV_FRAME: self._micro_cam.swap(batch[self.config.motion_camera_key])}
         return self._scheduler.step(batch)
 
     def reset(self) -> None:
         self._scheduler.reset()
+        self._micro_cam.clear()
+
+    def _save_pretrained(self, save_directory, state_dict=None) -> None:
+        # φ_motion's weights are part of model.safetensors: the saved config must not point at the
+        # pretraining file, which a machine loading this checkpoint (e.g. from the Hub) does not have.
+        source, self.config.motion_pretrained_path = self.config.motion_pretrained_path, None
+        try:
+            super()._save_pretrained(save_directory, state_dict)
+        finally:
+            self.config.motion_pretrained_path = source
 
     @property
     def call_counts(self) -> CallCounts:

@@ -1,40 +1,71 @@
+import pytest
 import torch
 
-from lerobot_policy_tidal.latency_sampler import pick_misaligned, sample_stages
+from lerobot_policy_tidal.latency_sampler import observation_offsets, pick_misaligned, sample_stages
 
 H, N, K = 16, 4, 4
 L = H + (K - 1) * N
 
 
-def frame_index_batch(batch_size: int, start: int = 0, episode_end: int | None = None):
-    """Every value is the frame index it came from, as lerobot's windows would give."""
-    obs_offsets = torch.tensor([k * N for k in range(K)])
-    act_offsets = torch.arange(L)
-    obs_frames = start + obs_offsets
-    act_frames = start + act_offsets
+def frame_index_batch(batch_size: int, offsets: list[int], start: int = 0, episode_end: int | None = None):
+    """Every value is the frame index it came from, clamped to the episode as lerobot's windows are."""
+    obs_frames = start + torch.tensor(offsets)
+    act_frames = start + torch.arange(L)
     act_pad = torch.zeros(L, dtype=torch.bool)
     if episode_end is not None:
         act_pad = act_frames > episode_end
         act_frames = act_frames.clamp(max=episode_end)
         obs_frames = obs_frames.clamp(max=episode_end)
-    image = obs_frames.float().view(1, K, 1, 1, 1).expand(batch_size, K, 3, 2, 2)
-    state = obs_frames.float().view(1, K, 1).expand(batch_size, K, 2)
-    action = act_frames.float().view(1, L, 1).expand(batch_size, L, 2)
-    return {"observation.image": image, "observation.state": state, "action": action,
-            "action_is_pad": act_pad.expand(batch_size, L)}
+    obs_frames = obs_frames.clamp(min=0)  # before the episode start lerobot repeats frame 0
+    T = len(offsets)
+    return {
+        "observation.image": obs_frames.float().view(1, T, 1, 1, 1).expand(batch_size, T, 3, 2, 2),
+        "observation.state": obs_frames.float().view(1, T, 1).expand(batch_size, T, 2),
+        "action": act_frames.float().view(1, L, 1).expand(batch_size, L, 2),
+        "action_is_pad": act_pad.expand(batch_size, L),
+    }
 
 
-def test_picks_image_at_0_state_at_kN_actions_kN_to_kN_plus_H():
-    batch = frame_index_batch(64, start=100)
+def pick(batch, stage, offsets, motion=False):
+    return pick_misaligned(batch, stage=stage, offsets=offsets, chunk_size=H, n_action_steps=N,
+                           intent_keys=["observation.image"], state_keys=["observation.state"],
+                           motion_keys=("observation.image",) if motion else ())
+
+
+def test_offsets():
+    assert observation_offsets(N, K, with_motion=False) == [0, 4, 8, 12]
+    assert observation_offsets(N, K, with_motion=True) == [-4, 0, 4, 8, 12]
+    assert observation_offsets(N, 1, with_motion=True) == [-4, 0]
+
+
+@pytest.mark.parametrize("motion", [False, True])
+def test_picks_image_at_0_state_at_kN_actions_kN_to_kN_plus_H(motion):
+    offsets = observation_offsets(N, K, with_motion=motion)
+    batch = frame_index_batch(64, offsets, start=100)
     stage = sample_stages(64, K, generator=torch.Generator().manual_seed(0))
-    s = pick_misaligned(batch, stage=stage, chunk_size=H, n_action_steps=N,
-                        intent_keys=["observation.image"], state_keys=["observation.state"])
+    s = pick(batch, stage, offsets, motion)
     for b in range(64):
         k = int(stage[b])
-        assert torch.all(s.observations["observation.image"][b] == 100)
-        assert torch.all(s.observations["observation.state"][b] == 100 + k * N)
+        assert torch.all(s.intent["observation.image"][b] == 100)
+        assert torch.all(s.state["observation.state"][b] == 100 + k * N)
         assert s.actions[b, :, 0].tolist() == list(range(100 + k * N, 100 + k * N + H))
     assert s.valid.all()
+
+
+def test_motion_frames_are_kN_minus_N_and_kN():
+    offsets = observation_offsets(N, K, with_motion=True)
+    batch = frame_index_batch(K, offsets, start=50)
+    s = pick(batch, torch.arange(K), offsets, motion=True)
+    previous, current = s.motion["observation.image"]
+    for k in range(K):
+        assert torch.all(previous[k] == 50 + k * N - N) and torch.all(current[k] == 50 + k * N)
+
+
+def test_motion_pair_at_episode_start_is_identical_frames():
+    offsets = observation_offsets(N, K, with_motion=True)
+    s = pick(frame_index_batch(1, offsets, start=0), torch.tensor([0]), offsets, motion=True)
+    previous, current = s.motion["observation.image"]
+    assert torch.equal(previous, current)  # frame -N is padded with frame 0: ΔI = 0, as at inference start
 
 
 def test_all_stages_occur_uniformly():
@@ -45,21 +76,19 @@ def test_all_stages_occur_uniformly():
 
 
 def test_padded_targets_get_zero_weight():
-    # Episode ends 20 frames after the window start: targets beyond frame start + 20 are padding.
-    batch = frame_index_batch(4, start=0, episode_end=20)
-    stage = torch.tensor([0, 1, 2, 3])
-    s = pick_misaligned(batch, stage=stage, chunk_size=H, n_action_steps=N,
-                        intent_keys=["observation.image"], state_keys=["observation.state"])
-    for b, k in enumerate(stage.tolist()):
+    # The episode ends 20 frames after the window start: targets beyond frame 20 are padding.
+    offsets = observation_offsets(N, K, with_motion=False)
+    s = pick(frame_index_batch(4, offsets, start=0, episode_end=20), torch.tensor([0, 1, 2, 3]), offsets)
+    for k in range(K):
         frames = torch.arange(k * N, k * N + H)
-        assert s.valid[b].tolist() == (frames <= 20).tolist()
+        assert s.valid[k].tolist() == (frames <= 20).tolist()
 
 
 def test_aligned_mode_is_stage_zero():
-    batch = frame_index_batch(8, start=7)
+    offsets = observation_offsets(N, 1, with_motion=False)
+    assert offsets == [0]
     stage = sample_stages(8, 1)
     assert stage.tolist() == [0] * 8
-    s = pick_misaligned(batch, stage=stage, chunk_size=H, n_action_steps=N,
-                        intent_keys=["observation.image"], state_keys=["observation.state"])
-    assert torch.all(s.observations["observation.state"] == 7)
+    s = pick(frame_index_batch(8, offsets, start=7), stage, offsets)
+    assert torch.all(s.state["observation.state"] == 7)
     assert s.actions[0, :, 0].tolist() == list(range(7, 7 + H))

@@ -1,0 +1,114 @@
+"""Motion predictor, contact gate, micro-cam buffer and the motion sources of TidalPolicy (§III-C)."""
+
+import pytest
+import torch
+from lerobot.configs.types import FeatureType, PolicyFeature
+
+from lerobot_policy_tidal import TidalConfig, TidalPolicy
+from lerobot_policy_tidal.motion import MicroCamBuffer, MotionPredictor, contact_gate, fuse_state
+
+IMG, STATE, ENV = 32, 4, 7
+
+
+def features(env_state=True, contact=True):
+    f = {"observation.image": PolicyFeature(FeatureType.VISUAL, (3, IMG, IMG)),
+         "observation.state": PolicyFeature(FeatureType.STATE, (STATE,))}
+    if contact:
+        f["observation.contact"] = PolicyFeature(FeatureType.STATE, (1,))
+    if env_state:
+        f["observation.environment_state"] = PolicyFeature(FeatureType.ENV, (ENV,))
+    return f
+
+
+def make_policy(source, **kw):
+    cfg = TidalConfig(device="cpu", motion_source=source, input_features=features(**kw),
+                      output_features={"action": PolicyFeature(FeatureType.ACTION, (4,))})
+    return TidalPolicy(cfg).eval()
+
+
+def obs(batch=2, contact=0.0, image=None):
+    return {"observation.image": torch.rand(batch, 3, IMG, IMG) if image is None else image,
+            "observation.state": torch.randn(batch, STATE),
+            "observation.contact": torch.full((batch, 1), contact),
+            "observation.environment_state": torch.randn(batch, ENV), "task": ["t"] * batch}
+
+
+def test_gate_zeroes_motion_exactly_in_contact_and_passes_it_otherwise():
+    m = torch.randn(3, 64)
+    c = torch.tensor([[1.0], [0.0], [1.0]])
+    gated = contact_gate(m, c)
+    assert torch.equal(gated[0], torch.zeros(64)) and torch.equal(gated[2], torch.zeros(64))
+    assert torch.equal(gated[1], m[1])
+    s = torch.randn(3, STATE)
+    fused = fuse_state(s, m, c)
+    assert torch.equal(fused[:, :STATE], s) and torch.equal(fused[:, STATE:], gated)
+    assert torch.equal(fuse_state(s, None, None), s)
+
+
+def test_identical_frames_give_zero_difference_input():
+    net = MotionPredictor(motion_dim=64, image_size=32)
+    seen = []
+    net.cnn.register_forward_hook(lambda mod, inp, out: seen.append(inp[0]))
+    frame = torch.rand(2, 3, 48, 48)  # resized to 32 by T
+    net(frame, frame.clone())
+    assert seen[0].shape == (2, 3, 32, 32) and torch.count_nonzero(seen[0]) == 0
+    net(frame, torch.rand(2, 3, 48, 48))
+    assert torch.count_nonzero(seen[1]) > 0
+
+
+def test_micro_cam_buffer_swaps_and_clears():
+    buf = MicroCamBuffer()
+    a, b = torch.zeros(1), torch.ones(1)
+    assert buf.swap(a) is a  # empty buffer: the current frame itself
+    assert buf.swap(b) is a
+    buf.clear()
+    assert buf.swap(b) is b
+
+
+@pytest.mark.parametrize("schedule", ["tidal", "open_loop"])
+def test_policy_buffer_holds_previous_micro_frame_and_reset_clears_it(schedule):
+    policy = make_policy("predicted")
+    policy.config.schedule = schedule
+    policy = TidalPolicy(policy.config).eval()
+    pairs = []
+    policy.motion.register_forward_pre_hook(lambda mod, args: pairs.append((args[0][0, 0, 0, 0].item(), args[1][0, 0, 0, 0].item())))
+    frames = [torch.full((1, 3, IMG, IMG), float(t)) for t in range(17)]
+    for t in range(17):
+        policy.select_action(obs(1, image=frames[t]))
+    # ΔI pairs (previous micro frame, current frame) at every step the head runs.
+    if schedule == "tidal":
+        assert pairs == [(0, 0), (0, 4), (4, 8), (8, 12), (12, 16)]
+    else:  # open loop computes every 16 steps, but the micro-cam still records every N = 4 steps
+        assert pairs == [(0, 0), (12, 16)]
+    policy.reset()
+    policy.select_action(obs(1, image=torch.full((1, 3, IMG, IMG), 50.0)))
+    assert pairs[-1] == (50, 50)
+
+
+def test_privileged_source_feeds_exactly_the_current_target_state():
+    policy = make_policy("privileged")
+    inputs = []
+    policy.head.state_mlp.register_forward_pre_hook(lambda mod, args: inputs.append(args[0].clone()))
+    o = obs(2, contact=0.0)
+    policy.select_action(o)
+    assert torch.equal(inputs[0], torch.cat([o["observation.state"], o["observation.environment_state"][:, :6]], -1))
+    o = obs(2, contact=1.0)
+    policy.reset()
+    policy.select_action(o)
+    assert torch.equal(inputs[1][:, STATE:], torch.zeros(2, 6))
+
+
+def test_privileged_source_refused_without_environment_state():
+    with pytest.raises(ValueError, match="motion_source='privileged' reads `observation.environment_state`"):
+        make_policy("privileged", env_state=False)
+
+
+def test_missing_contact_key_is_refused_with_the_fix():
+    with pytest.raises(ValueError, match="contact_key='observation.contact' is not among the input features"):
+        make_policy("predicted", contact=False)
+
+
+def test_motion_none_keeps_state_only():
+    policy = make_policy("none")
+    assert policy.motion is None and policy.fused_state_dim == STATE
+    assert make_policy("predicted").fused_state_dim == STATE + 64
