@@ -36,6 +36,6 @@ if [ ! -x "$VENV/bin/python" ]; then
   "$PY" -m venv "$VENV"
 fi
 "$VENV/bin/python" -m pip install --quiet --upgrade pip
-"$VENV/bin/python" -m pip install --quiet -e '.[test]'
+"$VENV/bin/python" -m pip install --quiet -e '.[test,hf]'
 echo "$want" > "$stamp"
 echo "setup: done ($("$VENV/bin/python" -c 'import lerobot, torch, mujoco; print("lerobot", lerobot.__version__, "torch", torch.__version__, "mujoco", mujoco.__version__)'))"

@@ -1,0 +1,439 @@
+"""Intent backbone on a Hugging Face `transformers` model (`--policy.backbone=transformers`, extra `hf`).
+
+Loads a vision encoder (ViT/SigLIP/DINOv2-class), a dual encoder (SigLIP/CLIP) or a vision-language model
+(SmolVLM/Idefics3-, LLaVA-, PaliGemma-class) from `backbone_path` and returns its last hidden states as
+intent tokens; TidalPolicy's `intent_proj` projects them to `dim_model`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import contextvars
+import inspect
+import logging
+import os
+
+import torch
+import torch.nn.functional as F  # noqa: N812
+from torch import Tensor, nn
+
+from lerobot_policy_tidal.backbones import IntentBackbone
+
+logger = logging.getLogger(__name__)
+
+# Used when the checkpoint ships no image processor config: the SigLIP/Idefics3 convention.
+DEFAULT_IMAGE_MEAN = (0.5, 0.5, 0.5)
+DEFAULT_IMAGE_STD = (0.5, 0.5, 0.5)
+
+KINDS = ("vision", "dual", "vlm")
+
+# Set while a TIDAL checkpoint is being loaded: its model.safetensors already holds the backbone weights,
+# so the HF model is built from its config alone instead of reading (and then discarding) the weights.
+_WEIGHTS_FROM_TIDAL_CHECKPOINT: contextvars.ContextVar[bool] = contextvars.ContextVar(
+    "tidal_backbone_weights_from_checkpoint", default=False
+)
+
+
+@contextlib.contextmanager
+def weights_from_tidal_checkpoint():
+    """Inside this block a `TransformersBackbone` is built with `AutoModel.from_config` (random init).
+
+    `TidalPolicy.from_pretrained` wraps the construction in it; the weights then come from the checkpoint.
+    """
+    token = _WEIGHTS_FROM_TIDAL_CHECKPOINT.set(True)
+    try:
+        yield
+    finally:
+        _WEIGHTS_FROM_TIDAL_CHECKPOINT.reset(token)
+
+
+def _import_transformers():
+    try:
+        import transformers
+    except ImportError as err:  # the extra is optional: the default backbone needs nothing of it
+        raise ImportError(
+            "TidalConfig.backbone='transformers' needs the `transformers` package: "
+            "pip install 'lerobot_policy_tidal[hf]'"
+        ) from err
+    return transformers
+
+
+def _has_file(path: str, filename: str) -> bool:
+    """Whether `filename` exists in a local dir, or in a Hub repo (cache only when HF_HUB_OFFLINE=1)."""
+    if os.path.isdir(path):
+        return os.path.isfile(os.path.join(path, filename))
+    from transformers.utils import cached_file
+
+    try:
+        return (
+            cached_file(
+                path,
+                filename,
+                _raise_exceptions_for_missing_entries=False,
+                _raise_exceptions_for_connection_errors=False,
+            )
+            is not None
+        )
+    except OSError:
+        return False
+
+
+def _image_size(vision_config) -> tuple[int, int] | None:
+    size = getattr(vision_config, "image_size", None)
+    if size is None:
+        return None
+    if isinstance(size, int):
+        return (size, size)
+    return (int(size[0]), int(size[1]))
+
+
+def _hidden_size(config) -> int | None:
+    if getattr(config, "hidden_size", None):
+        return int(config.hidden_size)
+    sizes = getattr(config, "hidden_sizes", None)  # ConvNeXt/ResNet-style vision configs
+    return int(sizes[-1]) if sizes else None
+
+
+def _as_tokens(hidden: Tensor) -> Tensor:
+    """(B, T, D) stays; a conv feature map (B, D, h, w) becomes (B, h*w, D)."""
+    if hidden.ndim == 4:
+        return hidden.flatten(2).transpose(1, 2)
+    if hidden.ndim != 3:
+        raise ValueError(f"expected hidden states of rank 3 or 4, got shape {tuple(hidden.shape)}")
+    return hidden
+
+
+class TransformersBackbone(IntentBackbone):
+    """Images (+ task text when the model has a text side and a tokenizer is saved) -> last hidden states.
+
+    kind `vision`: encoder(pixels).last_hidden_state; text is ignored.
+    kind `dual`:   [vision_model(pixels); text_proj(text_model(tokens))], both per token.
+    kind `vlm`:    language_model(inputs_embeds=[get_image_features(pixels) per camera; embed(tokens)]),
+                   the image-prefix fusion of SmolVLA; no image placeholder tokens are needed.
+    Frozen (`backbone_trainable=False`): no gradients, eval mode kept under `.train()`, forward under no_grad.
+    The camera embedding (and `text_proj` for dual encoders) always trains.
+    """
+
+    def __init__(self, config, num_cameras: int):
+        super().__init__()
+        transformers = _import_transformers()
+        self.path = str(config.backbone_path)
+        self.trainable = bool(config.backbone_trainable)
+        self.max_text_tokens = int(config.max_task_tokens)
+        from_config_only = _WEIGHTS_FROM_TIDAL_CHECKPOINT.get()
+        looks_local = os.path.isabs(self.path) or self.path.startswith((".", "~")) or self.path.count("/") > 1
+        if looks_local and not os.path.isdir(self.path):
+            raise ValueError(
+                f"TidalConfig.backbone_path={self.path!r} is not an existing directory. Save the model there with "
+                "`save_pretrained` (config.json + weights), or pass a Hub repo id such as 'org/name'."
+            )
+
+        try:
+            hf_config = transformers.AutoConfig.from_pretrained(self.path)
+            if from_config_only:
+                model = transformers.AutoModel.from_config(hf_config, dtype=torch.float32)
+            else:
+                # float32 like the rest of the policy (real checkpoints are often stored in bf16).
+                model = transformers.AutoModel.from_pretrained(self.path, dtype=torch.float32)
+        except (OSError, ValueError, KeyError) as err:
+            where = "local directory" if os.path.isdir(self.path) else "Hub repo id (or cached repo)"
+            raise ValueError(
+                f"TidalConfig.backbone_path={self.path!r} ({where}) has no loadable transformers model: "
+                f"{type(err).__name__}: {str(err).rstrip('.')}. Point it to a directory written by `save_pretrained` "
+                "(config.json + weights) or to a Hub repo id reachable from here (HF_HUB_OFFLINE=1 only "
+                "sees repos already in the cache)."
+            ) from err
+        self.model = model
+        self.kind = self._detect_kind(model)
+        self.model_type = getattr(hf_config, "model_type", type(model).__name__)
+
+        vision_config = getattr(hf_config, "vision_config", None) or hf_config
+        self.image_size = _image_size(vision_config)
+        mean, std = self._image_normalization()
+        self.register_buffer("image_mean", torch.tensor(mean, dtype=torch.float32).view(1, -1, 1, 1), persistent=False)
+        self.register_buffer("image_std", torch.tensor(std, dtype=torch.float32).view(1, -1, 1, 1), persistent=False)
+
+        self.tokenizer = self._load_tokenizer() if self.kind in ("dual", "vlm") else None
+        text_config = getattr(hf_config, "text_config", None)
+        if self.kind == "vlm":
+            dim = _hidden_size(text_config) if text_config is not None else None
+        else:
+            dim = _hidden_size(vision_config)
+        if dim is None:
+            raise ValueError(
+                f"TidalConfig.backbone_path={self.path!r}: cannot tell the hidden size of model_type "
+                f"{self.model_type!r} from its config (no hidden_size/hidden_sizes)."
+            )
+        self.out_dim = dim
+        self.text_proj: nn.Module = nn.Identity()
+        if self.kind == "dual":
+            text_dim = _hidden_size(text_config)
+            if text_dim != dim:  # CLIP: text and vision widths differ; one token width for the policy
+                self.text_proj = nn.Linear(text_dim, dim)
+        self.camera_embed = nn.Parameter(torch.zeros(num_cameras, 1, dim))
+
+        if not self.trainable:
+            self.model.requires_grad_(False)
+        self.model.eval()
+        self._check_forward(num_cameras)
+        self.train(self.training)
+
+    # Model families --------------------------------------------------------------------------------------
+    def _detect_kind(self, model) -> str:
+        cfg = model.config
+        if hasattr(model, "get_image_features") and getattr(cfg, "text_config", None) is not None and (
+            getattr(cfg, "image_token_id", None) is not None or getattr(cfg, "image_token_index", None) is not None
+        ):
+            return "vlm"
+        if hasattr(model, "vision_model") and hasattr(model, "text_model") and hasattr(model, "get_text_features"):
+            return "dual"
+        if "pixel_values" in inspect.signature(model.forward).parameters:
+            return "vision"
+        raise ValueError(
+            f"TidalConfig.backbone_path={self.path!r}: model_type {getattr(cfg, 'model_type', '?')!r} "
+            f"({type(model).__name__}) takes no images (`pixel_values`); use a vision or vision-language model."
+        )
+
+    def _image_normalization(self) -> tuple[tuple, tuple]:
+        for name in ("preprocessor_config.json", "processor_config.json"):
+            if _has_file(self.path, name):
+                from transformers import AutoImageProcessor
+
+                proc = AutoImageProcessor.from_pretrained(self.path)
+                mean, std = getattr(proc, "image_mean", None), getattr(proc, "image_std", None)
+                if mean is not None and std is not None:
+                    mean = (mean,) * 3 if isinstance(mean, float) else tuple(mean)
+                    std = (std,) * 3 if isinstance(std, float) else tuple(std)
+                    return mean, std
+        logger.warning(
+            "backbone_path=%r has no image processor config; normalizing images with mean=%s std=%s",
+            self.path, DEFAULT_IMAGE_MEAN, DEFAULT_IMAGE_STD,
+        )
+        return DEFAULT_IMAGE_MEAN, DEFAULT_IMAGE_STD
+
+    def _load_tokenizer(self):
+        if not _has_file(self.path, "tokenizer_config.json"):
+            logger.warning("backbone_path=%r has no tokenizer: task text is not encoded", self.path)
+            return None
+        from transformers import AutoTokenizer
+
+        tok = AutoTokenizer.from_pretrained(self.path)
+        # Right padding: with a causal LM the hidden states of real tokens then never see a pad token.
+        tok.padding_side = "right"
+        if tok.pad_token is None:
+            if tok.eos_token is None:
+                raise ValueError(
+                    f"TidalConfig.backbone_path={self.path!r}: its tokenizer has neither a pad nor an eos token."
+                )
+            tok.pad_token = tok.eos_token
+        return tok
+
+    def _check_forward(self, num_cameras: int) -> None:
+        """One tiny forward at construction: an unsupported model fails here, naming the path.
+
+        Trainable: parameters that get no gradient from the last hidden states (SigLIP's pooling head,
+        CLIP/SigLIP logit scales) are frozen, so the optimizer and DDP only see parameters that train.
+        """
+        size = self.image_size or (32, 32)
+        images = [torch.zeros(1, 3, *size) for _ in range(num_cameras)]
+        try:
+            with torch.set_grad_enabled(self.trainable), torch.random.fork_rng(devices=[]):
+                out = self.forward(images, ["check"])
+                if self.trainable:
+                    out.float().sum().backward()
+        except Exception as err:
+            raise ValueError(
+                f"TidalConfig.backbone_path={self.path!r}: a forward of model_type {self.model_type!r} as a "
+                f"{self.kind!r} intent backbone failed: {type(err).__name__}: {err}"
+            ) from err
+        if out.shape[-1] != self.out_dim:
+            raise ValueError(
+                f"TidalConfig.backbone_path={self.path!r}: hidden states have width {out.shape[-1]}, "
+                f"the config says {self.out_dim}."
+            )
+        if self.trainable:
+            unused = [name for name, p in self.model.named_parameters() if p.requires_grad and p.grad is None]
+            for name, p in self.model.named_parameters():
+                p.grad = None
+                if name in unused:
+                    p.requires_grad_(False)
+            for p in self.parameters():
+                p.grad = None
+            if unused:
+                logger.info("backbone %r: %d parameter tensors do not reach the intent tokens and stay frozen: %s",
+                            self.path, len(unused), ", ".join(unused[:8]) + (" ..." if len(unused) > 8 else ""))
+        self.unused_parameters = unused if self.trainable else []
+
+    # nn.Module -------------------------------------------------------------------------------------------
+    def train(self, mode: bool = True):
+        super().train(mode)
+        if not self.trainable:
+            self.model.eval()  # frozen: dropout/batch-norm statistics of the pretrained model stay fixed
+        return self
+
+    def forward(self, images: list[Tensor], tasks: list[str]) -> Tensor:
+        # Frozen: the HF model runs without autograd (no activations kept); the parts added after it still train.
+        with torch.set_grad_enabled(self.trainable and torch.is_grad_enabled()):
+            hidden, lengths, dual_text = self._run_model(images, tasks)
+        hidden = hidden.float()
+        if dual_text is not None:
+            hidden = torch.cat([hidden, self.text_proj(dual_text.float())], dim=1)
+        # A learned per-camera offset on each camera's tokens; text tokens are left as they are.
+        offsets = [self.camera_embed[cam].expand(hidden.shape[0], n, -1) for cam, n in enumerate(lengths)]
+        offsets.append(hidden.new_zeros(hidden.shape[0], hidden.shape[1] - sum(lengths), hidden.shape[2]))
+        return hidden + torch.cat(offsets, dim=1)  # (B, S, out_dim)
+
+    # Encoding --------------------------------------------------------------------------------------------
+    def _pixels(self, img: Tensor) -> Tensor:
+        """(B, C, H, W) in [0, 1] -> the model's input size and normalization, with torch ops on-device."""
+        img = img.float()
+        if self.image_size is not None and tuple(img.shape[-2:]) != self.image_size:
+            downsampling = img.shape[-2] > self.image_size[0] or img.shape[-1] > self.image_size[1]
+            img = F.interpolate(img, size=self.image_size, mode="bilinear", align_corners=False, antialias=downsampling)
+        return (img - self.image_mean) / self.image_std
+
+    def _text(self, tasks: list[str], device) -> tuple[Tensor, Tensor] | None:
+        if self.tokenizer is None:
+            return None
+        enc = self.tokenizer(
+            list(tasks), padding=True, truncation=True, max_length=self.max_text_tokens, return_tensors="pt"
+        )
+        if enc["input_ids"].shape[1] == 0:  # every task empty and no BOS: no text tokens at all
+            return None
+        return enc["input_ids"].to(device), enc["attention_mask"].to(device)
+
+    def _image_tokens(self, pixels: Tensor) -> Tensor:
+        if self.kind == "vision":
+            return _as_tokens(self.model(pixel_values=pixels).last_hidden_state)
+        if self.kind == "dual":
+            return _as_tokens(self.model.vision_model(pixel_values=pixels).last_hidden_state)
+        params = inspect.signature(self.model.get_image_features).parameters
+        kwargs = {}
+        for name in ("vision_feature_layer", "vision_feature_select_strategy"):  # LLaVA-style defaults
+            if name in params and getattr(self.model.config, name, None) is not None:
+                kwargs[name] = getattr(self.model.config, name)
+        if "pixel_attention_mask" in params:  # Idefics3/SmolVLM take (B, images, C, H, W)
+            pixels = pixels.unsqueeze(1)
+        out = self.model.get_image_features(pixel_values=pixels, **kwargs)
+        feats = getattr(out, "pooler_output", out)  # transformers 5: projected features in pooler_output
+        if isinstance(feats, (list, tuple)):
+            feats = torch.stack(list(feats))
+        return _as_tokens(feats)
+
+    def _run_model(self, images: list[Tensor], tasks: list[str]) -> tuple[Tensor, list[int], Tensor | None]:
+        """The HF model's part: (hidden states (B, S, D), tokens per camera, dual-encoder text states or None)."""
+        device = images[0].device
+        per_camera = [self._image_tokens(self._pixels(img)) for img in images]
+        lengths = [t.shape[1] for t in per_camera]
+        text = self._text(tasks, device)
+        if self.kind == "vlm":
+            embeds = list(per_camera)
+            masks = [torch.ones(t.shape[:2], dtype=torch.long, device=device) for t in per_camera]
+            if text is not None:
+                embeds.append(self.model.get_input_embeddings()(text[0]))
+                masks.append(text[1])
+            hidden = self.model.get_decoder()(
+                inputs_embeds=torch.cat(embeds, dim=1), attention_mask=torch.cat(masks, dim=1)
+            ).last_hidden_state
+            return hidden, lengths, None
+        dual_text = None
+        if text is not None and self.kind == "dual":
+            dual_text = self.model.text_model(input_ids=text[0], attention_mask=text[1]).last_hidden_state
+        return torch.cat(per_camera, dim=1), lengths, dual_text
+
+    def extra_repr(self) -> str:
+        return f"path={self.path!r}, kind={self.kind}, trainable={self.trainable}, out_dim={self.out_dim}"
+
+
+# Cost per macro step: `python -m lerobot_policy_tidal.hf_backbone --backbone-path DIR_OR_REPO` ---------------
+def measure_macro_step_ms(
+    backbone_path: str | None,
+    *,
+    image_size: int = 64,
+    cameras: int = 1,
+    state_dim: int = 4,
+    action_dim: int = 4,
+    task: str = "pick up the cube",
+    repeats: int = 20,
+    device: str = "cpu",
+) -> dict[str, float]:
+    """Median ms of one macro step (backbone + intent_proj) and one micro step (one head evaluation).
+
+    `backbone_path=None` measures the default conv_transformer backbone with the same head, for comparison.
+    """
+    import statistics
+    import time
+
+    from lerobot.configs.types import FeatureType, PolicyFeature
+
+    from lerobot_policy_tidal.configuration_tidal import TidalConfig
+    from lerobot_policy_tidal.modeling_tidal import TidalPolicy
+
+    feats = {f"observation.images.cam{i}": PolicyFeature(FeatureType.VISUAL, (3, image_size, image_size))
+             for i in range(cameras)}
+    feats["observation.state"] = PolicyFeature(FeatureType.STATE, (state_dim,))
+    extra = {"backbone": "transformers", "backbone_path": backbone_path} if backbone_path else {}
+    cfg = TidalConfig(device=device, input_features=feats,
+                      output_features={"action": PolicyFeature(FeatureType.ACTION, (action_dim,))}, **extra)
+    torch.manual_seed(0)
+    policy = TidalPolicy(cfg).to(device).eval()
+    obs = {k: torch.rand(1, 3, image_size, image_size, device=device) for k in feats if "images" in k}
+    obs["observation.state"] = torch.randn(1, state_dim, device=device)
+    obs["task"] = [task]
+
+    def median_ms(fn) -> float:
+        for _ in range(3):  # warm-up: allocator, lazy inits
+            fn()
+        samples = []
+        for _ in range(repeats):
+            if device.startswith("cuda"):
+                torch.cuda.synchronize()
+            t0 = time.perf_counter()
+            fn()
+            if device.startswith("cuda"):
+                torch.cuda.synchronize()
+            samples.append((time.perf_counter() - t0) * 1e3)
+        return statistics.median(samples)
+
+    with torch.no_grad():
+        intent = policy.encode_intent(obs)
+        macro = median_ms(lambda: policy.encode_intent(obs))
+        micro = median_ms(lambda: policy.generate_chunk(intent, obs, 1))
+    return {"macro_ms": macro, "micro_ms": micro, "intent_tokens": float(intent.shape[1]),
+            "backbone_params_m": sum(p.numel() for p in policy.backbone.parameters()) / 1e6}
+
+
+def main(argv: list[str] | None = None) -> None:
+    import argparse
+    import tempfile
+
+    parser = argparse.ArgumentParser(description="Cost per macro step of a transformers intent backbone vs the default.")
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--backbone-path", help="local dir or Hub repo id (e.g. a SigLIP or SmolVLM checkpoint)")
+    source.add_argument("--tiny", choices=["vision", "dual", "vlm"], help="a random tiny model (tests' size)")
+    parser.add_argument("--image-size", type=int, default=64)
+    parser.add_argument("--cameras", type=int, default=1)
+    parser.add_argument("--repeats", type=int, default=20)
+    parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads")
+    parser.add_argument("--device", default="cpu")
+    args = parser.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = args.backbone_path
+        if args.tiny:
+            from lerobot_policy_tidal.testing.tiny_hf import save_tiny_model
+
+            path = str(save_tiny_model(os.path.join(tmp, "tiny"), args.tiny))
+        kw = dict(image_size=args.image_size, cameras=args.cameras, repeats=args.repeats, device=args.device)
+        rows = [("conv_transformer (default)", measure_macro_step_ms(None, **kw)),
+                (f"transformers: {args.tiny and f'tiny {args.tiny}' or path}", measure_macro_step_ms(path, **kw))]
+    print(f"device={args.device} threads={torch.get_num_threads()} image={args.image_size}px cameras={args.cameras} "
+          f"repeats={args.repeats} (median ms)")
+    print(f"{'backbone':44s} {'params(M)':>9s} {'tokens':>6s} {'macro ms':>9s} {'micro ms':>9s}")
+    for name, r in rows:
+        print(f"{name:44s} {r['backbone_params_m']:9.2f} {int(r['intent_tokens']):6d} {r['macro_ms']:9.2f} {r['micro_ms']:9.2f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,154 @@
+"""The `transformers` intent backbone on tiny random models saved to disk and loaded by path, as a user would."""
+
+import json
+
+import pytest
+import torch
+
+pytest.importorskip("transformers", reason="the `hf` extra (pip install '.[hf]') provides transformers")
+
+from lerobot.configs.types import FeatureType, PolicyFeature  # noqa: E402
+
+from conftest import run_cli  # noqa: E402
+from lerobot_policy_tidal import TidalConfig, TidalPolicy  # noqa: E402
+from lerobot_policy_tidal.testing import save_tiny_model  # noqa: E402
+
+IMAGE = 48  # the tiny models' image_size; cameras deliver 32 px, so the adapter must resize
+PATCHES = (IMAGE // 8) ** 2  # 36 vision tokens per camera (patch 8)
+VLM_IMAGE_TOKENS = PATCHES // 4  # Idefics3 pixel shuffle with scale_factor 2
+TASKS = ["follow the point", "pick up the cube", ""]
+TEXT_TOKENS = 4  # longest task above in the tiny word-level vocabulary (no BOS/EOS added)
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    root = tmp_path_factory.mktemp("tiny_hf")
+    return {kind: save_tiny_model(root / kind, kind, image_size=IMAGE) for kind in ("vision", "dual", "vlm")}
+
+
+def make_policy(path, cameras=1, **overrides) -> TidalPolicy:
+    feats = {f"observation.images.cam{i}": PolicyFeature(FeatureType.VISUAL, (3, 32, 32)) for i in range(cameras)}
+    feats["observation.state"] = PolicyFeature(FeatureType.STATE, (2,))
+    cfg = TidalConfig(device="cpu", backbone="transformers", backbone_path=str(path), input_features=feats,
+                      output_features={"action": PolicyFeature(FeatureType.ACTION, (2,))}, **overrides)
+    return TidalPolicy(cfg)
+
+
+def observation(cameras=1, batch=3):
+    obs = {f"observation.images.cam{i}": torch.rand(batch, 3, 32, 32) for i in range(cameras)}
+    return {**obs, "observation.state": torch.randn(batch, 2), "task": TASKS[:batch]}
+
+
+@pytest.mark.parametrize(("kind", "width", "tokens_per_camera", "text_tokens"), [
+    ("vision", 32, PATCHES, 0),  # SigLIP vision tower: no text side, tasks are ignored
+    ("dual", 32, PATCHES, TEXT_TOKENS),  # SigLIP dual encoder: image tokens + text tokens
+    ("vlm", 48, VLM_IMAGE_TOKENS, TEXT_TOKENS),  # Idefics3 (SmolVLM class): image prefix + text through the LM
+])
+@pytest.mark.parametrize("cameras", [1, 2])
+def test_tiny_model_from_a_saved_dir_gives_intent_tokens_of_the_configured_shape(
+    tiny, kind, width, tokens_per_camera, text_tokens, cameras
+):
+    policy = make_policy(tiny[kind], cameras=cameras, dim_model=64, n_heads=4)
+    assert policy.backbone.kind == kind and policy.backbone.out_dim == width
+    obs = observation(cameras)
+    images = [obs[k] for k in policy.image_keys]
+    tokens = policy.backbone(images, obs["task"])
+    assert tokens.shape == (3, cameras * tokens_per_camera + text_tokens, width)
+    intent = policy.encode_intent(obs)
+    assert intent.shape == (3, cameras * tokens_per_camera + text_tokens, 64)  # projected to dim_model
+    assert torch.isfinite(intent).all()
+    if text_tokens:  # the task text reaches the tokens: another task, other hidden states
+        other = policy.backbone(images, ["a b", "a b", "a b"])
+        assert not torch.allclose(tokens[:, -text_tokens:], other[:, -text_tokens:])
+
+
+def test_frozen_backbone_gets_no_gradients_and_stays_in_eval_mode(tiny):
+    policy = make_policy(tiny["vlm"])
+    policy.train()
+    assert not policy.backbone.model.training and policy.head.training
+    hf_params = list(policy.backbone.model.parameters())
+    assert hf_params and not any(p.requires_grad for p in hf_params)
+    loss = policy.intent_proj(policy.backbone([torch.rand(2, 3, 32, 32)], ["a", "b"])).pow(2).mean()
+    loss.backward()
+    assert all(p.grad is None for p in hf_params)
+    assert policy.backbone.camera_embed.grad is not None and policy.intent_proj.weight.grad is not None
+
+
+@pytest.mark.parametrize("kind", ["vision", "dual", "vlm"])
+def test_trainable_backbone_trains_every_parameter_that_reaches_the_tokens(tiny, kind):
+    policy = make_policy(tiny[kind], backbone_trainable=True)
+    policy.train()
+    assert policy.backbone.model.training
+    trainable = [n for n, p in policy.backbone.model.named_parameters() if p.requires_grad]
+    assert trainable
+    policy.backbone([torch.rand(2, 3, 32, 32)], ["follow the point", "a b"]).pow(2).mean().backward()
+    grads = {n: p.grad for n, p in policy.backbone.model.named_parameters() if p.requires_grad}
+    assert all(g is not None for g in grads.values()), [n for n, g in grads.items() if g is None]
+    # SigLIP's attention-pooling head only feeds pooler_output, never the per-token states: frozen, not trained.
+    unused = policy.backbone.unused_parameters
+    assert bool(unused) == (kind != "vlm")
+    assert all(".head." in name or name.startswith("logit_") for name in unused), unused
+    policy.eval()
+    assert not policy.backbone.model.training
+
+
+def test_weights_come_from_the_saved_dir(tiny, tmp_path):
+    from safetensors.torch import load_file
+
+    saved = load_file(tiny["vision"] / "model.safetensors")
+    loaded = make_policy(tiny["vision"]).backbone.model.state_dict()
+    for key, value in saved.items():
+        assert torch.equal(loaded[key], value), key
+
+
+def test_checkpoint_reloads_without_the_backbone_weights_file(tiny, tmp_path):
+    """A TIDAL checkpoint holds the backbone weights; loading needs only backbone_path's config/tokenizer files."""
+    import shutil
+
+    backbone_dir = shutil.copytree(tiny["vlm"], tmp_path / "backbone")
+    policy = make_policy(backbone_dir)
+    policy.save_pretrained(tmp_path / "ckpt")
+    (backbone_dir / "model.safetensors").unlink()  # from here on only config/tokenizer/processor are left
+    loaded = TidalPolicy.from_pretrained(tmp_path / "ckpt")
+    policy.eval()
+    runs = []
+    for p in (policy, loaded):
+        torch.manual_seed(7)
+        p.reset()
+        runs.append(torch.stack([p.select_action(observation(batch=2)) for _ in range(8)]))
+    assert torch.equal(runs[0], runs[1])
+
+
+def test_bad_backbone_path_fails_at_construction_naming_the_path(tmp_path):
+    missing = tmp_path / "no_such_model"
+    with pytest.raises(ValueError, match=rf"backbone_path='{missing}' is not an existing directory"):
+        make_policy(missing)
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ValueError, match=r"backbone_path='.*empty' \(local directory\) has no loadable transformers"):
+        make_policy(tmp_path / "empty")
+
+
+def test_text_only_model_is_refused(tmp_path):
+    import transformers as tf
+
+    tf.LlamaModel(tf.LlamaConfig(vocab_size=16, hidden_size=16, intermediate_size=32, num_hidden_layers=1,
+                                 num_attention_heads=2, num_key_value_heads=1)).save_pretrained(tmp_path / "llm")
+    with pytest.raises(ValueError, match=r"model_type 'llama' \(LlamaModel\) takes no images"):
+        make_policy(tmp_path / "llm")
+
+
+def test_lerobot_train_one_step_with_the_tiny_vlm_backbone(tiny, synthetic_dataset, tmp_path):
+    out = tmp_path / "out"
+    run_cli("lerobot-train", "--policy.type=tidal", "--policy.backbone=transformers",
+            f"--policy.backbone_path={tiny['vlm']}", "--dataset.repo_id=local/synthetic",
+            f"--dataset.root={synthetic_dataset}", "--steps=1", "--batch_size=4", "--num_workers=0",
+            "--log_freq=1", "--policy.device=cpu", "--policy.push_to_hub=false", "--wandb.enable=false",
+            f"--output_dir={out}")
+    ckpt = out / "checkpoints" / "last" / "pretrained_model"
+    config = json.loads((ckpt / "config.json").read_text())
+    assert config["backbone"] == "transformers" and config["backbone_path"] == str(tiny["vlm"])
+    policy = TidalPolicy.from_pretrained(ckpt)
+    assert policy.backbone.kind == "vlm"
+    action = policy.select_action({"observation.image": torch.rand(1, 3, 32, 32), "observation.state": torch.zeros(1, 2),
+                                   "task": ["follow the point"]})
+    assert action.shape == (1, 2) and torch.isfinite(action).all()
