@@ -1,0 +1,22 @@
+"""MuJoCo dynamic-interception benchmark of the TIDAL paper (§IV): intercept a moving cube, put it
+into a drawer and close the drawer, under paused or non-paused physics.
+
+Importing registers the gym ids `gym_intercept/{Static,Easy,Hard}-v0` and the LeRobot env type
+`intercept` (`--env.type=intercept --env.task=static|easy|hard`); MuJoCo is loaded only by gym.make.
+"""
+
+import gymnasium as gym
+
+from gym_intercept.lerobot_config import InterceptEnvConfig
+from gym_intercept.tiers import TIERS
+
+for _tier in TIERS.values():
+    if _tier.gym_id not in gym.registry:
+        gym.register(
+            id=_tier.gym_id,
+            entry_point="gym_intercept.env:InterceptEnv",
+            max_episode_steps=_tier.episode_steps,
+            kwargs={"task": _tier.name},
+        )
+
+__all__ = ["InterceptEnvConfig", "TIERS"]

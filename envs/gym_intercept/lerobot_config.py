@@ -1,0 +1,103 @@
+"""LeRobot side of the interception benchmark (paper §IV): the `intercept` EnvConfig, so that
+`lerobot-eval --env.type=intercept --env.task=easy --env.protocol=non_paused` runs any policy on it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from lerobot.configs import FeatureType, PolicyFeature
+from lerobot.envs.configs import EnvConfig
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGE, OBS_STATE
+
+from gym_intercept.tiers import get_tier
+
+AGENT_POS_DIM = 7  # tcp xyz, gripper opening, tcp velocity xyz
+ENV_STATE_DIM = 7  # cube xyz, cube velocity xyz, drawer opening
+ACTION_DIM = 4  # tcp target xyz, gripper command
+
+
+@EnvConfig.register_subclass("intercept")
+@dataclass
+class InterceptEnvConfig(EnvConfig):
+    task: str | None = "easy"  # static | easy | hard
+    fps: int = 50
+    episode_length: int | None = None  # budget in simulated control steps; None = the tier's (300/400/400)
+    image_size: int = 64
+    render_size: int | None = None  # video frames; None = image_size
+    # Physics protocol (see gym_intercept/protocol.py).
+    protocol: str = "paused"  # paused | non_paused
+    latency_source: str = "declared"  # declared | measured | replay
+    latency_profile: str = "orin"  # orin | heavy | zero | "full=93,macro=63,micro=19,queued=0"
+    # The policy's declared schedule, which `declared` latency charges per call.
+    schedule: str = "tidal"  # tidal | open_loop | replan
+    chunk_size: int = 16
+    n_action_steps: int = 4
+    intent_refresh_steps: int = 16
+    flow_steps: int | None = None  # None: 1 for tidal, 4 otherwise
+    latency_scale: float = 1.0  # multiplies measured latency
+    held_log_path: str | None = None  # append each episode's held steps here (JSONL)
+    replay_log_path: str | None = None  # the log `latency_source=replay` replays
+    features: dict[str, PolicyFeature] = field(
+        default_factory=lambda: {
+            ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(ACTION_DIM,)),
+            "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(AGENT_POS_DIM,)),
+            "contact": PolicyFeature(type=FeatureType.STATE, shape=(1,)),
+            "environment_state": PolicyFeature(type=FeatureType.ENV, shape=(ENV_STATE_DIM,)),
+        }
+    )
+    features_map: dict[str, str] = field(
+        default_factory=lambda: {
+            ACTION: ACTION,
+            "agent_pos": OBS_STATE,
+            "contact": "observation.contact",
+            "environment_state": OBS_ENV_STATE,
+            "pixels": OBS_IMAGE,
+        }
+    )
+
+    def __post_init__(self):
+        tier = get_tier(self.task)
+        if self.fps != 50:
+            raise ValueError(f"fps={self.fps}: the interception env runs at 50 Hz (20 ms steps); leave env.fps at 50.")
+        if self.episode_length is None:
+            self.episode_length = tier.episode_steps
+        self.features["pixels"] = PolicyFeature(type=FeatureType.VISUAL, shape=(self.image_size, self.image_size, 3))
+        # Import here: the protocol module needs the policy package's scheduler, which imports this package.
+        from gym_intercept.protocol import make_latency_model
+
+        make_latency_model(self.protocol, self.latency_source, **self._latency_kwargs())
+
+    def _latency_kwargs(self) -> dict:
+        return dict(
+            latency_profile=self.latency_profile,
+            schedule=self.schedule,
+            chunk_size=self.chunk_size,
+            n_action_steps=self.n_action_steps,
+            intent_refresh_steps=self.intent_refresh_steps,
+            flow_steps=self.flow_steps,
+            latency_scale=self.latency_scale,
+            replay_log_path=self.replay_log_path,
+        )
+
+    @property
+    def package_name(self) -> str:
+        return "gym_intercept"
+
+    @property
+    def gym_id(self) -> str:
+        return get_tier(self.task).gym_id
+
+    @property
+    def gym_kwargs(self) -> dict:
+        return dict(
+            image_size=self.image_size,
+            render_size=self.render_size,
+            render_mode="rgb_array",
+            max_episode_steps=self.episode_length,  # gym.make's TimeLimit: an upper bound on policy calls
+            episode_steps=self.episode_length,  # the env's own budget in simulated steps
+            protocol=self.protocol,
+            latency_source=self.latency_source,
+            held_log_path=self.held_log_path,
+            **self._latency_kwargs(),
+        )

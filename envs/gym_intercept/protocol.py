@@ -1,0 +1,252 @@
+"""Paused and non-paused physics protocols (paper §IV-A "Computational Protocol", Tables I-II).
+
+`paused`: the world waits for the policy; one `env.step` is one 20 ms control step.
+`non_paused`: physics runs on while the policy computes. `env.step(a)` first runs `held` control
+steps with the robot holding its previous command (the target keeps moving), then one step with `a`,
+where held = round_half_up(latency_ms / 20). Where latency_ms comes from (`latency_source`):
+
+- `declared`: deterministic, from the policy's declared schedule. Call `i` (0-based since reset;
+  one env.step == one `select_action` in lerobot-eval) has kind full | macro | micro | queued by
+  `lerobot_policy_tidal.scheduler.plan_step`; a latency profile maps kinds to ms. Presets: `orin`
+  (the paper's Jetson-Orin figures: full 93, macro 63 = backbone + one flow step, consistent with
+  TIDAL's ~30 ms average over a 4-call cycle, (63 + 3 * 19) / 4 = 30; micro 19; queued 0), `heavy`
+  (a 200 ms backbone: full 200, macro 170, micro 19) and `zero`; or a custom
+  "full=93,macro=63,micro=19,queued=0". E.g. `orin` + `tidal` holds 3, 0, 0, 0, 1, 0, 0, 0, 1, ...
+- `measured`: wall-clock time from the end of the previous env.step (or reset) to the start of
+  this one, minus the time this env spent in `render()` in between, times `latency_scale`. Works
+  for any policy. In a vector env every worker measures its own gap, which then contains the whole
+  batch's inference and the wait for the slowest sub-env, as it would on one shared computer.
+- `replay`: the held steps of a log written by an earlier run (`held_log_path`), replayed exactly.
+
+The env checks success and the time budget after every held step (it stops holding when the
+episode ends), renders only the final state of a call, counts the budget in simulated control
+steps (so `_max_episode_steps` policy calls is an upper bound), reports `info["held_steps"]` per
+call and `info["held_log"]` (the episode's list) when the episode ends; with `held_log_path` each
+finished episode is appended to that file as one JSON line {"seed", "task", "held", "end"}.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Mapping
+from pathlib import Path
+
+from lerobot_policy_tidal.scheduler import SCHEDULES, CallKind, plan_step
+
+CONTROL_PERIOD_MS = 20.0
+PROTOCOLS = ("paused", "non_paused")
+LATENCY_SOURCES = ("declared", "measured", "replay")
+LATENCY_PROFILES: dict[str, dict[CallKind, float]] = {
+    "orin": {CallKind.FULL: 93.0, CallKind.MACRO: 63.0, CallKind.MICRO: 19.0, CallKind.QUEUED: 0.0},
+    "heavy": {CallKind.FULL: 200.0, CallKind.MACRO: 170.0, CallKind.MICRO: 19.0, CallKind.QUEUED: 0.0},
+    "zero": {kind: 0.0 for kind in CallKind},
+}
+
+
+def held_steps_for(latency_ms: float) -> int:
+    """Control steps that pass during `latency_ms`: round half up, so 170 ms -> 9 and 50 ms -> 3."""
+    return int(math.floor(latency_ms / CONTROL_PERIOD_MS + 0.5))
+
+
+def parse_latency_profile(profile: str | Mapping[str, float]) -> dict[CallKind, float]:
+    """A preset name, a "full=93,macro=63,micro=19,queued=0" string or a mapping kind -> ms."""
+    if isinstance(profile, str) and profile in LATENCY_PROFILES:
+        return dict(LATENCY_PROFILES[profile])
+    if isinstance(profile, str):
+        try:
+            profile = dict(item.split("=", 1) for item in profile.replace(" ", "").split(","))
+        except ValueError:
+            raise ValueError(_profile_help(profile)) from None
+    kinds = {kind.value for kind in CallKind}
+    if set(profile) != kinds:
+        raise ValueError(_profile_help(profile))
+    try:
+        parsed = {CallKind(kind): float(ms) for kind, ms in profile.items()}
+    except ValueError:
+        raise ValueError(_profile_help(profile)) from None
+    if any(not math.isfinite(ms) or ms < 0 for ms in parsed.values()):
+        raise ValueError(f"latency_profile={profile!r}: every latency must be a finite number of ms >= 0.")
+    return parsed
+
+
+def _profile_help(profile) -> str:
+    return (
+        f"Bad latency_profile={profile!r}: give a preset ({', '.join(LATENCY_PROFILES)}) or ms for every call "
+        f"kind, e.g. 'full=93,macro=63,micro=19,queued=0'."
+    )
+
+
+class LatencyModel:
+    """How many control steps pass while the policy computes call `call` of an episode."""
+
+    def reset(self, seed: int | None) -> None:
+        pass
+
+    def held_steps(self, call: int) -> int:
+        raise NotImplementedError
+
+    def call_finished(self) -> None:
+        """The env calls this when a step (or reset) returns, i.e. the policy starts computing."""
+
+    def rendered(self, seconds: float) -> None:
+        """Time the env spent rendering between calls (not policy compute)."""
+
+
+class Paused(LatencyModel):
+    def held_steps(self, call: int) -> int:
+        return 0
+
+
+class DeclaredLatency(LatencyModel):
+    def __init__(self, profile, *, schedule: str, chunk_size: int, n_action_steps: int,
+                 intent_refresh_steps: int, flow_steps: int | None):
+        if schedule not in SCHEDULES:
+            raise ValueError(f"Unknown schedule={schedule!r}; choose one of {list(SCHEDULES)}.")
+        for name, value in (("chunk_size", chunk_size), ("n_action_steps", n_action_steps),
+                            ("intent_refresh_steps", intent_refresh_steps)):
+            if value < 1:
+                raise ValueError(f"{name}={value} must be >= 1.")
+        if flow_steps is None:
+            flow_steps = 1 if schedule == "tidal" else 4  # the paper's pairing of schedule and integrator
+        if flow_steps < 1:
+            raise ValueError(f"flow_steps={flow_steps} must be >= 1 (or None for the schedule's default).")
+        self.profile = parse_latency_profile(profile)
+        self.schedule = schedule
+        self._plan = dict(chunk_size=chunk_size, n_action_steps=n_action_steps,
+                          intent_refresh_steps=intent_refresh_steps, flow_steps=flow_steps)
+
+    def kind(self, call: int) -> CallKind:
+        return plan_step(self.schedule, call, **self._plan).kind
+
+    def held_steps(self, call: int) -> int:
+        return held_steps_for(self.profile[self.kind(call)])
+
+
+class MeasuredLatency(LatencyModel):
+    def __init__(self, scale: float = 1.0, clock=time.perf_counter):
+        if not (math.isfinite(scale) and scale >= 0):
+            raise ValueError(f"latency_scale={scale} must be a finite number >= 0.")
+        self.scale = scale
+        self._clock = clock
+        self._since: float | None = None
+        self._rendering = 0.0
+
+    def call_finished(self) -> None:
+        self._since = self._clock()
+        self._rendering = 0.0
+
+    def rendered(self, seconds: float) -> None:
+        self._rendering += seconds
+
+    def held_steps(self, call: int) -> int:
+        gap_s = max(0.0, self._clock() - self._since - self._rendering)
+        return held_steps_for(1000.0 * gap_s * self.scale)
+
+
+class ReplayLatency(LatencyModel):
+    """Replays a held-step log; episodes are matched by reset seed, unseeded ones in file order."""
+
+    def __init__(self, path: str | Path):
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"replay_log_path={str(path)!r} does not exist; write one with held_log_path=.")
+        self.path = path
+        self._by_seed: dict[int, list[int]] = {}
+        self._unseeded: list[list[int]] = []
+        for line_no, line in enumerate(path.read_text().splitlines(), start=1):
+            if not line.strip():
+                continue
+            try:
+                record = json.loads(line)
+                held = [int(h) for h in record["held"]]
+            except (ValueError, KeyError, TypeError) as e:
+                raise ValueError(f"{path}:{line_no} is not a held-step record {{'seed', 'held'}}: {e}") from None
+            if record.get("seed") is None:
+                self._unseeded.append(held)
+            else:
+                self._by_seed[int(record["seed"])] = held
+        self._next_unseeded = 0
+        self._episode: list[int] | None = None
+        self._seed: int | None = None
+
+    def reset(self, seed: int | None) -> None:
+        # A missing record only fails once the episode is stepped: vector envs auto-reset finished
+        # sub-envs without a seed, and those episodes are never played.
+        self._seed = seed
+        if seed is not None:
+            self._episode = self._by_seed.get(seed)
+        elif self._next_unseeded < len(self._unseeded):
+            self._episode = self._unseeded[self._next_unseeded]
+            self._next_unseeded += 1
+        else:
+            self._episode = None
+
+    def held_steps(self, call: int) -> int:
+        what = f"the episode with seed {self._seed}" if self._seed is not None else "an unseeded episode"
+        if self._episode is None:
+            raise RuntimeError(f"replay log {self.path} has no record for {what}.")
+        if call >= len(self._episode):
+            raise RuntimeError(
+                f"replay log {self.path} has {len(self._episode)} calls for {what}, but this run makes more: "
+                "the policy or env settings differ from the logged run."
+            )
+        return self._episode[call]
+
+
+def make_latency_model(
+    protocol: str,
+    latency_source: str,
+    *,
+    latency_profile,
+    schedule: str,
+    chunk_size: int,
+    n_action_steps: int,
+    intent_refresh_steps: int,
+    flow_steps: int | None,
+    latency_scale: float,
+    replay_log_path: str | None,
+) -> LatencyModel:
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"Unknown protocol={protocol!r}; choose one of {list(PROTOCOLS)}.")
+    if latency_source not in LATENCY_SOURCES:
+        raise ValueError(f"Unknown latency_source={latency_source!r}; choose one of {list(LATENCY_SOURCES)}.")
+    # Settings are validated even where the protocol ignores them, so a typo never passes silently.
+    declared = DeclaredLatency(latency_profile, schedule=schedule, chunk_size=chunk_size,
+                               n_action_steps=n_action_steps, intent_refresh_steps=intent_refresh_steps,
+                               flow_steps=flow_steps)
+    if latency_source == "replay" and replay_log_path is None:
+        raise ValueError("latency_source='replay' needs replay_log_path= (a log written with held_log_path=).")
+    if protocol == "paused":
+        return Paused()
+    if latency_source == "declared":
+        return declared
+    if latency_source == "measured":
+        return MeasuredLatency(latency_scale)
+    return ReplayLatency(replay_log_path)
+
+
+class HeldLog:
+    """The held steps of each call of the current episode, optionally appended to a JSONL file."""
+
+    def __init__(self, path: str | Path | None, task: str):
+        self.path = Path(path) if path is not None else None
+        self.task = task
+        self.held: list[int] = []
+        self._seed: int | None = None
+        self._open = False
+
+    def start(self, seed: int | None) -> None:
+        self.flush("interrupted")  # the previous episode was cut short from outside (e.g. a TimeLimit)
+        self.held, self._seed, self._open = [], seed, True
+
+    def record(self, held: int) -> None:
+        self.held.append(held)
+
+    def flush(self, end: str) -> None:
+        if self._open and self.path is not None and self.held:
+            record = {"seed": self._seed, "task": self.task, "held": self.held, "end": end}
+            with self.path.open("a") as f:  # one short write per episode: appends from workers don't interleave
+                f.write(json.dumps(record) + "\n")
+        self._open = False
