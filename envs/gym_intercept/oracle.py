@@ -1,0 +1,175 @@
+"""Scripted expert of the interception benchmark (paper §IV-A "Data Collection": a paused-physics
+oracle with privileged state). It leads the moving cube, grasps it, carries it into the drawer,
+releases it and pushes the drawer shut, reading only the observation and the fixed scene layout.
+"""
+
+from __future__ import annotations
+
+from enum import Enum
+
+import numpy as np
+
+from gym_intercept.env import InterceptEnv
+
+OPEN, CLOSE = -1.0, 1.0
+
+
+class Phase(str, Enum):
+    APPROACH = "approach"  # hover above the point where the hand meets the cube
+    DESCEND = "descend"  # go down to grasp height while tracking the cube
+    CLOSE = "close"  # close the fingers, still tracking, until both pads hold the cube
+    LIFT = "lift"
+    CARRY = "carry"  # to above the open part of the drawer
+    LOWER = "lower"
+    RELEASE = "release"
+    RISE = "rise"  # back up, gripper open
+    TO_HANDLE = "to_handle"  # in front of the handle, at its height
+    PUSH = "push"  # push the drawer shut
+    BACK_OFF = "back_off"  # leave the handle so nothing touches the drawer at the end
+
+
+class InterceptOracle:
+    """`act(obs) -> action` for one `InterceptEnv` (pass the unwrapped env or any wrapper of it).
+
+    Call `reset()` at the start of every episode. The oracle ignores latency: under `non_paused`
+    physics it acts on stale observations, which is what makes latency measurable with it.
+    """
+
+    HOVER_Z = 0.10  # tcp height above the cube before descending (fingertips clear the cube)
+    GRASP_Z = 0.04  # tcp height for grasping a cube resting on the table
+    CARRY_Z = 0.20  # the held cube (its bottom 4 cm below the tcp) clears the cabinet top (13 cm)
+    RELEASE_Z = 0.075  # cube bottom ~2 cm above the drawer floor
+    PUSH_Z = 0.07  # height of the handle bar
+    TRACK_LEAD = 0.04  # s the hand lags its command; the cube is led by that much when tracking
+    DESCEND_WITHIN = 0.02  # m horizontal error under which the hand descends
+    # Error (m) under which the gripper closes, across the pads (y) and along them (x, where the
+    # cube can still slide in between).
+    CLOSE_WITHIN = np.array([0.012, 0.006])
+    MISSED_BELOW = 0.03  # gripper opening (m) that means it closed on nothing
+    RELEASE_STEPS = 8
+    BACK_OFF_DISTANCE = 0.04
+
+    def __init__(self, env):
+        self.env: InterceptEnv = env.unwrapped
+        self.layout = self.env.layout
+        self.hand_speed = self.env.HAND_SPEED
+        self.reset()
+
+    def reset(self) -> None:
+        self.phase = Phase.APPROACH
+        self._phase_steps = 0
+        self._anchor: np.ndarray | None = None  # where a phase that holds a position started
+
+    def act(self, obs: dict) -> np.ndarray:
+        tcp, opening = obs["agent_pos"][:3].astype(np.float64), float(obs["agent_pos"][3])
+        state = obs["environment_state"].astype(np.float64)
+        cube, cube_vel, drawer = state[:3], state[3:6], float(state[6])
+        holding = obs["contact"][0] > 0.5
+        action = self._policy(tcp, opening, cube, cube_vel, drawer, holding)
+        self._phase_steps += 1
+        return action.astype(np.float32)
+
+    def _go(self, phase: Phase) -> None:
+        self.phase, self._phase_steps, self._anchor = phase, 0, None
+
+    def _policy(self, tcp, opening, cube, cube_vel, drawer, holding) -> np.ndarray:
+        lay = self.layout
+        P = Phase
+        if self.phase is P.APPROACH:
+            meet = self._meeting_point(tcp[:2], cube[:2], cube_vel[:2])
+            lead = cube[:2] + cube_vel[:2] * self.TRACK_LEAD
+            if np.linalg.norm(tcp[:2] - lead) < self.DESCEND_WITHIN and tcp[2] < self.HOVER_Z + 0.02:
+                self._go(P.DESCEND)
+            return np.array([*meet, self.HOVER_Z, OPEN])
+        if self.phase is P.DESCEND:
+            lead = cube[:2] + cube_vel[:2] * self.TRACK_LEAD
+            # The hand trails its command by about TRACK_LEAD, so on target it sits over the cube itself.
+            if tcp[2] < self.GRASP_Z + 0.008 and (np.abs(tcp[:2] - cube[:2]) < self.CLOSE_WITHIN).all():
+                self._go(P.CLOSE)
+            elif np.linalg.norm(tcp[:2] - cube[:2]) > 2 * self.DESCEND_WITHIN:
+                self._go(P.APPROACH)  # the cube turned away under the hand
+            return np.array([*lead, self.GRASP_Z, OPEN])
+        if self.phase is P.CLOSE:
+            lead = cube[:2] + cube_vel[:2] * self.TRACK_LEAD
+            if holding and self._phase_steps >= 3:
+                self._go(P.LIFT)
+            elif opening < self.MISSED_BELOW and not holding:
+                self._go(P.APPROACH)  # closed on nothing: open again and retry
+            return np.array([*lead, self.GRASP_Z, CLOSE])
+        if self.phase is P.LIFT:
+            anchor = self._hold(tcp)
+            if tcp[2] > self.CARRY_Z - 0.03:
+                self._go(P.CARRY)
+            return np.array([*anchor, self.CARRY_Z, CLOSE])
+        if self.phase is P.CARRY:
+            drop = self._drop_point(drawer)
+            if np.linalg.norm(tcp[:2] - drop) < 0.01:
+                self._go(P.LOWER)
+            return np.array([*drop, self.CARRY_Z, CLOSE])
+        if self.phase is P.LOWER:
+            drop = self._drop_point(drawer)
+            if tcp[2] < self.RELEASE_Z + 0.005:
+                self._go(P.RELEASE)
+            return np.array([*drop, self.RELEASE_Z, CLOSE])
+        if self.phase is P.RELEASE:
+            if self._phase_steps >= self.RELEASE_STEPS:
+                self._go(P.RISE)
+            return np.array([*tcp[:2], self.RELEASE_Z, OPEN])
+        if self.phase is P.RISE:
+            anchor = self._hold(tcp)
+            if tcp[2] > self.CARRY_Z - 0.02:
+                self._go(P.TO_HANDLE)
+            return np.array([*anchor, self.CARRY_Z, OPEN])
+        handle = lay.handle_closed + lay.drawer_axis * drawer  # front face of the handle bar
+        # A closed gripper is a compact pusher; its pads are 9 mm thick along x.
+        behind = handle[0] - 0.04
+        if self.phase is P.TO_HANDLE:
+            target = np.array([behind, handle[1], self.PUSH_Z if abs(tcp[0] - behind) < 0.01 else self.CARRY_Z])
+            if abs(tcp[0] - behind) < 0.01 and abs(tcp[1] - handle[1]) < 0.01 and tcp[2] < self.PUSH_Z + 0.01:
+                self._go(P.PUSH)
+            return np.array([*target, CLOSE])
+        if self.phase is P.PUSH:
+            closed_x = lay.handle_closed[0] - 0.012
+            if drawer < 0.002:
+                self._go(P.BACK_OFF)
+            return np.array([closed_x, handle[1], self.PUSH_Z, CLOSE])
+        return np.array([lay.handle_closed[0] - self.BACK_OFF_DISTANCE - 0.02, handle[1], self.PUSH_Z + 0.05, CLOSE])
+
+    def _hold(self, tcp: np.ndarray) -> np.ndarray:
+        """The xy where the current phase started, so lifting and rising go straight up."""
+        if self._anchor is None:
+            self._anchor = tcp[:2].copy()
+        return self._anchor
+
+    def _meeting_point(self, hand_xy, cube_xy, cube_vel_xy) -> np.ndarray:
+        """Where a hand moving at full speed meets the cube if it keeps its velocity: the smallest
+        t >= 0 with |cube + v t - hand| = speed * t, kept inside the cube's region."""
+        offset = cube_xy - hand_xy
+        a = cube_vel_xy @ cube_vel_xy - self.hand_speed**2
+        b = 2.0 * offset @ cube_vel_xy
+        c = offset @ offset
+        disc = b * b - 4 * a * c
+        t = 0.0 if disc < 0 else max(0.0, (-b - np.sqrt(disc)) / (2 * a))  # a < 0: one positive root
+        return np.clip(cube_xy + cube_vel_xy * t, self.layout.region_low, self.layout.region_high)
+
+    def _drop_point(self, drawer: float) -> np.ndarray:
+        """Middle of the part of the drawer that sticks out of the cabinet."""
+        lay = self.layout
+        inner_front = lay.interior_closed_center[0] - lay.interior_half[0] + lay.drawer_axis[0] * drawer
+        return np.array([(inner_front + lay.cabinet_front_x) / 2, lay.interior_closed_center[1]])
+
+
+def run_episode(env, oracle: InterceptOracle, seed: int, on_step=None) -> dict:
+    """Roll the oracle out for one episode; `on_step(obs, action)` sees every call's input pair."""
+    obs, info = env.reset(seed=seed)
+    oracle.reset()
+    steps = 0
+    while True:
+        action = oracle.act(obs)
+        if on_step is not None:
+            on_step(obs, action)
+        obs, _, terminated, truncated, info = env.step(action)
+        steps += 1
+        if terminated or truncated:
+            return dict(success=bool(info["is_success"]), steps=steps, sim_steps=info["sim_steps"],
+                        phase=oracle.phase.value)
