@@ -410,7 +410,7 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description="Cost per macro step of a transformers intent backbone vs the default.")
     source = parser.add_mutually_exclusive_group(required=True)
     source.add_argument("--backbone-path", help="local dir or Hub repo id (e.g. a SigLIP or SmolVLM checkpoint)")
-    source.add_argument("--tiny", choices=["vision", "dual", "vlm"], help="a random tiny model (tests' size)")
+    source.add_argument("--tiny", choices=["vision", "dual", "vlm", "smolvlm"], help="a random tiny model (tests' size)")
     parser.add_argument("--image-size", type=int, default=64)
     parser.add_argument("--cameras", type=int, default=1)
     parser.add_argument("--repeats", type=int, default=20)

@@ -23,7 +23,7 @@ TEXT_TOKENS = 4  # longest task above in the tiny word-level vocabulary (no BOS/
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
     root = tmp_path_factory.mktemp("tiny_hf")
-    return {kind: save_tiny_model(root / kind, kind, image_size=IMAGE) for kind in ("vision", "dual", "vlm")}
+    return {kind: save_tiny_model(root / kind, kind, image_size=IMAGE) for kind in ("vision", "dual", "vlm", "smolvlm")}
 
 
 def make_policy(path, cameras=1, **overrides) -> TidalPolicy:
@@ -42,14 +42,15 @@ def observation(cameras=1, batch=3):
 @pytest.mark.parametrize(("kind", "width", "tokens_per_camera", "text_tokens"), [
     ("vision", 32, PATCHES, 0),  # SigLIP vision tower: no text side, tasks are ignored
     ("dual", 32, PATCHES, TEXT_TOKENS),  # SigLIP dual encoder: image tokens + text tokens
-    ("vlm", 48, VLM_IMAGE_TOKENS, TEXT_TOKENS),  # Idefics3 (SmolVLM class): image prefix + text through the LM
+    ("vlm", 48, VLM_IMAGE_TOKENS, TEXT_TOKENS),  # Idefics3 (SmolVLM v1): image prefix + text through the LM
+    ("smolvlm", 48, VLM_IMAGE_TOKENS, TEXT_TOKENS),  # SmolVLM (SmolVLM2 checkpoints): the same fusion
 ])
 @pytest.mark.parametrize("cameras", [1, 2])
 def test_tiny_model_from_a_saved_dir_gives_intent_tokens_of_the_configured_shape(
     tiny, kind, width, tokens_per_camera, text_tokens, cameras
 ):
     policy = make_policy(tiny[kind], cameras=cameras, dim_model=64, n_heads=4)
-    assert policy.backbone.kind == kind and policy.backbone.out_dim == width
+    assert policy.backbone.kind == kind.replace("smolvlm", "vlm") and policy.backbone.out_dim == width
     obs = observation(cameras)
     images = [obs[k] for k in policy.image_keys]
     tokens = policy.backbone(images, obs["task"])

@@ -288,8 +288,9 @@ class _Handler(BaseHTTPRequestHandler):
         repo_id = f"{org}/{name}" if org else f"mock-user/{name}"
         prefix = "" if repo_type == "model" else f"{repo_type}s/"
         url = f"{self.server.url}/{prefix}{repo_id}"
-        if (repo_type, repo_id) in self.state.repos:
-            return self._error(409, None, "You already created this model repo", headers={})
+        if (repo_type, repo_id) in self.state.repos:  # the client reads `url` from the 409 body too (exist_ok)
+            message = f"You already created this {repo_type} repo"
+            return self._json(409, {"error": message, "url": url}, headers={"X-Error-Message": message})
         private = payload.get("visibility") == "private" or bool(payload.get("private"))
         self.state.repos[(repo_type, repo_id)] = Repo(repo_type, repo_id, private)
         self._json(200, {"url": url, "name": repo_id, "id": repo_id})
@@ -329,20 +330,29 @@ class _Handler(BaseHTTPRequestHandler):
                          "commitOid": commit.oid, "pullRequestUrl": None, "success": True})
 
     def _validate_yaml(self, payload: dict):
-        """What the Hub's card check needs here: front matter that is valid YAML and a mapping."""
+        """What the Hub's card check needs here: front matter that is valid YAML and a mapping.
+
+        Two clients call it: `ModelCard.validate` (Accept: text/plain, reads the text) and `upload_folder`
+        before committing a README.md (reads JSON `errors`/`warnings`); answer each in its format.
+        """
         import yaml
 
         content = payload.get("content", "")
+        error = None
         match = re.match(r"^\s*---\r?\n(.*?)\r?\n---", content, re.S)
         if match is None:
-            return self._send(400, b"card has no YAML front matter", "text/plain")
-        try:
-            meta = yaml.safe_load(match.group(1))
-        except yaml.YAMLError as err:
-            return self._send(400, f"invalid YAML metadata: {err}".encode(), "text/plain")
-        if not isinstance(meta, dict):
-            return self._send(400, b"YAML metadata must be a mapping", "text/plain")
-        self._send(200, b"", "text/plain")
+            error = "card has no YAML front matter"
+        else:
+            try:
+                meta = yaml.safe_load(match.group(1))
+                if not isinstance(meta, dict):
+                    error = "YAML metadata must be a mapping"
+            except yaml.YAMLError as err:
+                error = f"invalid YAML metadata: {err}"
+        status = 400 if error else 200
+        if self.headers.get("Accept", "") == "text/plain":
+            return self._send(status, (error or "").encode(), "text/plain")
+        self._json(status, {"errors": [{"message": error}] if error else [], "warnings": []})
 
 
 class _Server(ThreadingHTTPServer):

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-TINY_KINDS = ("vision", "dual", "vlm")
+TINY_KINDS = ("vision", "dual", "vlm", "smolvlm")
 _WORDS = ["<pad>", "<unk>", "<s>", "</s>", "<image>", "follow", "the", "point", "pick", "up", "cube", "a", "b"]
 
 
@@ -25,7 +25,11 @@ def _tokenizer():
 
 
 def save_tiny_model(path: str | Path, kind: str = "vision", image_size: int = 48, seed: int = 0) -> Path:
-    """Write a tiny model of `kind` (vision: SigLIP vision tower; dual: SigLIP; vlm: Idefics3/SmolVLM) to `path`."""
+    """Write a tiny model of `kind` to `path`.
+
+    vision: SigLIP vision tower; dual: SigLIP (vision + text); vlm: Idefics3 (SmolVLM v1 checkpoints);
+    smolvlm: SmolVLM (model_type `smolvlm`, SmolVLM2 checkpoints). VLMs are saved as *ForConditionalGeneration.
+    """
     import torch
     import transformers as tf
 
@@ -41,14 +45,18 @@ def save_tiny_model(path: str | Path, kind: str = "vision", image_size: int = 48
         text = dict(vocab_size=len(_WORDS), hidden_size=32, intermediate_size=64, num_hidden_layers=2,
                     num_attention_heads=2, max_position_embeddings=64, pad_token_id=0, bos_token_id=2, eos_token_id=3)
         model = tf.SiglipModel(tf.SiglipConfig(vision_config=vision, text_config=text))
-    else:
+    else:  # vlm / smolvlm
         text = dict(model_type="llama", vocab_size=len(_WORDS), hidden_size=48, intermediate_size=96,
                     num_hidden_layers=2, num_attention_heads=4, num_key_value_heads=2, max_position_embeddings=256,
                     pad_token_id=0, bos_token_id=2, eos_token_id=3)
         # Saved as the *ForConditionalGeneration class, like a real SmolVLM checkpoint (AutoModel drops lm_head).
-        config = tf.Idefics3Config(vision_config=vision, text_config=text, image_token_id=_WORDS.index("<image>"),
-                                   scale_factor=2, pad_token_id=0)
-        model = tf.Idefics3ForConditionalGeneration(config)
+        config_cls, model_cls = {
+            "vlm": (tf.Idefics3Config, tf.Idefics3ForConditionalGeneration),
+            "smolvlm": (tf.SmolVLMConfig, tf.SmolVLMForConditionalGeneration),
+        }[kind]
+        config = config_cls(vision_config=vision, text_config=text, image_token_id=_WORDS.index("<image>"),
+                            scale_factor=2, pad_token_id=0)
+        model = model_cls(config)
     model.save_pretrained(path)
     tf.SiglipImageProcessor(image_mean=[0.5, 0.5, 0.5], image_std=[0.5, 0.5, 0.5],
                             size={"height": image_size, "width": image_size}).save_pretrained(path)
