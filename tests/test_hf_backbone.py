@@ -106,6 +106,9 @@ def test_checkpoint_reloads_without_the_backbone_weights_file(tiny, tmp_path):
     """A TIDAL checkpoint holds the backbone weights; loading needs only backbone_path's config/tokenizer files."""
     import shutil
 
+    assert "from_pretrained" in TidalPolicy.__dict__, (
+        "TidalPolicy.from_pretrained must build the backbone inside hf_backbone.weights_from_tidal_checkpoint()"
+    )
     backbone_dir = shutil.copytree(tiny["vlm"], tmp_path / "backbone")
     policy = make_policy(backbone_dir)
     policy.save_pretrained(tmp_path / "ckpt")

@@ -18,7 +18,8 @@ import torch
 from conftest import BIN
 from lerobot_policy_tidal.testing import MockHub
 
-REPO_ID = "alice/tidal-synthetic"
+REPO_ID = "alice/tidal-intercept"
+DATASET_ID = "local/intercept_shaped"
 PUSHED = {
     "config.json", "model.safetensors", "train_config.json", "README.md",
     "policy_preprocessor.json", "policy_preprocessor_step_3_normalizer_processor.safetensors",
@@ -100,12 +101,45 @@ def test_stand_in_rejects_a_card_without_valid_yaml_metadata(hub):
 
 
 @pytest.fixture(scope="module")
-def pushed(hub, synthetic_dataset, tmp_path_factory):
+def intercept_shaped_dataset(tmp_path_factory):
+    """Random frames with the `intercept` env's shapes (32 px camera, 7-d state, 4-d action): a policy trained
+    on it can be evaluated on that env. 2 episodes x 40 frames; nothing here needs the env's data collector."""
+    import numpy as np
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    features = {
+        "observation.image": {"dtype": "image", "shape": (32, 32, 3), "names": ["height", "width", "channels"]},
+        "observation.state": {"dtype": "float32", "shape": (7,), "names": None},
+        "action": {"dtype": "float32", "shape": (4,), "names": None},
+    }
+    root = tmp_path_factory.mktemp("data") / "intercept_shaped"
+    ds = LeRobotDataset.create(DATASET_ID, fps=50, features=features, root=root, use_videos=False)
+    rng = np.random.default_rng(0)
+    for _ in range(2):
+        for _ in range(40):
+            ds.add_frame({"observation.image": rng.integers(0, 256, (32, 32, 3), dtype=np.uint8),
+                          "observation.state": rng.normal(size=7).astype(np.float32),
+                          "action": rng.normal(size=4).astype(np.float32), "task": "put the cube in the drawer"})
+        ds.save_episode()
+    ds.finalize()
+    return root
+
+
+@pytest.fixture(scope="module")
+def pushed(hub, intercept_shaped_dataset, tmp_path_factory):
     """`lerobot-train ... --policy.push_to_hub=true --policy.repo_id=alice/...` against the stand-in."""
+    from lerobot.policies.pretrained import PreTrainedPolicy
+
+    from lerobot_policy_tidal import TidalPolicy
+
+    assert TidalPolicy.generate_model_card is not PreTrainedPolicy.generate_model_card, (
+        "TidalPolicy must override generate_model_card (-> lerobot_policy_tidal.hub.generate_model_card); "
+        "lerobot's default card is validated against a hard-coded https://huggingface.co"
+    )
     tmp = tmp_path_factory.mktemp("push")
     env = {**os.environ, **hub.env(), "HF_HOME": str(tmp / "hf_home")}
-    proc = run([str(BIN / "lerobot-train"), "--policy.type=tidal", "--dataset.repo_id=local/synthetic",
-                f"--dataset.root={synthetic_dataset}", "--steps=2", "--batch_size=4", "--num_workers=0",
+    proc = run([str(BIN / "lerobot-train"), "--policy.type=tidal", f"--dataset.repo_id={DATASET_ID}",
+                f"--dataset.root={intercept_shaped_dataset}", "--steps=2", "--batch_size=4", "--num_workers=0",
                 "--log_freq=1", "--policy.device=cpu", "--wandb.enable=false", "--policy.push_to_hub=true",
                 f"--policy.repo_id={REPO_ID}", f"--output_dir={tmp / 'out'}"], env)
     return proc.stdout + proc.stderr, tmp / "out" / "checkpoints" / "last" / "pretrained_model"
@@ -124,13 +158,13 @@ def test_push_uploads_config_weights_processors_and_model_card(hub, pushed):
 
     card = files["README.md"].decode()
     meta = card.split("---")[1]
-    assert "model_name: tidal" in meta and "local/synthetic" in meta and "library_name: lerobot" in meta
-    assert "# TIDAL policy: `alice/tidal-synthetic`" in card
+    assert "model_name: tidal" in meta and f"datasets: {DATASET_ID}" in meta and "library_name: lerobot" in meta
+    assert f"# TIDAL policy: `{REPO_ID}`" in card
     assert "| Schedule | `tidal` |" in card
     assert "| H: actions per chunk (`chunk_size`) | 16 |" in card
     assert "| N: actions executed per micro step (`n_action_steps`) | 4 |" in card
     assert "| K: micro steps under one intent in training (`latency_stages`) | 4 |" in card
-    assert "- **Repository:** `local/synthetic`" in card and "4 / 160 at 50 FPS" in card
+    assert f"- **Repository:** `{DATASET_ID}`" in card and "2 / 80 at 50 FPS" in card
     assert ("POST", "/api/validate-yaml") in hub.requests
 
 
@@ -144,8 +178,8 @@ def test_load_from_the_hub_gives_bit_identical_actions_to_the_local_checkpoint(h
         from lerobot_policy_tidal import TidalPolicy
 
         torch.manual_seed(0)
-        raw = [{{"observation.image": torch.rand(3, 32, 32), "observation.state": torch.randn(2),
-                 "task": "follow the point"}} for _ in range(24)]
+        raw = [{{"observation.image": torch.rand(3, 32, 32), "observation.state": torch.randn(7),
+                 "task": "put the cube in the drawer"}} for _ in range(24)]
         runs = {{}}
         for name, source in (("local", "{checkpoint}"), ("hub", "{REPO_ID}")):
             policy = TidalPolicy.from_pretrained(source)
@@ -157,10 +191,21 @@ def test_load_from_the_hub_gives_bit_identical_actions_to_the_local_checkpoint(h
     """)
     run([sys.executable, "-c", script], hub_env, timeout=300)
     runs = torch.load(result)
-    assert runs["hub"].shape == (24, 1, 2)
+    assert runs["hub"].shape == (24, 1, 4)
     assert torch.equal(runs["local"], runs["hub"])
     downloaded = {path.rsplit("/", 1)[-1] for method, path in hub.requests
                   if method == "GET" and path.startswith(f"/{REPO_ID}/resolve/")}
     assert {"config.json", "model.safetensors", "policy_preprocessor.json", "policy_postprocessor.json",
             "policy_preprocessor_step_3_normalizer_processor.safetensors",
             "policy_postprocessor_step_0_unnormalizer_processor.safetensors"} <= downloaded
+
+
+def test_lerobot_eval_runs_the_policy_by_repo_id_on_the_intercept_env(hub, hub_env, pushed, tmp_path):
+    out = tmp_path / "eval"
+    run([str(BIN / "lerobot-eval"), f"--policy.path={REPO_ID}", "--policy.device=cpu", "--env.type=intercept",
+         "--env.task=static", "--env.image_size=32", "--eval.n_episodes=1", "--eval.batch_size=1",
+         f"--output_dir={out}"], hub_env)
+    info = json.loads((out / "eval_info.json").read_text())
+    assert info["overall"]["n_episodes"] == 1
+    fetched = [path for method, path in hub.requests if method == "GET" and path.startswith(f"/{REPO_ID}/resolve/")]
+    assert f"/{REPO_ID}/resolve/main/config.json" in fetched

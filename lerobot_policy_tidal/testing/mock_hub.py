@@ -424,14 +424,15 @@ def main() -> None:
     parser = argparse.ArgumentParser(description="Serve a local stand-in for the Hugging Face Hub.")
     parser.add_argument("--root", required=True, help="folder for blobs and mirrored repos")
     parser.add_argument("--port", type=int, default=0)
+    parser.add_argument("--seconds", type=float, default=None, help="stop after this long (default: Ctrl-C)")
     args = parser.parse_args()
     hub = MockHub(args.root, port=args.port).start()
     print(f"mock hub at {hub.url}; export HF_ENDPOINT={hub.url} HF_TOKEN=hf_dummy HF_HUB_DISABLE_XET=1", flush=True)
     try:
-        while True:
-            time.sleep(3600)
+        hub._thread.join(args.seconds)
     except KeyboardInterrupt:
-        hub.stop()
+        pass
+    hub.stop()
 
 
 if __name__ == "__main__":
