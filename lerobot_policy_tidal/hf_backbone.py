@@ -25,8 +25,6 @@ logger = logging.getLogger(__name__)
 DEFAULT_IMAGE_MEAN = (0.5, 0.5, 0.5)
 DEFAULT_IMAGE_STD = (0.5, 0.5, 0.5)
 
-KINDS = ("vision", "dual", "vlm")
-
 # Set while a TIDAL checkpoint is being loaded: its model.safetensors already holds the backbone weights,
 # so the HF model is built from its config alone instead of reading (and then discarding) the weights.
 _WEIGHTS_FROM_TIDAL_CHECKPOINT: contextvars.ContextVar[bool] = contextvars.ContextVar(

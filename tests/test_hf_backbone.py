@@ -156,3 +156,35 @@ def test_lerobot_train_one_step_with_the_tiny_vlm_backbone(tiny, synthetic_datas
     action = policy.select_action({"observation.image": torch.rand(1, 3, 32, 32), "observation.state": torch.zeros(1, 2),
                                    "task": ["follow the point"]})
     assert action.shape == (1, 2) and torch.isfinite(action).all()
+
+
+def test_backbone_path_as_a_hub_repo_id(tiny, tmp_path):
+    """The same code path with a repo id: the tiny VLM is uploaded to the local Hub stand-in and loaded from it."""
+    import os
+    import subprocess
+    import sys
+    import textwrap
+
+    from lerobot_policy_tidal.testing import MockHub
+
+    script = textwrap.dedent(f"""
+        from huggingface_hub import HfApi
+        from lerobot.configs.types import FeatureType, PolicyFeature
+        from lerobot_policy_tidal import TidalConfig, TidalPolicy
+
+        HfApi().create_repo("alice/tiny-vlm", exist_ok=True)
+        HfApi().upload_folder(repo_id="alice/tiny-vlm", folder_path="{tiny['vlm']}")
+        feats = {{"observation.image": PolicyFeature(FeatureType.VISUAL, (3, 32, 32)),
+                  "observation.state": PolicyFeature(FeatureType.STATE, (2,))}}
+        cfg = TidalConfig(device="cpu", backbone="transformers", backbone_path="alice/tiny-vlm", input_features=feats,
+                          output_features={{"action": PolicyFeature(FeatureType.ACTION, (2,))}})
+        backbone = TidalPolicy(cfg).backbone
+        print("KIND", backbone.kind, backbone.tokenizer is not None)
+    """)
+    with MockHub(tmp_path / "hub") as hub:
+        env = {**os.environ, **hub.env(), "HF_HOME": str(tmp_path / "hf_home")}
+        proc = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=300)
+        assert proc.returncode == 0, proc.stderr[-6000:]
+        assert "KIND vlm True" in proc.stdout
+        fetched = {p.rsplit("/", 1)[-1] for m, p in hub.requests if m == "GET" and "/alice/tiny-vlm/resolve/" in p}
+    assert {"config.json", "model.safetensors", "tokenizer.json", "preprocessor_config.json"} <= fetched
