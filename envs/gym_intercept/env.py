@@ -11,6 +11,7 @@ import mujoco
 import numpy as np
 from gymnasium import spaces
 
+from gym_intercept.lerobot_config import ACTION_NAMES, AGENT_POS_NAMES, ENV_STATE_NAMES, check_image_size
 from gym_intercept.protocol import HeldLog, make_latency_model
 from gym_intercept.scene import CONTROL_DT, N_SUBSTEPS, Scene
 from gym_intercept.tiers import get_tier
@@ -120,9 +121,8 @@ class InterceptEnv(gym.Env):
         replay_log_path: str | None = None,
     ):
         self.tier = get_tier(task)
-        for name, size in (("image_size", image_size), ("render_size", render_size)):
-            if size is not None and not (isinstance(size, int) and 16 <= size <= 512):
-                raise ValueError(f"{name}={size!r} must be an int between 16 and 512.")
+        check_image_size("image_size", image_size)
+        check_image_size("render_size", render_size)
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode={render_mode!r} is not supported; use 'rgb_array'.")
         self.episode_steps = self.tier.episode_steps if episode_steps is None else int(episode_steps)
@@ -152,9 +152,9 @@ class InterceptEnv(gym.Env):
 
         self.action_space = spaces.Box(self.ACTION_LOW.astype(np.float32), self.ACTION_HIGH.astype(np.float32))
         obs_spaces = {
-            "agent_pos": spaces.Box(-np.inf, np.inf, (7,), np.float32),
+            "agent_pos": spaces.Box(-np.inf, np.inf, (len(AGENT_POS_NAMES),), np.float32),
             "contact": spaces.Box(0.0, 1.0, (1,), np.float32),
-            "environment_state": spaces.Box(-np.inf, np.inf, (7,), np.float32),
+            "environment_state": spaces.Box(-np.inf, np.inf, (len(ENV_STATE_NAMES),), np.float32),
         }
         if pixels:
             obs_spaces["pixels"] = spaces.Box(0, 255, (image_size, image_size, 3), np.uint8)
@@ -238,7 +238,7 @@ class InterceptEnv(gym.Env):
 
     def _checked(self, action) -> np.ndarray:
         action = np.asarray(action, dtype=np.float64)
-        if action.shape != (4,):
+        if action.shape != (len(ACTION_NAMES),):
             raise ValueError(f"action has shape {action.shape}; expected (4,) = tcp x, y, z (m) and gripper [-1, 1].")
         if not np.isfinite(action).all():
             raise ValueError(f"action {action.tolist()} contains NaN or inf; the policy produced a non-finite action.")

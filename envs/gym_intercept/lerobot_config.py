@@ -5,16 +5,31 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import partial
 
+import gymnasium as gym
 from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
+from lerobot.envs.utils import freeze_after_episode_end
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGE, OBS_STATE
 
 from gym_intercept.tiers import get_tier
 
-AGENT_POS_DIM = 7  # tcp xyz, gripper opening, tcp velocity xyz
-ENV_STATE_DIM = 7  # cube xyz, cube velocity xyz, drawer opening
-ACTION_DIM = 4  # tcp target xyz, gripper command
+# Element names of the vector features (also the `names` of the collected dataset's features).
+AGENT_POS_NAMES = ("tcp_x", "tcp_y", "tcp_z", "gripper_opening", "tcp_vx", "tcp_vy", "tcp_vz")
+ENV_STATE_NAMES = ("cube_x", "cube_y", "cube_z", "cube_vx", "cube_vy", "cube_vz", "drawer_opening")
+ACTION_NAMES = ("tcp_target_x", "tcp_target_y", "tcp_target_z", "gripper")
+
+
+def _make_env(gym_id: str, **kwargs) -> gym.Env:
+    # A module-level factory: unpickling it in a forkserver worker imports this package, which
+    # registers the gym ids there before gym.make looks them up.
+    return gym.make(gym_id, **kwargs)
+
+
+def check_image_size(name: str, size: int | None) -> None:
+    if size is not None and not (isinstance(size, int) and 16 <= size <= 512):
+        raise ValueError(f"{name}={size!r} must be an int between 16 and 512 (pixels per side).")
 
 
 @EnvConfig.register_subclass("intercept")
@@ -40,10 +55,10 @@ class InterceptEnvConfig(EnvConfig):
     replay_log_path: str | None = None  # the log `latency_source=replay` replays
     features: dict[str, PolicyFeature] = field(
         default_factory=lambda: {
-            ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(ACTION_DIM,)),
-            "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(AGENT_POS_DIM,)),
+            ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(len(ACTION_NAMES),)),
+            "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(len(AGENT_POS_NAMES),)),
             "contact": PolicyFeature(type=FeatureType.STATE, shape=(1,)),
-            "environment_state": PolicyFeature(type=FeatureType.ENV, shape=(ENV_STATE_DIM,)),
+            "environment_state": PolicyFeature(type=FeatureType.ENV, shape=(len(ENV_STATE_NAMES),)),
         }
     )
     features_map: dict[str, str] = field(
@@ -60,6 +75,8 @@ class InterceptEnvConfig(EnvConfig):
         tier = get_tier(self.task)
         if self.fps != 50:
             raise ValueError(f"fps={self.fps}: the interception env runs at 50 Hz (20 ms steps); leave env.fps at 50.")
+        check_image_size("image_size", self.image_size)
+        check_image_size("render_size", self.render_size)
         if self.episode_length is None:
             self.episode_length = tier.episode_steps
         self.features["pixels"] = PolicyFeature(type=FeatureType.VISUAL, shape=(self.image_size, self.image_size, 3))
@@ -79,6 +96,21 @@ class InterceptEnvConfig(EnvConfig):
             latency_scale=self.latency_scale,
             replay_log_path=self.replay_log_path,
         )
+
+    def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, gym.vector.VectorEnv]]:
+        """As EnvConfig's, but a finished sub-env freezes (lerobot's FreezeAfterEpisodeEnd) instead of
+        auto-resetting into an unseeded extra episode that the rollout discards: no wasted physics,
+        and no such episodes in the held-step log."""
+        make_one = freeze_after_episode_end(
+            partial(_make_env, self.gym_id, disable_env_checker=self.disable_env_checker, **self.gym_kwargs)
+        )
+        if use_async_envs and n_envs > 1:
+            vec = gym.vector.AsyncVectorEnv(
+                [make_one] * n_envs, context="forkserver", autoreset_mode=gym.vector.AutoresetMode.SAME_STEP
+            )
+        else:
+            vec = gym.vector.SyncVectorEnv([make_one] * n_envs, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+        return {self.type: {0: vec}}
 
     @property
     def package_name(self) -> str:

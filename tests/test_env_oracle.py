@@ -1,0 +1,27 @@
+"""The scripted oracle solves every tier under paused physics (the collector's premise)."""
+
+import numpy as np
+import pytest
+
+import gym_intercept
+from gym_intercept.env import InterceptEnv
+from gym_intercept.oracle import InterceptOracle, run_episode
+
+
+@pytest.mark.parametrize("task", sorted(gym_intercept.TIERS))
+def test_oracle_succeeds_on_ten_seeds(task):
+    env = InterceptEnv(task=task, pixels=False)
+    oracle = InterceptOracle(env)
+    results = [run_episode(env, oracle, seed) for seed in range(10)]
+    assert np.mean([r["success"] for r in results]) >= 0.9, results
+    assert max(r["steps"] for r in results) < env.episode_steps
+
+
+def test_oracle_grasps_the_moving_cube_before_it_is_released_from_its_drive():
+    env = InterceptEnv(task="hard", pixels=False)
+    oracle = InterceptOracle(env)
+    obs, info = env.reset(seed=4)
+    oracle.reset()
+    while info["target_driven"]:
+        obs, _, _, _, info = env.step(oracle.act(obs))
+    assert info["grasped"] and obs["contact"][0] == 1.0  # released by the grasp, not by a bump

@@ -1,0 +1,137 @@
+"""Paused and non-paused physics: held steps per call, the simulated-time budget, logs and replay."""
+
+import json
+import time
+
+import numpy as np
+import pytest
+
+from gym_intercept.env import InterceptEnv
+from gym_intercept.oracle import InterceptOracle
+from gym_intercept.protocol import held_steps_for
+
+PARK = np.array([0.40, 0.0, 0.25, -1.0])
+
+
+def constant(ms: float) -> str:
+    return f"full={ms},macro={ms},micro={ms},queued={ms}"
+
+
+@pytest.mark.parametrize("ms,held", [(0, 0), (9, 0), (10, 1), (19, 1), (30, 2), (50, 3), (93, 5), (170, 9), (200, 10)])
+def test_declared_latency_holds_round_half_up_of_ms_over_20_each_call(ms, held):
+    assert held_steps_for(ms) == held
+    env = InterceptEnv(task="easy", pixels=False, protocol="non_paused", latency_profile=constant(ms))
+    env.reset(seed=0)
+    for call in range(1, 8):
+        _, _, _, _, info = env.step(PARK)
+        assert info["held_steps"] == held
+        assert info["sim_steps"] == call * (held + 1)
+
+
+@pytest.mark.parametrize(
+    "schedule,profile,expected",
+    [
+        ("tidal", "orin", [3, 0, 0, 0, 1, 0, 0, 0, 1, 0, 0, 0, 1, 0, 0, 0] * 2),  # macro 63 ms, micro 19 ms
+        ("replan", "orin", [5, 0, 0, 0] * 8),  # full 93 ms every 4 calls
+        ("open_loop", "heavy", [10] + [0] * 15 + [10] + [0] * 15),  # full 200 ms every 16 calls
+    ],
+)
+def test_declared_latency_follows_the_schedule(schedule, profile, expected):
+    env = InterceptEnv(task="easy", pixels=False, protocol="non_paused", latency_profile=profile, schedule=schedule)
+    env.reset(seed=0)
+    held = [env.step(PARK)[4]["held_steps"] for _ in expected]
+    assert held == expected
+
+
+def _oracle_run(seed: int, on_step=None, **kwargs) -> tuple[list[dict], list[dict]]:
+    env = InterceptEnv(task="hard", **kwargs)
+    oracle = InterceptOracle(env)
+    obs, info = env.reset(seed=seed)
+    observations, infos = [obs], [info]
+    while True:
+        if on_step is not None:
+            on_step(len(infos))
+        obs, _, terminated, truncated, info = env.step(oracle.act(obs))
+        observations.append(obs)
+        infos.append(info)
+        if terminated or truncated:
+            env.close()
+            return observations, infos
+
+
+def _assert_same(run_a, run_b):
+    (obs_a, info_a), (obs_b, info_b) = run_a, run_b
+    assert len(obs_a) == len(obs_b)
+    for a, b in zip(obs_a, obs_b, strict=True):
+        for key in a:
+            np.testing.assert_array_equal(a[key], b[key])
+    assert [i["held_steps"] for i in info_a] == [i["held_steps"] for i in info_b]
+
+
+def test_paused_equals_non_paused_with_zero_latency_bit_for_bit():
+    paused = _oracle_run(3, image_size=32)
+    assert paused[1][-1]["is_success"]
+    _assert_same(paused, _oracle_run(3, image_size=32, protocol="non_paused", latency_profile="zero"))
+
+
+def test_budget_counts_simulated_steps_and_holding_stops_at_the_end():
+    env = InterceptEnv(task="easy", pixels=False, protocol="non_paused", latency_profile=constant(93), episode_steps=62)
+    env.reset(seed=0)
+    for call in range(1, 11):  # 5 held + 1 per call: 60 steps after 10 calls
+        _, _, terminated, truncated, info = env.step(PARK)
+        assert not (terminated or truncated) and info["sim_steps"] == 6 * call
+    _, _, terminated, truncated, info = env.step(PARK)
+    assert truncated and not terminated
+    assert info["sim_steps"] == 62 and info["held_steps"] == 2  # held steps stop at the budget
+    assert info["held_log"] == [5] * 10 + [2]
+
+
+def test_success_ends_the_episode_under_latency():
+    _, infos = _oracle_run(0, pixels=False, protocol="non_paused", latency_profile="orin")
+    assert infos[-1]["is_success"] and infos[-1]["sim_steps"] < 400
+    assert sum(i["held_steps"] for i in infos) + len(infos) - 1 == infos[-1]["sim_steps"]
+
+
+def test_measured_latency_counts_the_wall_clock_gap():
+    env = InterceptEnv(task="easy", pixels=False, protocol="non_paused", latency_source="measured")
+    env.reset(seed=0)
+    held = []
+    for _ in range(3):
+        time.sleep(0.1)  # a 100 ms "inference"
+        held.append(env.step(PARK)[4]["held_steps"])
+    assert all(4 <= h <= 7 for h in held), held  # 5 steps, give or take scheduling on a busy machine
+    scaled = InterceptEnv(task="easy", pixels=False, protocol="non_paused", latency_source="measured", latency_scale=0.0)
+    scaled.reset(seed=0)
+    time.sleep(0.1)
+    assert scaled.step(PARK)[4]["held_steps"] == 0
+
+
+def test_a_measured_run_replays_exactly_from_its_held_log(tmp_path):
+    log = tmp_path / "held.jsonl"
+
+    def think(call):  # a policy whose compute time varies from call to call
+        time.sleep(0.015 * (call % 4))
+
+    measured = _oracle_run(5, on_step=think, pixels=False, protocol="non_paused", latency_source="measured",
+                           held_log_path=str(log))
+    held = [i["held_steps"] for i in measured[1][1:]]
+    assert max(held) >= 2 and min(held) == 0
+    record = json.loads(log.read_text())
+    assert record["seed"] == 5 and record["held"] == held and record["task"] == "hard"
+    assert measured[1][-1]["held_log"] == held
+    replayed = _oracle_run(5, pixels=False, protocol="non_paused", latency_source="replay", replay_log_path=str(log))
+    _assert_same(measured, replayed)
+
+
+def test_replay_refuses_a_run_that_outgrows_its_log(tmp_path):
+    log = tmp_path / "held.jsonl"
+    log.write_text(json.dumps({"seed": 0, "held": [1, 2]}) + "\n")
+    env = InterceptEnv(task="easy", pixels=False, protocol="non_paused", latency_source="replay",
+                       replay_log_path=str(log))
+    env.reset(seed=0)
+    assert [env.step(PARK)[4]["held_steps"] for _ in range(2)] == [1, 2]
+    with pytest.raises(RuntimeError, match="has 2 calls"):
+        env.step(PARK)
+    env.reset(seed=1)
+    with pytest.raises(RuntimeError, match="no record for the episode with seed 1"):
+        env.step(PARK)
