@@ -100,7 +100,10 @@ class TidalPolicy(PreTrainedPolicy):
         else:
             current = obs[cfg.motion_camera_key]
             motion = self.motion(obs.get(MOTION_PREV_FRAME, current), current)  # no buffered frame: ΔI = 0
-        contact = (obs[cfg.contact_key] > 0.5).to(motion.dtype) if cfg.contact_key else None  # (B, 1)
+        contact = None
+        if cfg.contact_key:
+            # lerobot loads a (1,)-shaped feature as a scalar per frame: (B,) in training, (B, 1) from the env.
+            contact = (obs[cfg.contact_key] > 0.5).to(motion.dtype).reshape(-1, 1)
         return fuse_state(obs[OBS_STATE], motion, contact)  # (B, D_s + D_m)
 
     # Macro loop: backbone once per cycle, intent cached by the scheduler.

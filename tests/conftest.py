@@ -54,3 +54,14 @@ def run_cli(name: str, *args: str, timeout: float = 600, cwd: Path | None = None
     if proc.returncode != 0:
         raise AssertionError(f"{name} exited {proc.returncode}\n--- stdout\n{proc.stdout[-4000:]}\n--- stderr\n{proc.stderr[-8000:]}")
     return proc
+
+
+@pytest.fixture(scope="session")
+def intercept_dataset(tmp_path_factory) -> Path:
+    """Two oracle episodes of the `easy` tier at 32 px, written by the real collector CLI."""
+    root = tmp_path_factory.mktemp("intercept") / "easy"
+    proc = subprocess.run([sys.executable, "-m", "gym_intercept.collect", "--task", "easy", "--episodes", "2",
+                           "--root", str(root), "--image-size", "32", "--seed", "0"],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    return root

@@ -1,0 +1,53 @@
+"""End to end through LeRobot's own CLIs: plugin discovery, training, checkpoint, evaluation on our env."""
+
+import json
+
+import pytest
+
+from conftest import run_cli
+
+TRAIN_FLAGS = ["--steps=20", "--batch_size=4", "--num_workers=0", "--save_freq=20", "--log_freq=10",
+               "--policy.device=cpu", "--policy.push_to_hub=false", "--wandb.enable=false"]
+
+
+@pytest.fixture(scope="module")
+def motion_checkpoint(tmp_path_factory, intercept_dataset):
+    out = tmp_path_factory.mktemp("train") / "tidal_motion"
+    proc = run_cli("lerobot-train", "--policy.type=tidal", "--policy.motion_source=predicted",
+                   "--dataset.repo_id=local/intercept_easy", f"--dataset.root={intercept_dataset}",
+                   *TRAIN_FLAGS, f"--output_dir={out}")
+    assert "stage_mean" in proc.stdout + proc.stderr  # our forward's log dict reached lerobot's logger
+    return out / "checkpoints" / "last" / "pretrained_model"
+
+
+def test_train_writes_a_tidal_checkpoint(motion_checkpoint):
+    files = {p.name for p in motion_checkpoint.iterdir()}
+    assert {"config.json", "model.safetensors", "policy_preprocessor.json", "policy_postprocessor.json"} <= files
+    config = json.loads((motion_checkpoint / "config.json").read_text())
+    assert config["type"] == "tidal" and config["motion_source"] == "predicted"
+    assert config["schedule"] == "tidal" and config["chunk_size"] == 16 and config["n_action_steps"] == 4
+    pre = json.loads((motion_checkpoint / "policy_preprocessor.json").read_text())
+    names = [s.get("registry_name") for s in pre["steps"]]
+    assert names == ["rename_observations_processor", "to_batch_processor", "device_processor", "normalizer_processor"]
+    normalizer = pre["steps"][3]["config"]
+    assert "observation.contact" not in normalizer["normalize_observation_keys"]
+
+
+def test_eval_runs_the_checkpoint_on_the_interception_env(tmp_path, motion_checkpoint):
+    out = tmp_path / "eval"
+    run_cli("lerobot-eval", f"--policy.path={motion_checkpoint}", "--policy.device=cpu",
+            "--env.type=intercept", "--env.task=easy", "--env.image_size=32", "--env.protocol=non_paused",
+            "--env.latency_profile=orin", "--eval.n_episodes=2", "--eval.batch_size=2", f"--output_dir={out}")
+    info = json.loads((out / "eval_info.json").read_text())
+    assert info["overall"]["n_episodes"] == 2
+    assert 0.0 <= info["overall"]["pc_success"] <= 100.0
+    assert len(list((out / "videos").rglob("*.mp4"))) == 2
+
+
+def test_privileged_motion_without_environment_state_is_refused_at_startup(tmp_path, synthetic_dataset):
+    with pytest.raises(AssertionError) as err:
+        run_cli("lerobot-train", "--policy.type=tidal", "--policy.motion_source=privileged",
+                "--dataset.repo_id=local/synthetic", f"--dataset.root={synthetic_dataset}",
+                *TRAIN_FLAGS, f"--output_dir={tmp_path / 'out'}")
+    assert "motion_source='privileged' reads `observation.environment_state`" in str(err.value)
+    assert "step:" not in str(err.value)  # refused before the first training step
