@@ -111,6 +111,15 @@ class Checkpoints:
         return files
 
 
+def _is_empty_dataset(root: Path) -> bool:
+    """Only the header LeRobotDataset.create writes: nothing there to lose."""
+    files = [p for p in root.rglob("*") if p.is_file()]
+    return (
+        [p.relative_to(root).as_posix() for p in files] == ["meta/info.json"]
+        and json.loads(files[0].read_text()).get("total_episodes") == 0
+    )
+
+
 def collect(
     task: str,
     episodes: int,
@@ -134,7 +143,9 @@ def collect(
     checkpoints = Checkpoints(root)
     state = checkpoints.load() if root.exists() else None
     if root.exists() and state is None:
-        raise FileExistsError(f"--root {root} exists but was not written by this collector; choose a new --root.")
+        if not _is_empty_dataset(root):
+            raise FileExistsError(f"--root {root} exists but was not written by this collector; choose a new --root.")
+        shutil.rmtree(root)  # killed between creating the dataset and recording the first state
     if state is not None and state["settings"] != settings:
         raise ValueError(
             f"--root {root} was collected with {state['settings']}, not {settings}; "

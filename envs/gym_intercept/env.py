@@ -161,7 +161,7 @@ class InterceptEnv(gym.Env):
         self.observation_space = spaces.Dict(obs_spaces)
 
         self._frame: tuple[int, np.ndarray] | None = None  # (sim step, pixels) of the latest image
-        self._reset_counters(seed=None)
+        self._reset_counters()
 
     # -- gymnasium API --------------------------------------------------------------------------
 
@@ -178,7 +178,7 @@ class InterceptEnv(gym.Env):
         if self._driven:  # so that the first observation already shows the cube's velocity
             self.scene.drive_target(self._heading * self._speed)
             mujoco.mj_forward(self.scene.model, self.scene.data)
-        self._reset_counters(seed)
+        self._reset_counters()
         self._held_log.start(seed)
         self.latency.reset(seed)
         obs, info = self._observation(), self._info(held=0)
@@ -228,7 +228,7 @@ class InterceptEnv(gym.Env):
 
     # -- simulation -----------------------------------------------------------------------------
 
-    def _reset_counters(self, seed: int | None) -> None:
+    def _reset_counters(self) -> None:
         self._calls = 0  # policy calls (env.step) since reset
         self._sim_steps = 0  # simulated control steps since reset, held ones included
         self._clipped = 0

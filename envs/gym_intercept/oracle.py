@@ -1,10 +1,13 @@
 """Scripted expert of the interception benchmark (paper §IV-A "Data Collection": a paused-physics
 oracle with privileged state). It leads the moving cube, grasps it, carries it into the drawer,
 releases it and pushes the drawer shut, reading only the observation and the fixed scene layout.
+
+    python -m gym_intercept.oracle --task hard --episodes 50 [--protocol non_paused --latency-profile orin]
 """
 
 from __future__ import annotations
 
+import argparse
 from enum import Enum
 
 import numpy as np
@@ -173,3 +176,29 @@ def run_episode(env, oracle: InterceptOracle, seed: int, on_step=None) -> dict:
         if terminated or truncated:
             return dict(success=bool(info["is_success"]), steps=steps, sim_steps=info["sim_steps"],
                         phase=oracle.phase.value)
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Success rate of the oracle over seeds 0..N-1 (no rendering)."""
+    parser = argparse.ArgumentParser(description=main.__doc__)
+    parser.add_argument("--task", default="easy", help="static | easy | hard")
+    parser.add_argument("--episodes", type=int, default=50)
+    parser.add_argument("--protocol", default="paused")
+    parser.add_argument("--latency-profile", default="orin", help="preset or 'full=..,macro=..,micro=..,queued=..'")
+    parser.add_argument("--schedule", default="tidal")
+    parser.add_argument("--episode-steps", type=int, default=None, help="budget in simulated steps (default: tier's)")
+    args = parser.parse_args(argv)
+    env = InterceptEnv(task=args.task, pixels=False, protocol=args.protocol, latency_profile=args.latency_profile,
+                       schedule=args.schedule, episode_steps=args.episode_steps)
+    oracle = InterceptOracle(env)
+    results = [run_episode(env, oracle, seed) for seed in range(args.episodes)]
+    successes = [r for r in results if r["success"]]
+    print(
+        f"task={args.task} protocol={args.protocol} latency_profile={args.latency_profile} schedule={args.schedule} "
+        f"episode_steps={env.episode_steps}: success {len(successes)}/{len(results)} = {len(successes) / len(results):.2f}, "
+        f"mean calls of successes {np.mean([r['steps'] for r in successes]) if successes else float('nan'):.0f}"
+    )
+
+
+if __name__ == "__main__":
+    main()
