@@ -50,7 +50,8 @@ class InterceptOracle:
     CLOSE_WITHIN = np.array([0.012, 0.006])
     MISSED_BELOW = 0.03  # gripper opening (m) that means it closed on nothing
     RELEASE_STEPS = 8
-    BACK_OFF_DISTANCE = 0.04
+    PAD_HALF = 0.009  # m, half the finger pads' thickness along x
+    PUSH_START = 0.04  # m in front of the handle where the push starts
 
     def __init__(self, env):
         self.env: InterceptEnv = env.unwrapped
@@ -123,20 +124,20 @@ class InterceptOracle:
             if tcp[2] > self.CARRY_Z - 0.02:
                 self._go(P.TO_HANDLE)
             return np.array([*anchor, self.CARRY_Z, OPEN])
-        handle = lay.handle_closed + lay.drawer_axis * drawer  # front face of the handle bar
-        # A closed gripper is a compact pusher; its pads are 9 mm thick along x.
-        behind = handle[0] - 0.04
+        # Push the handle bar's front face with the closed fingers, whose pads reach PAD_HALF past the tcp.
+        handle = lay.handle_closed + lay.drawer_axis * drawer
+        start_x = handle[0] - self.PUSH_START
         if self.phase is P.TO_HANDLE:
-            target = np.array([behind, handle[1], self.PUSH_Z if abs(tcp[0] - behind) < 0.01 else self.CARRY_Z])
-            if abs(tcp[0] - behind) < 0.01 and abs(tcp[1] - handle[1]) < 0.01 and tcp[2] < self.PUSH_Z + 0.01:
+            in_line = abs(tcp[0] - start_x) < 0.01 and abs(tcp[1] - handle[1]) < 0.01
+            if in_line and tcp[2] < self.PUSH_Z + 0.01:
                 self._go(P.PUSH)
-            return np.array([*target, CLOSE])
+            return np.array([start_x, handle[1], self.PUSH_Z if in_line else self.CARRY_Z, CLOSE])
         if self.phase is P.PUSH:
-            closed_x = lay.handle_closed[0] - 0.012
             if drawer < 0.002:
                 self._go(P.BACK_OFF)
-            return np.array([closed_x, handle[1], self.PUSH_Z, CLOSE])
-        return np.array([lay.handle_closed[0] - self.BACK_OFF_DISTANCE - 0.02, handle[1], self.PUSH_Z + 0.05, CLOSE])
+            # Aim a few mm past "closed" so the drawer is driven onto its stop.
+            return np.array([lay.handle_closed[0] - self.PAD_HALF + 0.003, handle[1], self.PUSH_Z, CLOSE])
+        return np.array([lay.handle_closed[0] - self.PUSH_START, handle[1], self.CARRY_Z, CLOSE])
 
     def _hold(self, tcp: np.ndarray) -> np.ndarray:
         """The xy where the current phase started, so lifting and rising go straight up."""

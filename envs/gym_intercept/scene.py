@@ -51,7 +51,6 @@ class Layout:
     region_high: np.ndarray  # (2,)
     hand_home: np.ndarray  # (3,) tcp position of the `home` keyframe
     target_rest_z: float  # cube centre height when it rests on the table
-    drawer_start_opening: float  # how far the drawer is pulled out at reset
     interior_closed_center: np.ndarray  # (3,) centre of the drawer's inner box with the drawer closed
     interior_half: np.ndarray  # (3,) half extents of that box
     cabinet_front_x: float  # front edge of the cabinet; the drawer part in front of it is open to the top
@@ -101,7 +100,6 @@ class Scene:
             region_high=self.REGION_HIGH.copy(),
             hand_home=d.site_xpos[self._tcp].copy(),
             target_rest_z=TARGET_HALF,
-            drawer_start_opening=self.DRAWER_START_OPENING,
             interior_closed_center=d.site_xpos[self._interior].copy(),
             interior_half=m.site_size[self._interior].copy(),
             cabinet_front_x=float(d.geom_xpos[m.geom("cabinet_top").id][0] - m.geom("cabinet_top").size[0]),
