@@ -14,8 +14,10 @@ where held = round_half_up(latency_ms / 20). Where latency_ms comes from (`laten
   "full=93,macro=63,micro=19,queued=0". E.g. `orin` + `tidal` holds 3, 0, 0, 0, 1, 0, 0, 0, 1, ...
 - `measured`: wall-clock time from the end of the previous env.step (or reset) to the start of
   this one, minus the time this env spent in `render()` in between, times `latency_scale`. Works
-  for any policy. In a vector env every worker measures its own gap, which then contains the whole
-  batch's inference and the wait for the slowest sub-env, as it would on one shared computer.
+  for any policy. In a vector env every sub-env measures its own gap, which then contains the whole
+  batch's inference and the stepping of the other sub-envs (AsyncVectorEnv: the wait for the
+  slowest; SyncVectorEnv: the others in turn), as on one shared computer; the first call of a run
+  also pays one-off warm-up. Use `declared` for reported numbers.
 - `replay`: the held steps of a log written by an earlier run (`held_log_path`), replayed exactly.
 
 The env checks success and the time budget after every held step (it stops holding when the
