@@ -127,23 +127,22 @@ class DeclaredLatency(LatencyModel):
 
 
 class MeasuredLatency(LatencyModel):
-    def __init__(self, scale: float = 1.0, clock=time.perf_counter):
+    def __init__(self, scale: float = 1.0):
         if not (math.isfinite(scale) and scale >= 0):
             raise ValueError(f"latency_scale={scale} must be a finite number >= 0.")
         self.scale = scale
-        self._clock = clock
         self._since: float | None = None
         self._rendering = 0.0
 
     def call_finished(self) -> None:
-        self._since = self._clock()
+        self._since = time.perf_counter()
         self._rendering = 0.0
 
     def rendered(self, seconds: float) -> None:
         self._rendering += seconds
 
     def held_steps(self, call: int) -> int:
-        gap_s = max(0.0, self._clock() - self._since - self._rendering)
+        gap_s = max(0.0, time.perf_counter() - self._since - self._rendering)
         return held_steps_for(1000.0 * gap_s * self.scale)
 
 
