@@ -174,9 +174,16 @@ class TidalConfig(PreTrainedConfig):
 
     # lerobot's dataset windows: one list for every `observation.*` key, one for `action`.
     @property
-    def observation_delta_indices(self) -> list[int]:
+    def observation_offsets(self) -> list[int]:
         """kN for every stage; with the predicted motion cue also kN - N (the frame-difference partner)."""
         return observation_offsets(self.n_action_steps, self.training_stages, self.motion_source == "predicted")
+
+    @property
+    def observation_delta_indices(self) -> list[int] | None:
+        # A one-frame window [0] is requested as no window: lerobot drops the time dimension of a
+        # single video frame but not of a vector, so "none" is the only uniform way to ask for it.
+        offsets = self.observation_offsets
+        return None if offsets == [0] else offsets
 
     @property
     def action_delta_indices(self) -> list[int]:

@@ -50,7 +50,10 @@ def pick_misaligned(
     motion_keys: tuple[str, ...] = (),
     action_key: str = "action",
 ) -> MisalignedSample:
-    """Gather the stage-k inputs per sample. `batch[key]` has the window at dim 1: (B, len(offsets), ...)."""
+    """Gather the stage-k inputs per sample. `batch[key]` has the window at dim 1: (B, len(offsets), ...),
+    except for `offsets == [0]`, which lerobot delivers without a window dimension."""
+    if offsets == [0]:
+        batch = {**batch, **{key: batch[key][:, None] for key in {*intent_keys, *state_keys, *motion_keys}}}
     rows = torch.arange(stage.shape[0], device=stage.device)
     position = {offset: i for i, offset in enumerate(offsets)}
     lookup = torch.full((max(offsets) - min(offsets) + 1,), -1, dtype=torch.long, device=stage.device)

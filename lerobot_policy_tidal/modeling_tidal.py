@@ -127,7 +127,7 @@ class TidalPolicy(PreTrainedPolicy):
         sample = pick_misaligned(
             batch,
             stage=stage,
-            offsets=cfg.observation_delta_indices,
+            offsets=cfg.observation_offsets,
             chunk_size=cfg.chunk_size,
             n_action_steps=cfg.n_action_steps,
             intent_keys=self.image_keys,

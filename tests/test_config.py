@@ -15,7 +15,9 @@ def test_window_derived_from_h_n_k():
 
 def test_aligned_mode_uses_one_stage():
     cfg = TidalConfig(device="cpu", training_alignment="aligned")
-    assert cfg.training_stages == 1 and cfg.window_size == 16 and cfg.observation_delta_indices == [0]
+    assert cfg.training_stages == 1 and cfg.window_size == 16 and cfg.observation_offsets == [0]
+    assert cfg.observation_delta_indices is None  # a one-frame window is requested as no window
+    assert TidalConfig(device="cpu", training_alignment="aligned", motion_source="predicted").observation_delta_indices == [-4, 0]
 
 
 def test_schedule_dependent_defaults():

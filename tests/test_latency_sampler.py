@@ -89,6 +89,9 @@ def test_aligned_mode_is_stage_zero():
     assert offsets == [0]
     stage = sample_stages(8, 1)
     assert stage.tolist() == [0] * 8
-    s = pick(frame_index_batch(8, offsets, start=7), stage, offsets)
+    batch = frame_index_batch(8, offsets, start=7)
+    batch = {k: v[:, 0] if k.startswith("observation") else v for k, v in batch.items()}  # lerobot: no window
+    s = pick(batch, stage, offsets)
+    assert s.intent["observation.image"].shape == (8, 3, 2, 2)
     assert torch.all(s.state["observation.state"] == 7)
     assert s.actions[0, :, 0].tolist() == list(range(7, 7 + H))

@@ -92,3 +92,11 @@ def test_loading_another_policy_type_fails_loudly(tmp_path, synthetic_dataset):
     act.save_pretrained(tmp_path / "act")
     with pytest.raises(TypeError, match="TidalPolicy needs a TidalConfig, got ACTConfig \\(type 'act'\\)"):
         TidalPolicy.from_pretrained(tmp_path / "act")
+
+
+def test_aligned_training_reads_single_frames(synthetic_dataset):
+    cfg, policy, dataset, pre, _ = make_policy_and_data(synthetic_dataset, training_alignment="aligned")
+    batch = pre(next(iter(torch.utils.data.DataLoader(dataset, batch_size=4))))
+    assert batch["observation.image"].shape == (4, 3, 32, 32) and batch["action"].shape == (4, 16, 2)
+    loss, info = policy.forward(batch)
+    assert torch.isfinite(loss) and info["stage_mean"] == 0.0
