@@ -12,6 +12,7 @@ import contextvars
 import inspect
 import logging
 import os
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F  # noqa: N812
@@ -25,24 +26,53 @@ logger = logging.getLogger(__name__)
 DEFAULT_IMAGE_MEAN = (0.5, 0.5, 0.5)
 DEFAULT_IMAGE_STD = (0.5, 0.5, 0.5)
 
+# Subfolder of a TIDAL checkpoint with the backbone's config, tokenizer and image processor files (no weights:
+# those are in the checkpoint's model.safetensors), so that the checkpoint loads without `backbone_path`.
+ASSETS_DIR = "backbone"
+
+
+@dataclass(frozen=True)
+class _CheckpointLoad:
+    source: str  # local checkpoint dir or Hub repo id, as given to TidalPolicy.from_pretrained
+    revision: str | None = None
+
+
 # Set while a TIDAL checkpoint is being loaded: its model.safetensors already holds the backbone weights,
 # so the HF model is built from its config alone instead of reading (and then discarding) the weights.
-_WEIGHTS_FROM_TIDAL_CHECKPOINT: contextvars.ContextVar[bool] = contextvars.ContextVar(
-    "tidal_backbone_weights_from_checkpoint", default=False
+_LOADING_CHECKPOINT: contextvars.ContextVar[_CheckpointLoad | None] = contextvars.ContextVar(
+    "tidal_backbone_checkpoint_load", default=None
 )
 
 
 @contextlib.contextmanager
-def weights_from_tidal_checkpoint():
-    """Inside this block a `TransformersBackbone` is built with `AutoModel.from_config` (random init).
+def weights_from_tidal_checkpoint(source: str | os.PathLike, revision: str | None = None):
+    """Inside this block a `TransformersBackbone` is built with `AutoModel.from_config` (random init), from
+    the config/tokenizer/processor files in `<source>/backbone/` (falling back to `backbone_path`).
 
-    `TidalPolicy.from_pretrained` wraps the construction in it; the weights then come from the checkpoint.
+    `TidalPolicy.from_pretrained` wraps the construction in it; the weights then come from model.safetensors.
     """
-    token = _WEIGHTS_FROM_TIDAL_CHECKPOINT.set(True)
+    token = _LOADING_CHECKPOINT.set(_CheckpointLoad(str(source), revision))
     try:
         yield
     finally:
-        _WEIGHTS_FROM_TIDAL_CHECKPOINT.reset(token)
+        _LOADING_CHECKPOINT.reset(token)
+
+
+def _checkpoint_assets(load: _CheckpointLoad) -> str | None:
+    """The `backbone/` folder of the checkpoint being loaded (downloaded for a repo id), or None without one."""
+    if os.path.isdir(load.source):
+        folder = os.path.join(load.source, ASSETS_DIR)
+        return folder if os.path.isfile(os.path.join(folder, "config.json")) else None
+    from huggingface_hub import snapshot_download
+    from huggingface_hub.errors import HfHubHTTPError, LocalEntryNotFoundError
+
+    try:
+        root = snapshot_download(load.source, revision=load.revision, allow_patterns=[f"{ASSETS_DIR}/*"])
+    except (HfHubHTTPError, LocalEntryNotFoundError, OSError, ValueError) as err:
+        logger.warning("could not fetch %s/%s/ (%s); using backbone_path", load.source, ASSETS_DIR, err)
+        return None
+    folder = os.path.join(root, ASSETS_DIR)
+    return folder if os.path.isfile(os.path.join(folder, "config.json")) else None
 
 
 def _import_transformers():
@@ -118,28 +148,33 @@ class TransformersBackbone(IntentBackbone):
         self.path = str(config.backbone_path)
         self.trainable = bool(config.backbone_trainable)
         self.max_text_tokens = int(config.max_task_tokens)
-        from_config_only = _WEIGHTS_FROM_TIDAL_CHECKPOINT.get()
+        load = _LOADING_CHECKPOINT.get()
+        assets = _checkpoint_assets(load) if load is not None else None
+        # Where config/tokenizer/processor files are read: the checkpoint's own copy when it has one.
+        self.source = assets or self.path
         looks_local = os.path.isabs(self.path) or self.path.startswith((".", "~")) or self.path.count("/") > 1
-        if looks_local and not os.path.isdir(self.path):
+        if assets is None and looks_local and not os.path.isdir(self.path):
             raise ValueError(
                 f"TidalConfig.backbone_path={self.path!r} is not an existing directory. Save the model there with "
                 "`save_pretrained` (config.json + weights), or pass a Hub repo id such as 'org/name'."
             )
 
         try:
-            hf_config = transformers.AutoConfig.from_pretrained(self.path)
-            if from_config_only:
+            hf_config = transformers.AutoConfig.from_pretrained(self.source)
+            if load is not None:
                 model = transformers.AutoModel.from_config(hf_config, dtype=torch.float32)
             else:
                 # float32 like the rest of the policy (real checkpoints are often stored in bf16).
                 model = transformers.AutoModel.from_pretrained(self.path, dtype=torch.float32)
         except (OSError, ValueError, KeyError) as err:
-            where = "local directory" if os.path.isdir(self.path) else "Hub repo id (or cached repo)"
+            where = "local directory" if os.path.isdir(self.source) else "Hub repo id (or cached repo)"
+            if self.source != self.path:
+                where += f"; files read from the checkpoint's {self.source}"
             raise ValueError(
-                f"TidalConfig.backbone_path={self.path!r} ({where}) has no loadable transformers model: "
-                f"{type(err).__name__}: {str(err).rstrip('.')}. Point it to a directory written by `save_pretrained` "
-                "(config.json + weights) or to a Hub repo id reachable from here (HF_HUB_OFFLINE=1 only "
-                "sees repos already in the cache)."
+                f"TidalConfig.backbone_path={self.path!r} ({where}) has no loadable transformers "
+                f"model: {type(err).__name__}: {str(err).rstrip('.')}. Point it to a directory written by "
+                "`save_pretrained` (config.json + weights) or to a Hub repo id reachable from here "
+                "(HF_HUB_OFFLINE=1 only sees repos already in the cache)."
             ) from err
         self.model = model
         self.kind = self._detect_kind(model)
@@ -193,11 +228,12 @@ class TransformersBackbone(IntentBackbone):
         )
 
     def _image_normalization(self) -> tuple[tuple, tuple]:
+        self.image_processor = None
         for name in ("preprocessor_config.json", "processor_config.json"):
-            if _has_file(self.path, name):
+            if _has_file(self.source, name):
                 from transformers import AutoImageProcessor
 
-                proc = AutoImageProcessor.from_pretrained(self.path)
+                proc = self.image_processor = AutoImageProcessor.from_pretrained(self.source)
                 mean, std = getattr(proc, "image_mean", None), getattr(proc, "image_std", None)
                 if mean is not None and std is not None:
                     mean = (mean,) * 3 if isinstance(mean, float) else tuple(mean)
@@ -210,12 +246,12 @@ class TransformersBackbone(IntentBackbone):
         return DEFAULT_IMAGE_MEAN, DEFAULT_IMAGE_STD
 
     def _load_tokenizer(self):
-        if not _has_file(self.path, "tokenizer_config.json"):
+        if not _has_file(self.source, "tokenizer_config.json"):
             logger.warning("backbone_path=%r has no tokenizer: task text is not encoded", self.path)
             return None
         from transformers import AutoTokenizer
 
-        tok = AutoTokenizer.from_pretrained(self.path)
+        tok = AutoTokenizer.from_pretrained(self.source)
         # Right padding: with a causal LM the hidden states of real tokens then never see a pad token.
         tok.padding_side = "right"
         if tok.pad_token is None:
@@ -261,6 +297,15 @@ class TransformersBackbone(IntentBackbone):
                 logger.info("backbone %r: %d parameter tensors do not reach the intent tokens and stay frozen: %s",
                             self.path, len(unused), ", ".join(unused[:8]) + (" ..." if len(unused) > 8 else ""))
         self.unused_parameters = unused if self.trainable else []
+
+    def save_assets(self, directory: str | os.PathLike) -> None:
+        """Write the files that rebuild this backbone without `backbone_path`: config, tokenizer, image
+        processor (no weights). `TidalPolicy._save_pretrained` puts them in `<checkpoint>/backbone/`."""
+        self.model.config.save_pretrained(directory)
+        if self.tokenizer is not None:
+            self.tokenizer.save_pretrained(directory)
+        if self.image_processor is not None:
+            self.image_processor.save_pretrained(directory)
 
     # nn.Module -------------------------------------------------------------------------------------------
     def train(self, mode: bool = True):

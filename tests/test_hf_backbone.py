@@ -9,7 +9,6 @@ pytest.importorskip("transformers", reason="the `hf` extra (pip install '.[hf]')
 
 from lerobot.configs.types import FeatureType, PolicyFeature  # noqa: E402
 
-from conftest import run_cli  # noqa: E402
 from lerobot_policy_tidal import TidalConfig, TidalPolicy  # noqa: E402
 from lerobot_policy_tidal.testing import save_tiny_model  # noqa: E402
 
@@ -102,25 +101,42 @@ def test_weights_come_from_the_saved_dir(tiny, tmp_path):
         assert torch.equal(loaded[key], value), key
 
 
-def test_checkpoint_reloads_without_the_backbone_weights_file(tiny, tmp_path):
-    """A TIDAL checkpoint holds the backbone weights; loading needs only backbone_path's config/tokenizer files."""
+def actions(policy, steps=8, seed=7):
+    torch.manual_seed(seed)
+    policy.reset()
+    return torch.stack([policy.select_action(observation(batch=2)) for _ in range(steps)])
+
+
+def test_checkpoint_is_self_contained_and_reloads_without_backbone_path(tiny, tmp_path):
+    """model.safetensors holds the backbone weights and <ckpt>/backbone/ its config, tokenizer and processor."""
     import shutil
 
     assert "from_pretrained" in TidalPolicy.__dict__, (
         "TidalPolicy.from_pretrained must build the backbone inside hf_backbone.weights_from_tidal_checkpoint()"
     )
     backbone_dir = shutil.copytree(tiny["vlm"], tmp_path / "backbone")
-    policy = make_policy(backbone_dir)
+    policy = make_policy(backbone_dir).eval()
     policy.save_pretrained(tmp_path / "ckpt")
-    (backbone_dir / "model.safetensors").unlink()  # from here on only config/tokenizer/processor are left
+    assets = {p.name for p in (tmp_path / "ckpt" / "backbone").iterdir()}
+    assert {"config.json", "tokenizer.json", "tokenizer_config.json", "preprocessor_config.json"} <= assets
+    assert not any(name.endswith((".safetensors", ".bin")) for name in assets)  # weights: model.safetensors only
+    shutil.rmtree(backbone_dir)  # the training machine's model dir is gone
     loaded = TidalPolicy.from_pretrained(tmp_path / "ckpt")
-    policy.eval()
-    runs = []
-    for p in (policy, loaded):
-        torch.manual_seed(7)
-        p.reset()
-        runs.append(torch.stack([p.select_action(observation(batch=2)) for _ in range(8)]))
-    assert torch.equal(runs[0], runs[1])
+    assert loaded.backbone.source == str(tmp_path / "ckpt" / "backbone")
+    assert torch.equal(actions(policy), actions(loaded))
+
+
+def test_checkpoint_without_backbone_assets_falls_back_to_backbone_path_config(tiny, tmp_path):
+    import shutil
+
+    backbone_dir = shutil.copytree(tiny["vlm"], tmp_path / "backbone")
+    policy = make_policy(backbone_dir).eval()
+    policy.save_pretrained(tmp_path / "ckpt")
+    shutil.rmtree(tmp_path / "ckpt" / "backbone")  # e.g. a checkpoint written before backbone/ existed
+    (backbone_dir / "model.safetensors").unlink()  # only config/tokenizer/processor are needed from there
+    loaded = TidalPolicy.from_pretrained(tmp_path / "ckpt")
+    assert loaded.backbone.source == str(backbone_dir)
+    assert torch.equal(actions(policy), actions(loaded))
 
 
 def test_bad_backbone_path_fails_at_construction_naming_the_path(tmp_path):
@@ -141,21 +157,61 @@ def test_text_only_model_is_refused(tmp_path):
         make_policy(tmp_path / "llm")
 
 
-def test_lerobot_train_one_step_with_the_tiny_vlm_backbone(tiny, synthetic_dataset, tmp_path):
-    out = tmp_path / "out"
-    run_cli("lerobot-train", "--policy.type=tidal", "--policy.backbone=transformers",
-            f"--policy.backbone_path={tiny['vlm']}", "--dataset.repo_id=local/synthetic",
-            f"--dataset.root={synthetic_dataset}", "--steps=1", "--batch_size=4", "--num_workers=0",
-            "--log_freq=1", "--policy.device=cpu", "--policy.push_to_hub=false", "--wandb.enable=false",
-            f"--output_dir={out}")
-    ckpt = out / "checkpoints" / "last" / "pretrained_model"
-    config = json.loads((ckpt / "config.json").read_text())
-    assert config["backbone"] == "transformers" and config["backbone_path"] == str(tiny["vlm"])
-    policy = TidalPolicy.from_pretrained(ckpt)
-    assert policy.backbone.kind == "vlm"
-    action = policy.select_action({"observation.image": torch.rand(1, 3, 32, 32), "observation.state": torch.zeros(1, 2),
-                                   "task": ["follow the point"]})
-    assert action.shape == (1, 2) and torch.isfinite(action).all()
+def test_lerobot_train_one_step_push_and_load_from_the_hub_without_backbone_path(tiny, synthetic_dataset, tmp_path):
+    """One `lerobot-train` step on the tiny VLM, pushed to the local Hub stand-in; after the backbone dir is
+    deleted, the policy loads from the repo id alone and acts exactly like the local checkpoint."""
+    import os
+    import shutil
+    import subprocess
+    import sys
+    import textwrap
+
+    from conftest import BIN
+    from lerobot_policy_tidal.testing import MockHub
+
+    backbone_dir = shutil.copytree(tiny["vlm"], tmp_path / "smolvlm_like")
+    out, repo = tmp_path / "out", "alice/tidal-tiny-vlm"
+    with MockHub(tmp_path / "hub") as hub:
+        env = {**os.environ, **hub.env(), "HF_HOME": str(tmp_path / "hf_home")}
+        train = subprocess.run(
+            [str(BIN / "lerobot-train"), "--policy.type=tidal", "--policy.backbone=transformers",
+             f"--policy.backbone_path={backbone_dir}", "--dataset.repo_id=local/synthetic",
+             f"--dataset.root={synthetic_dataset}", "--steps=1", "--batch_size=4", "--num_workers=0",
+             "--log_freq=1", "--policy.device=cpu", "--wandb.enable=false", "--policy.push_to_hub=true",
+             f"--policy.repo_id={repo}", f"--output_dir={out}"],
+            env=env, capture_output=True, text=True, timeout=600)
+        assert train.returncode == 0, train.stderr[-8000:]
+        assert "step:1 " in train.stdout + train.stderr
+        ckpt = out / "checkpoints" / "last" / "pretrained_model"
+        config = json.loads((ckpt / "config.json").read_text())
+        assert config["backbone"] == "transformers" and config["backbone_path"] == str(backbone_dir)
+        files = hub.files(repo)
+        assert {"model.safetensors", "backbone/config.json", "backbone/tokenizer.json",
+                "backbone/preprocessor_config.json"} <= set(files)
+        assert not [f for f in files if f.startswith("backbone/") and f.endswith(".safetensors")]
+        assert "Hugging Face `transformers` model" in files["README.md"].decode()
+
+        shutil.rmtree(backbone_dir)
+        result = tmp_path / "actions.pt"
+        script = textwrap.dedent(f"""
+            import torch
+            from lerobot_policy_tidal import TidalPolicy
+            obs = {{"observation.image": torch.rand(1, 3, 32, 32), "observation.state": torch.zeros(1, 2),
+                    "task": ["follow the point"]}}
+            runs = {{}}
+            for name, source in (("local", "{ckpt}"), ("hub", "{repo}")):
+                policy = TidalPolicy.from_pretrained(source)
+                assert policy.backbone.kind == "vlm", policy.backbone.kind
+                torch.manual_seed(3)
+                policy.reset()
+                runs[name] = torch.stack([policy.select_action(obs) for _ in range(8)])
+            torch.save(runs, "{result}")
+        """)
+        load = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=300)
+        assert load.returncode == 0, load.stderr[-8000:]
+    runs = torch.load(result)
+    assert runs["hub"].shape == (8, 1, 2) and torch.isfinite(runs["hub"]).all()
+    assert torch.equal(runs["local"], runs["hub"])
 
 
 def test_backbone_path_as_a_hub_repo_id(tiny, tmp_path):
