@@ -102,9 +102,8 @@ def _backbone_text(config) -> str:
         )
         return (
             f"Hugging Face `transformers` model {where}, {mode}; intent tokens are its last hidden states, "
-            f"projected to `dim_model={config.dim_model}`. Loading this checkpoint builds the backbone from the "
-            f"config (and tokenizer / image processor files) at that `backbone_path`; its weights come from "
-            "this repo's `model.safetensors`."
+            f"projected to `dim_model={config.dim_model}`. Its weights are part of this repo's `model.safetensors`, "
+            "its config, tokenizer and image processor files are in `backbone/`: loading needs nothing else."
         )
     return (
         f"`conv_transformer`, trained from scratch: conv stem + {config.backbone_layers}-layer transformer, "
