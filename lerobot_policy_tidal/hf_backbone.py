@@ -1,8 +1,8 @@
 """Intent backbone on a Hugging Face `transformers` model (`--policy.backbone=transformers`, extra `hf`).
 
-Loads a vision encoder (ViT/SigLIP/DINOv2-class), a dual encoder (SigLIP/CLIP) or a vision-language model
-(SmolVLM/Idefics3-, LLaVA-, PaliGemma-class) from `backbone_path` and returns its last hidden states as
-intent tokens; TidalPolicy's `intent_proj` projects them to `dim_model`.
+Loads a vision encoder (SigLIP/ViT/DINOv2), a dual encoder (SigLIP/CLIP) or a vision-language model (SmolVLM/
+Idefics3, LLaVA, PaliGemma; all tested as tiny random models) from `backbone_path`; intent tokens = last hidden
+states, which TidalPolicy's `intent_proj` projects to `dim_model`.
 """
 
 from __future__ import annotations

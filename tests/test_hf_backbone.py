@@ -244,3 +244,46 @@ def test_backbone_path_as_a_hub_repo_id(tiny, tmp_path):
         assert "KIND vlm True" in proc.stdout
         fetched = {p.rsplit("/", 1)[-1] for m, p in hub.requests if m == "GET" and "/alice/tiny-vlm/resolve/" in p}
     assert {"config.json", "model.safetensors", "tokenizer.json", "preprocessor_config.json"} <= fetched
+
+
+def _family(name: str):
+    import transformers as tf
+
+    from lerobot_policy_tidal.testing.tiny_hf import _WORDS
+
+    vision = dict(hidden_size=32, intermediate_size=64, num_hidden_layers=2, num_attention_heads=2, image_size=IMAGE,
+                  patch_size=8)
+    llm = dict(vocab_size=len(_WORDS), hidden_size=48, intermediate_size=96, num_hidden_layers=2, num_attention_heads=4,
+               num_key_value_heads=2, pad_token_id=0)
+    return {
+        "vit": lambda: tf.ViTModel(tf.ViTConfig(**vision)),
+        "dinov2": lambda: tf.Dinov2Model(tf.Dinov2Config(**vision)),
+        "clip": lambda: tf.CLIPModel(tf.CLIPConfig(vision_config=vision, text_config=dict(
+            vocab_size=len(_WORDS), hidden_size=24, intermediate_size=48, num_hidden_layers=2, num_attention_heads=2,
+            pad_token_id=0, bos_token_id=2, eos_token_id=3))),
+        "llava": lambda: tf.LlavaForConditionalGeneration(tf.LlavaConfig(
+            vision_config={**vision, "model_type": "clip_vision_model"}, text_config={**llm, "model_type": "llama"},
+            image_token_id=_WORDS.index("<image>"))),
+        "paligemma": lambda: tf.PaliGemmaForConditionalGeneration(tf.PaliGemmaConfig(
+            vision_config={**vision, "model_type": "siglip_vision_model"},
+            text_config={**llm, "model_type": "gemma", "num_key_value_heads": 1, "head_dim": 12},
+            image_token_id=_WORDS.index("<image>"), projection_dim=48)),
+    }[name]()
+
+
+@pytest.mark.parametrize(("name", "kind", "tokens"), [
+    ("vit", "vision", 1 + PATCHES),  # CLS + patches
+    ("dinov2", "vision", 1 + PATCHES),
+    ("clip", "dual", 1 + PATCHES + TEXT_TOKENS),  # text width 24 != vision 32: projected by text_proj
+    ("llava", "vlm", PATCHES + TEXT_TOKENS),  # vision_feature_select_strategy="default" drops CLS
+    ("paligemma", "vlm", PATCHES + TEXT_TOKENS),
+])
+def test_other_model_families_encode_through_the_same_adapter(tmp_path, name, kind, tokens):
+    from lerobot_policy_tidal.testing.tiny_hf import _tokenizer
+
+    _family(name).save_pretrained(tmp_path / name)
+    _tokenizer().save_pretrained(tmp_path / name)
+    policy = make_policy(tmp_path / name, backbone_trainable=True)
+    assert policy.backbone.kind == kind
+    obs = observation(batch=2)
+    assert policy.encode_intent(obs).shape == (2, tokens, policy.config.dim_model)
