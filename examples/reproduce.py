@@ -1,0 +1,411 @@
+"""Reproduce the paper's evidence on our benchmark: Tables I-III and Fig. 3, through LeRobot's own CLIs.
+
+    python examples/reproduce.py --preset quick --out results/quick
+
+Stages (each skipped when its output exists, so an interrupted run resumes where it stopped):
+  collect  oracle demonstrations per tier            (python -m gym_intercept.collect, resumable itself)
+  motion   pretrain φ_motion (only for motion_source=predicted)   (python -m lerobot_policy_tidal.motion)
+  train    every recipe x seed                        (lerobot-train subprocesses)
+  eval     every cell x seed                          (lerobot-eval's entry point, one process, one JSON each)
+  latency  the latency table of this machine          (examples/bench_latency.py)
+  report   results.json, tables.md, lifespan.png, latency.png
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import shutil
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from tqdm import tqdm
+
+BIN = Path(sys.executable).parent
+EXAMPLES = Path(__file__).resolve().parent
+STAGES = ("collect", "motion", "train", "eval", "latency", "report")
+
+# The paper's declared Jetson-Orin profile (Table I) and a heavier backbone, as in gym_intercept.protocol.
+DECLARED_PROFILES = {"orin": {"full": 93, "macro": 63, "micro": 19}, "heavy": {"full": 200, "macro": 170, "micro": 19}}
+
+# Training recipes: the paper's TIDAL and its baseline, plus the two ablation models of Table III.
+TIDAL_RECIPE = ["--policy.schedule=tidal"]  # misaligned, Beta(5, 1) flow time, w = 2 on the prefix: the defaults
+BASELINE_RECIPE = [
+    "--policy.schedule=open_loop",
+    "--policy.training_alignment=aligned",
+    "--policy.flow_time_sampling=uniform",
+    "--policy.horizon_prefix_weight=1.0",
+]
+RECIPES = {
+    "tidal": (TIDAL_RECIPE, True),
+    "tidal_nomotion": (TIDAL_RECIPE, False),
+    "baseline": (BASELINE_RECIPE, False),
+    "baseline_motion": (BASELINE_RECIPE, True),
+}
+
+
+@dataclass(frozen=True)
+class Preset:
+    tiers: tuple[str, ...]  # tiers collected and evaluated
+    train_tiers: tuple[str, ...]  # one model per (recipe, seed, train tier); "mixed" would need one dataset
+    episodes: int  # oracle episodes per tier
+    steps: int  # training steps per model
+    batch_size: int
+    seeds: tuple[int, ...]
+    eval_episodes: int  # per cell and seed
+    eval_batch: int
+    motion_source: str  # privileged | predicted
+    motion_steps: int  # φ_motion pretraining steps (predicted only)
+    lifespan: tuple[int, ...]  # intent_refresh_steps of the Fig. 3 sweep
+    image_size: int = 64
+    episode_length: int | None = None  # eval budget in simulated steps; None = the tier's (300/400/400)
+
+
+PRESETS = {
+    # CI: every stage, table and plot, at a size that says nothing about the method.
+    "tiny": Preset(tiers=("static", "easy", "hard"), train_tiers=("easy",), episodes=2, steps=10, batch_size=8,
+                   seeds=(0,), eval_episodes=1, eval_batch=1, motion_source="privileged", motion_steps=0,
+                   lifespan=(16, 32, 48), image_size=32, episode_length=40),
+    # CPU, 2 cores: the privileged motion cue (findings.md: image-only policies do not learn here).
+    "quick": Preset(tiers=("static", "easy", "hard"), train_tiers=("easy",), episodes=100, steps=1500,
+                    batch_size=32, seeds=(0, 1, 2), eval_episodes=34, eval_batch=2,
+                    motion_source="privileged", motion_steps=0, lifespan=(16, 24, 32, 40, 48)),
+    # GPU machine: paper-sized data and the predicted motion cue.
+    "full": Preset(tiers=("static", "easy", "hard"), train_tiers=("static", "easy", "hard"), episodes=2000,
+                   steps=60_000, batch_size=64, seeds=(0, 1, 2), eval_episodes=100, eval_batch=8,
+                   motion_source="predicted", motion_steps=20_000,
+                   lifespan=(16, 20, 24, 28, 32, 36, 40, 44, 48)),
+}
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One evaluated configuration: a model recipe run with a schedule on a tier under a protocol."""
+
+    table: str
+    row: str
+    recipe: str
+    schedule: str
+    tier: str
+    protocol: str = "paused"
+    profile: str = "orin"
+    source: str = "declared"
+    refresh: int = 16
+    flow_steps: int | None = None
+
+    @property
+    def name(self) -> str:
+        parts = [self.recipe, self.schedule, self.tier, self.protocol]
+        if self.protocol == "non_paused":
+            parts += [self.source, self.profile]
+        if self.refresh != 16:
+            parts.append(f"refresh{self.refresh}")
+        if self.flow_steps is not None:
+            parts.append(f"euler{self.flow_steps}")
+        return "-".join(parts)
+
+
+def cells_for(preset: Preset) -> list[Cell]:
+    cells = []
+    main_rows = [("Open-loop baseline", "baseline", "open_loop"), ("Compute-heavy replan", "baseline_motion", "replan"),
+                 ("TIDAL", "tidal", "tidal")]
+    for row, recipe, schedule in main_rows:
+        for tier in preset.tiers:
+            cells.append(Cell("main", row, recipe, schedule, tier))
+        for profile in DECLARED_PROFILES:
+            cells.append(Cell("main", row, recipe, schedule, "easy", "non_paused", profile))
+        cells.append(Cell("main", row, recipe, schedule, "easy", "non_paused", "orin", "measured"))
+    cells.append(Cell("ablation", "w/o motion", "tidal_nomotion", "tidal", "easy"))
+    cells.append(Cell("ablation", "Base + Motion", "baseline_motion", "open_loop", "easy"))
+    for refresh in preset.lifespan:
+        if refresh != 16:
+            cells.append(Cell("lifespan", "TIDAL", "tidal", "tidal", "static", refresh=refresh))
+    for tier in preset.tiers:
+        cells.append(Cell("onestep", "TIDAL model", "tidal", "tidal", tier, flow_steps=4))
+        cells.append(Cell("onestep", "Baseline model", "baseline", "open_loop", tier, flow_steps=1))
+    return cells
+
+
+# ---------------------------------------------------------------------------------------------- stages
+
+
+def run(cmd: list[str], log: Path) -> None:
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with open(log, "w") as f:
+        proc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT)
+    if proc.returncode != 0:
+        tail = log.read_text()[-3000:]
+        raise RuntimeError(f"{' '.join(cmd[:3])} ... exited {proc.returncode}; log {log}:\n{tail}")
+
+
+def collect(preset: Preset, out: Path) -> None:
+    for tier in tqdm(preset.tiers, desc="collect"):
+        run([sys.executable, "-m", "gym_intercept.collect", "--task", tier, "--episodes", str(preset.episodes),
+             "--root", str(out / "data" / tier), "--image-size", str(preset.image_size)],
+            out / "logs" / f"collect_{tier}.log")
+
+
+def motion_weights(preset: Preset, out: Path, tier: str) -> Path:
+    return out / "motion" / f"{tier}.safetensors"
+
+
+def pretrain_motion(preset: Preset, out: Path) -> None:
+    if preset.motion_source != "predicted":
+        return
+    for tier in tqdm(preset.train_tiers, desc="motion"):
+        weights = motion_weights(preset, out, tier)
+        if not weights.exists():
+            run([sys.executable, "-m", "lerobot_policy_tidal.motion", "--dataset-root", str(out / "data" / tier),
+                 "--out", str(weights), "--steps", str(preset.motion_steps),
+                 "--image-size", str(preset.image_size)], out / "logs" / f"motion_{tier}.log")
+
+
+def checkpoint(out: Path, recipe: str, tier: str, seed: int) -> Path:
+    return out / "train" / f"{recipe}-{tier}-seed{seed}" / "checkpoints" / "last" / "pretrained_model"
+
+
+def train(preset: Preset, out: Path) -> None:
+    jobs = [(r, t, s) for r in RECIPES for t in preset.train_tiers for s in preset.seeds]
+    for recipe, tier, seed in tqdm(jobs, desc="train"):
+        ckpt = checkpoint(out, recipe, tier, seed)
+        if ckpt.exists():
+            continue
+        run_dir = ckpt.parents[2]
+        shutil.rmtree(run_dir, ignore_errors=True)  # an interrupted run restarts: lerobot refuses a used dir
+        flags, with_motion = RECIPES[recipe]
+        motion = []
+        if with_motion:
+            motion = [f"--policy.motion_source={preset.motion_source}"]
+            if preset.motion_source == "predicted":
+                motion.append(f"--policy.motion_pretrained_path={motion_weights(preset, out, tier)}")
+        run([str(BIN / "lerobot-train"), "--policy.type=tidal", *flags, *motion,
+             f"--dataset.repo_id=local/intercept_{tier}", f"--dataset.root={out / 'data' / tier}",
+             f"--steps={preset.steps}", f"--batch_size={preset.batch_size}", "--num_workers=1",
+             f"--save_freq={preset.steps}", f"--log_freq={max(1, preset.steps // 10)}", f"--seed={seed}",
+             "--policy.device=cpu", "--policy.push_to_hub=false", "--wandb.enable=false",
+             f"--output_dir={run_dir}"], out / "logs" / f"train_{recipe}-{tier}-seed{seed}.log")
+
+
+def eval_dir(out: Path, cell: Cell, seed: int) -> Path:
+    return out / "eval" / cell.name / f"seed{seed}"
+
+
+def eval_argv(preset: Preset, out: Path, cell: Cell, seed: int) -> list[str]:
+    tier = cell.tier if cell.tier in preset.train_tiers else preset.train_tiers[0]
+    argv = [
+        f"--policy.path={checkpoint(out, cell.recipe, tier, seed)}", "--policy.device=cpu",
+        f"--policy.schedule={cell.schedule}", f"--policy.intent_refresh_steps={cell.refresh}",
+        "--env.type=intercept", f"--env.task={cell.tier}", f"--env.image_size={preset.image_size}",
+        f"--env.protocol={cell.protocol}", f"--env.latency_source={cell.source}",
+        f"--env.latency_profile={cell.profile}", f"--env.schedule={cell.schedule}",
+        f"--env.intent_refresh_steps={cell.refresh}",
+        f"--eval.n_episodes={preset.eval_episodes}", f"--eval.batch_size={preset.eval_batch}",
+        "--seed=1000",  # the same episodes for every cell and seed: paired comparisons
+        f"--output_dir={eval_dir(out, cell, seed)}",
+    ]
+    if cell.flow_steps is not None:
+        argv += [f"--policy.num_flow_steps={cell.flow_steps}", f"--env.flow_steps={cell.flow_steps}"]
+    if preset.episode_length is not None:
+        argv.append(f"--env.episode_length={preset.episode_length}")
+    return argv
+
+
+def evaluate(preset: Preset, out: Path) -> None:
+    """All cells in one process through lerobot-eval's own entry point (no per-cell start-up cost)."""
+    todo = [(c, s) for c in cells_for(preset) for s in preset.seeds
+            if not (eval_dir(out, c, s) / "eval_info.json").exists()]
+    if not todo:
+        return
+    spec = out / "logs" / "eval_todo.json"
+    spec.parent.mkdir(parents=True, exist_ok=True)
+    spec.write_text(json.dumps([eval_argv(preset, out, c, s) for c, s in todo]))
+    run([sys.executable, str(Path(__file__).resolve()), "_eval_worker", str(spec)], out / "logs" / "eval.log")
+
+
+def _eval_worker(spec: Path) -> None:
+    from lerobot.scripts import lerobot_eval
+
+    for argv in tqdm(json.loads(spec.read_text()), desc="eval"):
+        target = Path(next(a.split("=", 1)[1] for a in argv if a.startswith("--output_dir=")))
+        shutil.rmtree(target, ignore_errors=True)  # a cell interrupted midway is redone whole
+        sys.argv = ["lerobot-eval", *argv]
+        lerobot_eval.main()
+
+
+def latency(preset: Preset, out: Path) -> None:
+    target = out / "latency.md"
+    if not target.exists():
+        run([sys.executable, str(EXAMPLES / "bench_latency.py"), "--image-size", str(preset.image_size),
+             "--repeats", "50", "--episodes", "5"], out / "logs" / "latency.log")
+        text = (out / "logs" / "latency.log").read_text()
+        target.write_text(text[text.index("TIDAL default model"):])  # drop import-time warnings
+
+
+# ---------------------------------------------------------------------------------------------- report
+
+
+def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95 % Wilson score interval of a success rate."""
+    if n == 0:
+        return 0.0, 1.0
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def cell_result(preset: Preset, out: Path, cell: Cell) -> dict:
+    per_seed = []
+    for seed in preset.seeds:
+        info = json.loads((eval_dir(out, cell, seed) / "eval_info.json").read_text())
+        episodes = info["per_task"][0]["metrics"]["successes"] if "per_task" in info and info["per_task"] else None
+        overall = info["overall"]
+        n = overall["n_episodes"]
+        wins = round(overall["pc_success"] * n / 100) if episodes is None else int(sum(episodes))
+        per_seed.append({"seed": seed, "successes": wins, "episodes": n})
+    wins, n = sum(s["successes"] for s in per_seed), sum(s["episodes"] for s in per_seed)
+    low, high = wilson(wins, n)
+    return {**asdict(cell), "name": cell.name, "successes": wins, "episodes": n, "rate": wins / n,
+            "ci95": [low, high], "per_seed": per_seed}
+
+
+def fmt(result: dict | None) -> str:
+    if result is None:
+        return "–"
+    return f"{result['rate']:.2f} [{result['ci95'][0]:.2f}, {result['ci95'][1]:.2f}] (n={result['episodes']})"
+
+
+def report(preset: Preset, out: Path, preset_name: str, wall_s: float | None) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    results = [cell_result(preset, out, c) for c in cells_for(preset)]
+    by = {r["name"]: r for r in results}
+
+    def get(**kw) -> dict | None:
+        name = Cell(**{"table": "", "row": "", **kw}).name
+        return by.get(name)
+
+    source = preset.motion_source
+    md = [f"# TIDAL reproduction — preset `{preset_name}`", "",
+          f"Motion cue: **{source}**. Models trained on {', '.join(preset.train_tiers)} data "
+          f"({preset.episodes} oracle episodes per tier, {preset.steps} steps, seeds {list(preset.seeds)}); "
+          f"each cell pools {preset.eval_episodes} episodes x {len(preset.seeds)} seeds (same episode seeds in "
+          "every cell). Rates with 95 % Wilson intervals and the number of episodes behind them.", ""]
+
+    md += ["## Table I — latency", "", "Declared profiles (what the non-paused env charges per call, 20 ms steps):", "",
+           "| profile | schedule | T_inf (ms) | T_exec (ms) | T_cycle (ms) | update rate |", "|---|---|---|---|---|---|"]
+    for profile, ms in DECLARED_PROFILES.items():
+        for schedule, t_inf, execute in (("open_loop", ms["full"], 16), ("replan", ms["full"], 4),
+                                         ("tidal (avg)", (ms["macro"] + 3 * ms["micro"]) / 4, 4),
+                                         ("tidal (micro)", ms["micro"], 4)):
+            cycle = t_inf + execute * 20
+            md.append(f"| {profile} | {schedule} | {t_inf:.0f} | {execute * 20} | {cycle:.0f} | {1000 / cycle:.1f} Hz |")
+    md += ["", "Measured on this machine (`examples/bench_latency.py`):", "", (out / "latency.md").read_text(), ""]
+
+    md += ["## Table II — success rate", "",
+           "| method | static paused | easy paused | easy non-paused (orin) | easy non-paused (heavy) | "
+           "easy non-paused (measured) | hard paused |", "|---|---|---|---|---|---|---|"]
+    for row, recipe, schedule in (("Open-loop baseline", "baseline", "open_loop"),
+                                  ("Compute-heavy replan", "baseline_motion", "replan"), ("TIDAL", "tidal", "tidal")):
+        cols = [get(recipe=recipe, schedule=schedule, tier="static"), get(recipe=recipe, schedule=schedule, tier="easy"),
+                get(recipe=recipe, schedule=schedule, tier="easy", protocol="non_paused"),
+                get(recipe=recipe, schedule=schedule, tier="easy", protocol="non_paused", profile="heavy"),
+                get(recipe=recipe, schedule=schedule, tier="easy", protocol="non_paused", source="measured"),
+                get(recipe=recipe, schedule=schedule, tier="hard")]
+        md.append(f"| {row} | " + " | ".join(fmt(c) for c in cols) + " |")
+
+    md += ["", "## Table III — ablations (easy, paused)", "", "| configuration | micro loop | motion | success |",
+           "|---|---|---|---|"]
+    for row, micro, motion, r in (
+        ("Baseline", "no", "no", get(recipe="baseline", schedule="open_loop", tier="easy")),
+        ("w/o motion", "yes", "no", get(recipe="tidal_nomotion", schedule="tidal", tier="easy")),
+        ("Base + Motion", "no", "yes", get(recipe="baseline_motion", schedule="open_loop", tier="easy")),
+        ("TIDAL (full)", "yes", "yes", get(recipe="tidal", schedule="tidal", tier="easy")),
+    ):
+        md.append(f"| {row} | {micro} | {motion} | {fmt(r)} |")
+
+    md += ["", "## One-step generator accuracy (paused; success with 1 vs 4 Euler steps)", "",
+           "| model | tier | 1 step | 4 steps |", "|---|---|---|---|"]
+    for tier in preset.tiers:
+        md.append(f"| TIDAL | {tier} | {fmt(get(recipe='tidal', schedule='tidal', tier=tier))} | "
+                  f"{fmt(get(recipe='tidal', schedule='tidal', tier=tier, flow_steps=4))} |")
+        md.append(f"| Baseline | {tier} | {fmt(get(recipe='baseline', schedule='open_loop', tier=tier, flow_steps=1))} | "
+                  f"{fmt(get(recipe='baseline', schedule='open_loop', tier=tier))} |")
+
+    lifespan = [(r, get(recipe="tidal", schedule="tidal", tier="static", refresh=r)) for r in preset.lifespan]
+    md += ["", "## Fig. 3 — intent lifespan (TIDAL, static, paused)", "", "| refresh steps | success |", "|---|---|"]
+    md += [f"| {r} | {fmt(c)} |" for r, c in lifespan]
+    md += ["", "![lifespan](lifespan.png) ![latency](latency.png)", ""]
+    if wall_s is not None:
+        md += [f"Wall time of this run: {wall_s / 60:.1f} min (all stages that ran in it)."]
+
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    xs = [r for r, _ in lifespan]
+    ys = [c["rate"] for _, c in lifespan]
+    ax.errorbar(xs, ys, yerr=[[y - c["ci95"][0] for y, (_, c) in zip(ys, lifespan)],
+                              [c["ci95"][1] - y for y, (_, c) in zip(ys, lifespan)]], marker="o", capsize=3)
+    ax.axvline(16, color="gray", ls="--", lw=1, label="native chunk H = 16")
+    ax.set(xlabel="control steps per intent refresh", ylabel="success rate", ylim=(0, 1),
+           title=f"Intent lifespan (static, paused, {source} motion)")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out / "lifespan.png", dpi=120)
+
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    for row, recipe, schedule in (("open-loop", "baseline", "open_loop"), ("replan", "baseline_motion", "replan"),
+                                  ("TIDAL", "tidal", "tidal")):
+        pts = [(0, get(recipe=recipe, schedule=schedule, tier="easy"))]
+        pts += [(ms["full"], get(recipe=recipe, schedule=schedule, tier="easy", protocol="non_paused", profile=p))
+                for p, ms in DECLARED_PROFILES.items()]
+        ax.plot([x for x, _ in pts], [c["rate"] for _, c in pts], marker="o", label=row)
+    ax.set(xlabel="declared full-inference latency (ms; 0 = paused)", ylabel="success rate", ylim=(0, 1),
+           title="Dynamic (easy): success vs latency")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out / "latency.png", dpi=120)
+    plt.close("all")
+
+    (out / "results.json").write_text(json.dumps({"preset": preset_name, "preset_config": asdict(preset),
+                                                  "cells": results}, indent=2))
+    (out / "tables.md").write_text("\n".join(md) + "\n")
+
+
+def main() -> None:
+    if len(sys.argv) == 3 and sys.argv[1] == "_eval_worker":
+        return _eval_worker(Path(sys.argv[2]))
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--preset", choices=sorted(PRESETS), default="quick")
+    parser.add_argument("--out", type=Path, default=None, help="default: results/<preset>")
+    parser.add_argument("--stages", default=",".join(STAGES), help=f"comma-separated subset of {','.join(STAGES)}")
+    args = parser.parse_args()
+    stages = args.stages.split(",")
+    unknown = set(stages) - set(STAGES)
+    if unknown:
+        parser.error(f"--stages: unknown {sorted(unknown)}; choose from {list(STAGES)}")
+    preset = PRESETS[args.preset]
+    out = (args.out or Path("results") / args.preset).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    os.environ.setdefault("WANDB_MODE", "disabled")
+    os.environ.setdefault("MUJOCO_GL", "egl")
+
+    start = time.time()
+    steps = {"collect": collect, "motion": pretrain_motion, "train": train, "eval": evaluate, "latency": latency}
+    for stage in STAGES[:-1]:
+        if stage in stages:
+            steps[stage](preset, out)
+    if "report" in stages:
+        report(preset, out, args.preset, time.time() - start)
+        print((out / "tables.md").read_text())
+
+
+if __name__ == "__main__":
+    main()

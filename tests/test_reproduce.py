@@ -1,0 +1,57 @@
+"""The `tiny` preset of examples/reproduce.py end to end, and its resumable layout."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPRODUCE = Path(__file__).resolve().parents[1] / "examples" / "reproduce.py"
+sys.path.insert(0, str(REPRODUCE.parent))
+from reproduce import PRESETS, cells_for  # noqa: E402
+
+
+def reproduce(out: Path, *extra: str) -> str:
+    proc = subprocess.run([sys.executable, str(REPRODUCE), "--preset", "tiny", "--out", str(out), *extra],
+                          capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-6000:]
+    return proc.stdout
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("reproduce") / "tiny"
+    reproduce(out, "--stages", "collect,train")  # a run interrupted after training ...
+    trained = {p: p.stat().st_mtime_ns for p in (out / "train").rglob("model.safetensors")}
+    reproduce(out)  # ... is resumed by the full command
+    return out, trained
+
+
+def test_every_table_and_plot_with_valid_rates_and_claimed_counts(tiny_run):
+    out, _ = tiny_run
+    preset = PRESETS["tiny"]
+    for name in ("tables.md", "results.json", "lifespan.png", "latency.png", "latency.md"):
+        assert (out / name).stat().st_size > 0, name
+    results = json.loads((out / "results.json").read_text())
+    assert len(results["cells"]) == len(cells_for(preset))
+    for cell in results["cells"]:
+        assert 0.0 <= cell["rate"] <= 1.0 and 0.0 <= cell["ci95"][0] <= cell["rate"] <= cell["ci95"][1] <= 1.0
+        assert cell["episodes"] == preset.eval_episodes * len(preset.seeds)
+        assert [s["episodes"] for s in cell["per_seed"]] == [preset.eval_episodes] * len(preset.seeds)
+    tables = (out / "tables.md").read_text()
+    for heading in ("Table I", "Table II", "Table III", "One-step generator", "Fig. 3"):
+        assert heading in tables
+    assert "| orin | open_loop | 93 | 320 | 413 | 2.4 Hz |" in tables  # the paper's Table I baseline row
+    assert f"(n={preset.eval_episodes * len(preset.seeds)})" in tables
+
+
+def test_rerun_resumes_without_redoing_finished_stages(tiny_run):
+    out, trained = tiny_run
+    # The resumed run did not retrain the models written before the "interruption".
+    assert trained and all(p.stat().st_mtime_ns == t for p, t in trained.items())
+    evals = {p: p.stat().st_mtime_ns for p in (out / "eval").rglob("eval_info.json")}
+    assert len(evals) == len(cells_for(PRESETS["tiny"]))
+    reproduce(out)
+    assert all(p.stat().st_mtime_ns == t for p, t in evals.items())
+    assert all(p.stat().st_mtime_ns == t for p, t in trained.items())
