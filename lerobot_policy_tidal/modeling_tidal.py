@@ -83,7 +83,7 @@ class TidalPolicy(PreTrainedPolicy):
         motion = MotionPredictor(config.motion_dim, config.motion_image_size, len(config.privileged_motion_indices))
         if config.motion_pretrained_path:
             load_motion_weights(motion, config.motion_pretrained_path)
-            motion.requires_grad_(config.motion_trainable)
+        motion.requires_grad_(config.train_motion)
         return motion
 
     # State fusion (Eq. 5): s~ = concat(s_prop, (1 - c) m), m from φ_motion or the privileged target state.
@@ -185,12 +185,15 @@ class TidalPolicy(PreTrainedPolicy):
 
     def _save_pretrained(self, save_directory, state_dict=None) -> None:
         # φ_motion's weights are part of model.safetensors: the saved config must not point at the
-        # pretraining file, which a machine loading this checkpoint (e.g. from the Hub) does not have.
-        source, self.config.motion_pretrained_path = self.config.motion_pretrained_path, None
+        # pretraining file, which a machine loading this checkpoint (e.g. from the Hub) does not have,
+        # and states explicitly whether φ_motion stays frozen.
+        cfg = self.config
+        saved = cfg.motion_pretrained_path, cfg.motion_trainable
+        cfg.motion_pretrained_path, cfg.motion_trainable = None, cfg.train_motion
         try:
             super()._save_pretrained(save_directory, state_dict)
         finally:
-            self.config.motion_pretrained_path = source
+            cfg.motion_pretrained_path, cfg.motion_trainable = saved
 
     @property
     def call_counts(self) -> CallCounts:

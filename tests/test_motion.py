@@ -112,3 +112,40 @@ def test_motion_none_keeps_state_only():
     policy = make_policy("none")
     assert policy.motion is None and policy.fused_state_dim == STATE
     assert make_policy("predicted").fused_state_dim == STATE + 64
+
+
+def test_pretraining_beats_the_zero_motion_baseline_on_held_out_episodes(tmp_path, intercept_dataset):
+    from safetensors.torch import load_file
+
+    from lerobot_policy_tidal import motion
+
+    out = tmp_path / "motion.safetensors"
+    report = motion.main(["--dataset-root", str(intercept_dataset), "--out", str(out), "--steps", "100",
+                          "--batch-size", "32", "--image-size", "32", "--val-fraction", "0.5"])
+    assert report["val_episodes"] == 1 and report["val_frames"] > 100
+    assert report["motion_predictor"] < 0.7 * report["zero_motion"], report
+    weights = load_file(str(out))
+    net = MotionPredictor(64, 32)
+    net.load_state_dict(weights)  # the file is what TidalConfig.motion_pretrained_path loads
+    assert (tmp_path / "motion.json").exists()
+
+
+def test_policy_loads_pretrained_motion_weights_frozen(tmp_path):
+    from safetensors.torch import save_file
+
+    net = MotionPredictor(64, 64)
+    save_file(net.state_dict(), str(tmp_path / "m.safetensors"))
+    cfg = TidalConfig(device="cpu", motion_source="predicted", motion_pretrained_path=str(tmp_path / "m.safetensors"),
+                      input_features=features(), output_features={"action": PolicyFeature(FeatureType.ACTION, (4,))})
+    policy = TidalPolicy(cfg)
+    assert torch.equal(policy.motion.proj.weight, net.proj.weight)
+    assert not any(p.requires_grad for p in policy.motion.parameters())
+    policy.save_pretrained(tmp_path / "ckpt")  # self-contained: the config no longer points at the file
+    assert '"motion_pretrained_path": null' in (tmp_path / "ckpt" / "config.json").read_text()
+    (tmp_path / "m.safetensors").unlink()
+    reloaded = TidalPolicy.from_pretrained(tmp_path / "ckpt")
+    assert torch.equal(reloaded.motion.proj.weight, net.proj.weight)
+    assert not any(p.requires_grad for p in reloaded.motion.parameters())  # still frozen after the round trip
+    with pytest.raises(FileNotFoundError, match="motion_pretrained_path='/nonexistent.safetensors' does not exist"):
+        TidalPolicy(TidalConfig(device="cpu", motion_source="predicted", motion_pretrained_path="/nonexistent.safetensors",
+                                input_features=features(), output_features={"action": PolicyFeature(FeatureType.ACTION, (4,))}))
