@@ -8,6 +8,7 @@ The action head `FlowActionHead` is a small DiT over the H action tokens.
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import torch
 import torch.nn.functional as F  # noqa: N812
@@ -194,6 +195,27 @@ class TidalPolicy(PreTrainedPolicy):
             super()._save_pretrained(save_directory, state_dict)
         finally:
             cfg.motion_pretrained_path, cfg.motion_trainable = saved
+        # A `transformers` backbone's weights are in model.safetensors too; its config, tokenizer and image
+        # processor go to <dir>/backbone/, so the checkpoint loads where `backbone_path` does not exist.
+        save_assets = getattr(self.backbone, "save_assets", None)
+        if save_assets is not None:
+            save_assets(Path(save_directory) / "backbone")
+
+    @classmethod
+    def from_pretrained(cls, pretrained_name_or_path, **kwargs):
+        # model.safetensors holds every weight, the intent backbone's included: a `transformers` backbone is
+        # then built from its config alone (from <checkpoint>/backbone/, else from backbone_path).
+        from lerobot_policy_tidal.hf_backbone import weights_from_tidal_checkpoint
+
+        with weights_from_tidal_checkpoint(pretrained_name_or_path, revision=kwargs.get("revision")):
+            return super().from_pretrained(pretrained_name_or_path, **kwargs)
+
+    def generate_model_card(self, dataset_repo_id, model_type, license, tags, cfg=None, dataset_meta=None):
+        # Called by push_model_to_hub: a card naming the schedule, H/N/K, the backbone and the dataset,
+        # validated against HF_ENDPOINT (lerobot's default card validates against a hard-coded huggingface.co).
+        from lerobot_policy_tidal.hub import generate_model_card
+
+        return generate_model_card(self, dataset_repo_id, model_type, license, tags, cfg=cfg, dataset_meta=dataset_meta)
 
     @property
     def call_counts(self) -> CallCounts:
