@@ -1,9 +1,10 @@
 """The README demo: oracle data -> `lerobot-train --policy.type=tidal` -> `lerobot-eval`, paused and non-paused.
 
 Every stage runs LeRobot's own CLIs (or our collector) as a subprocess and is skipped when its output
-exists, so an interrupted demo resumes. Sized for a 2-core CPU (about ten minutes).
+exists, so an interrupted demo resumes. Sized to show the chain on a 2-core CPU in a few minutes, not to
+train a good policy (see README "Reproducing the paper's tables" for what that costs).
 
-    python examples/demo.py [--out outputs/demo] [--episodes 40] [--steps 1500] [--eval-episodes 10]
+    python examples/demo.py [--out outputs/demo] [--episodes 30] [--steps 500] [--eval-episodes 6]
 """
 
 from __future__ import annotations
@@ -26,9 +27,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, default=Path("outputs/demo"))
     parser.add_argument("--task", default="easy", choices=["static", "easy", "hard"])
-    parser.add_argument("--episodes", type=int, default=40, help="oracle episodes to collect")
-    parser.add_argument("--steps", type=int, default=1500, help="training steps")
-    parser.add_argument("--eval-episodes", type=int, default=10)
+    parser.add_argument("--episodes", type=int, default=30, help="oracle episodes to collect")
+    parser.add_argument("--steps", type=int, default=500, help="training steps")
+    parser.add_argument("--eval-episodes", type=int, default=6)
     args = parser.parse_args()
     out = args.out.resolve()
     data, train = out / "data", out / "train"
@@ -41,7 +42,7 @@ def main() -> None:
     if not ckpt.exists():
         run([str(BIN / "lerobot-train"), "--policy.type=tidal", "--policy.motion_source=privileged",
              f"--dataset.repo_id=local/intercept_{args.task}", f"--dataset.root={data}",
-             f"--steps={args.steps}", "--batch_size=32", "--num_workers=1", f"--save_freq={args.steps}",
+             f"--steps={args.steps}", "--batch_size=16", "--num_workers=1", f"--save_freq={args.steps}",
              "--log_freq=100", "--policy.device=cpu", "--policy.push_to_hub=false", "--wandb.enable=false",
              f"--output_dir={train}"])
 
