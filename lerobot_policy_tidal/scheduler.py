@@ -119,7 +119,6 @@ class InterleavedScheduler:
         self.intent = None
         self.queue: deque = deque()
         self.counts = CallCounts()
-        self.last_plan: StepPlan | None = None
 
     def plan(self, step: int) -> StepPlan:
         return self._plans[step % len(self._plans)]
@@ -135,6 +134,5 @@ class InterleavedScheduler:
             self.counts.chunks += 1
             # Execute the chunk's prefix, discard the tail (Alg. 1 line 15).
             self.queue = deque(chunk[:, i] for i in range(plan.execute))
-        self.last_plan = plan
         self.counts.steps += 1
         return self.queue.popleft()
