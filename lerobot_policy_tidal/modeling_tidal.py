@@ -97,6 +97,13 @@ class TidalPolicy(PreTrainedPolicy):
         if cfg.motion_source == "none":
             return obs[OBS_STATE]  # (B, D_s)
         if cfg.motion_source == "privileged":
+            if OBS_ENV_STATE not in obs:
+                raise KeyError(
+                    "motion_source='privileged' reads `observation.environment_state`, which this env/batch does "
+                    f"not provide (keys: {sorted(k for k in obs if isinstance(k, str))}); evaluate on an env that "
+                    "exposes `environment_state` (gym_intercept does) or use a model trained with motion_source="
+                    "'predicted' or 'none'."
+                )
             motion = obs[OBS_ENV_STATE][:, self.privileged_index]
         else:
             current = obs[cfg.motion_camera_key]

@@ -103,6 +103,14 @@ def test_privileged_source_refused_without_environment_state():
         make_policy("privileged", env_state=False)
 
 
+def test_privileged_source_refused_on_an_env_without_environment_state():
+    policy = make_policy("privileged")
+    o = obs(1)
+    del o["observation.environment_state"]
+    with pytest.raises(KeyError, match="which this env/batch does not provide"):
+        policy.select_action(o)
+
+
 def test_missing_contact_key_is_refused_with_the_fix():
     with pytest.raises(ValueError, match="contact_key='observation.contact' is not among the input features"):
         make_policy("predicted", contact=False)
