@@ -263,11 +263,8 @@ def cell_result(preset: Preset, out: Path, cell: Cell) -> dict:
     per_seed = []
     for seed in preset.seeds:
         info = json.loads((eval_dir(out, cell, seed) / "eval_info.json").read_text())
-        episodes = info["per_task"][0]["metrics"]["successes"] if "per_task" in info and info["per_task"] else None
-        overall = info["overall"]
-        n = overall["n_episodes"]
-        wins = round(overall["pc_success"] * n / 100) if episodes is None else int(sum(episodes))
-        per_seed.append({"seed": seed, "successes": wins, "episodes": n})
+        successes = [ok for task in info["per_task"] for ok in task["metrics"]["successes"]]
+        per_seed.append({"seed": seed, "successes": int(sum(successes)), "episodes": len(successes)})
     wins, n = sum(s["successes"] for s in per_seed), sum(s["episodes"] for s in per_seed)
     low, high = wilson(wins, n)
     return {**asdict(cell), "name": cell.name, "successes": wins, "episodes": n, "rate": wins / n,

@@ -48,13 +48,16 @@ def horizon_weights(
     return w
 
 
-def flow_matching_loss(v_pred: Tensor, x0: Tensor, x1: Tensor, weights: Tensor) -> Tensor:
+def flow_matching_loss(v_pred: Tensor, x0: Tensor, x1: Tensor, weights: Tensor, per_sample: bool = False) -> Tensor:
     """Weighted mean of ||v - (x1 - x0)||^2 over action dims; `weights` (B, H) already holds the pad mask.
 
-    Normalised by the total weight so that padded steps neither count nor dilute the loss.
+    Normalised by the total weight so that padded steps neither count nor dilute the loss. With
+    `per_sample`, one such mean per sample, (B,), for lerobot's `reduction="none"`.
     """
-    per_step = (v_pred - (x1 - x0)).pow(2).mean(dim=-1)  # (B, H)
-    return (per_step * weights).sum() / weights.sum().clamp_min(1e-8)
+    per_step = (v_pred - (x1 - x0)).pow(2).mean(dim=-1) * weights  # (B, H)
+    if per_sample:
+        return per_step.sum(-1) / weights.sum(-1).clamp_min(1e-8)
+    return per_step.sum() / weights.sum().clamp_min(1e-8)
 
 
 def euler_integrate(velocity: VelocityField, x0: Tensor, num_steps: int) -> Tensor:

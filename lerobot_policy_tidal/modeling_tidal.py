@@ -158,8 +158,7 @@ class TidalPolicy(PreTrainedPolicy):
         weights = self.loss_weights[None] * sample.valid  # (B, H): horizon weights, zero on padding
         info = {"stage_mean": stage.float().mean().item(), "tau_mean": tau.mean().item()}
         if reduction == "none":
-            per_step = (v - (x1 - x0)).pow(2).mean(-1)
-            return (per_step * weights).sum(-1) / weights.sum(-1).clamp_min(1e-8), info
+            return flow_matching_loss(v, x0, x1, weights, per_sample=True), info
         loss = flow_matching_loss(v, x0, x1, weights)
         info["loss"] = loss.item()
         return loss, info
