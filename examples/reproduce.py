@@ -21,13 +21,17 @@ import shutil
 import subprocess
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
+from functools import partial
 from pathlib import Path
+
+import torch
 
 from tqdm import tqdm
 
 BIN = Path(sys.executable).parent
 EXAMPLES = Path(__file__).resolve().parent
+EPISODE_SEED = 1000  # lerobot-eval --seed of training seed 0; seed s evaluates from EPISODE_SEED + 1000 s
 STAGES = ("collect", "motion", "train", "eval", "latency", "report")
 
 # The paper's declared Jetson-Orin profile (Table I) and a heavier backbone, as in gym_intercept.protocol.
@@ -49,6 +53,13 @@ RECIPES = {
 }
 
 
+# The quick preset's model: 0.4 M parameters, and a higher learning rate for its short schedule (1,500
+# steps of 32 samples: lr 1e-3 reached loss 0.034 where 3e-4 reached 0.141; easy paused success 14/20 vs 4/20).
+QUICK_MODEL = ("--policy.backbone_dim=64", "--policy.backbone_layers=2", "--policy.dim_model=64",
+               "--policy.n_head_layers=2", "--policy.dim_feedforward=192", "--policy.optimizer_lr=1e-3",
+               "--policy.scheduler_warmup_steps=100")
+
+
 @dataclass(frozen=True)
 class Preset:
     tiers: tuple[str, ...]  # tiers collected and evaluated
@@ -64,17 +75,24 @@ class Preset:
     lifespan: tuple[int, ...]  # intent_refresh_steps of the Fig. 3 sweep
     image_size: int = 64
     episode_length: int | None = None  # eval budget in simulated steps; None = the tier's (300/400/400)
+    model: tuple[str, ...] = ()  # extra --policy.* flags (model size); () = TidalConfig's defaults
+    num_workers: int = 1  # lerobot-train data-loader workers
+    eval_workers: int = 1  # parallel lerobot-eval processes; with eval_batch=1 each steps its env itself
 
 
 PRESETS = {
     # CI: every stage, table and plot, at a size that says nothing about the method.
     "tiny": Preset(tiers=("static", "easy", "hard"), train_tiers=("easy",), episodes=2, steps=10, batch_size=8,
                    seeds=(0,), eval_episodes=1, eval_batch=1, motion_source="privileged", motion_steps=0,
-                   lifespan=(16, 32, 48), image_size=32, episode_length=40),
+                   lifespan=(16, 32, 48), image_size=32, episode_length=40, eval_workers=2),
     # CPU, 2 cores: the privileged motion cue (findings.md: image-only policies do not learn here).
+    # Sized to 60 min on 2 cores (README "Results" has the measured wall time): 12 trainings (4 recipes x
+    # 3 seeds) at lerobot's ~8 ms per misaligned sample of data loading leave ~3 min per model, hence
+    # 32 px frames, a 0.4 M parameter model and 1,500 steps of 24 samples.
     "quick": Preset(tiers=("static", "easy", "hard"), train_tiers=("easy",), episodes=100, steps=1500,
-                    batch_size=32, seeds=(0, 1, 2), eval_episodes=34, eval_batch=2,
-                    motion_source="privileged", motion_steps=0, lifespan=(16, 24, 32, 40, 48)),
+                    batch_size=24, seeds=(0, 1, 2), eval_episodes=34, eval_batch=1,
+                    motion_source="privileged", motion_steps=0, lifespan=(16, 24, 32, 40, 48), image_size=32,
+                    model=QUICK_MODEL, num_workers=2, eval_workers=2),
     # GPU machine: paper-sized data and the predicted motion cue.
     "full": Preset(tiers=("static", "easy", "hard"), train_tiers=("static", "easy", "hard"), episodes=2000,
                    steps=60_000, batch_size=64, seeds=(0, 1, 2), eval_episodes=100, eval_batch=8,
@@ -134,17 +152,40 @@ def cells_for(preset: Preset) -> list[Cell]:
 # ---------------------------------------------------------------------------------------------- stages
 
 
-def run(cmd: list[str], log: Path) -> None:
+def run(cmd: list[str], log: Path, threads: int | None = None) -> None:
+    proc = start(cmd, log, threads)
+    proc.wait()
+    check(proc, cmd, log)
+
+
+def start(cmd: list[str], log: Path, threads: int | None = None) -> subprocess.Popen:
+    """Start `cmd` with its output in `log`; `threads` pins torch's intra-op threads (OMP_NUM_THREADS)."""
     log.parent.mkdir(parents=True, exist_ok=True)
+    env = dict(os.environ)
+    if threads is not None:
+        env["OMP_NUM_THREADS"] = str(threads)
     with open(log, "w") as f:
-        proc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT)
+        return subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=env)
+
+
+def check(proc: subprocess.Popen, cmd: list[str], log: Path) -> None:
     if proc.returncode != 0:
         tail = log.read_text()[-3000:]
         raise RuntimeError(f"{' '.join(cmd[:3])} ... exited {proc.returncode}; log {log}:\n{tail}")
 
 
+def spare_cores(busy: int) -> int:
+    """Intra-op threads for a torch process that shares the cores with `busy` other busy processes.
+
+    On 2 cores, torch's default 2 threads next to 2 data-loader workers made lerobot-train's update 2.6x
+    slower (updt_s 0.29 vs 0.11 s for the quick model): oversubscribed threads wait on each other.
+    """
+    return max(1, (os.cpu_count() or 1) - busy)
+
+
 def collect(preset: Preset, out: Path) -> None:
-    for tier in tqdm(preset.tiers, desc="collect"):
+    # The tiers the models train on; the other tiers are evaluation-only (quick: trained on easy).
+    for tier in tqdm(preset.train_tiers, desc="collect"):
         run([sys.executable, "-m", "gym_intercept.collect", "--task", tier, "--episodes", str(preset.episodes),
              "--root", str(out / "data" / tier), "--image-size", str(preset.image_size)],
             out / "logs" / f"collect_{tier}.log")
@@ -169,7 +210,7 @@ def checkpoint(out: Path, recipe: str, tier: str, seed: int) -> Path:
     return out / "train" / f"{recipe}-{tier}-seed{seed}" / "checkpoints" / "last" / "pretrained_model"
 
 
-def train(preset: Preset, out: Path) -> None:
+def train(preset: Preset, out: Path, device: str) -> None:
     jobs = [(r, t, s) for r in RECIPES for t in preset.train_tiers for s in preset.seeds]
     for recipe, tier, seed in tqdm(jobs, desc="train"):
         ckpt = checkpoint(out, recipe, tier, seed)
@@ -183,29 +224,31 @@ def train(preset: Preset, out: Path) -> None:
             motion = [f"--policy.motion_source={preset.motion_source}"]
             if preset.motion_source == "predicted":
                 motion.append(f"--policy.motion_pretrained_path={motion_weights(preset, out, tier)}")
-        run([str(BIN / "lerobot-train"), "--policy.type=tidal", *flags, *motion,
+        run([str(BIN / "lerobot-train"), "--policy.type=tidal", *preset.model, *flags, *motion,
              f"--dataset.repo_id=local/intercept_{tier}", f"--dataset.root={out / 'data' / tier}",
-             f"--steps={preset.steps}", f"--batch_size={preset.batch_size}", "--num_workers=1",
+             f"--steps={preset.steps}", f"--batch_size={preset.batch_size}", f"--num_workers={preset.num_workers}",
              f"--save_freq={preset.steps}", f"--log_freq={max(1, preset.steps // 10)}", f"--seed={seed}",
-             "--policy.device=cpu", "--policy.push_to_hub=false", "--wandb.enable=false",
-             f"--output_dir={run_dir}"], out / "logs" / f"train_{recipe}-{tier}-seed{seed}.log")
+             f"--policy.device={device}", "--policy.push_to_hub=false", "--wandb.enable=false",
+             f"--output_dir={run_dir}"], out / "logs" / f"train_{recipe}-{tier}-seed{seed}.log",
+            threads=spare_cores(preset.num_workers))
 
 
 def eval_dir(out: Path, cell: Cell, seed: int) -> Path:
     return out / "eval" / cell.name / f"seed{seed}"
 
 
-def eval_argv(preset: Preset, out: Path, cell: Cell, seed: int) -> list[str]:
+def eval_argv(preset: Preset, out: Path, cell: Cell, seed: int, device: str) -> list[str]:
     tier = cell.tier if cell.tier in preset.train_tiers else preset.train_tiers[0]
     argv = [
-        f"--policy.path={checkpoint(out, cell.recipe, tier, seed)}", "--policy.device=cpu",
+        f"--policy.path={checkpoint(out, cell.recipe, tier, seed)}", f"--policy.device={device}",
         f"--policy.schedule={cell.schedule}", f"--policy.intent_refresh_steps={cell.refresh}",
         "--env.type=intercept", f"--env.task={cell.tier}", f"--env.image_size={preset.image_size}",
         f"--env.protocol={cell.protocol}", f"--env.latency_source={cell.source}",
         f"--env.latency_profile={cell.profile}", f"--env.schedule={cell.schedule}",
         f"--env.intent_refresh_steps={cell.refresh}",
         f"--eval.n_episodes={preset.eval_episodes}", f"--eval.batch_size={preset.eval_batch}",
-        "--seed=1000",  # the same episodes for every cell and seed: paired comparisons
+        # Every cell sees the same episodes (paired comparisons); each training seed sees other ones.
+        f"--seed={EPISODE_SEED + 1000 * seed}",
         f"--output_dir={eval_dir(out, cell, seed)}",
     ]
     if cell.flow_steps is not None:
@@ -215,16 +258,28 @@ def eval_argv(preset: Preset, out: Path, cell: Cell, seed: int) -> list[str]:
     return argv
 
 
-def evaluate(preset: Preset, out: Path) -> None:
-    """All cells in one process through lerobot-eval's own entry point (no per-cell start-up cost)."""
+def evaluate(preset: Preset, out: Path, device: str) -> None:
+    """All cells through lerobot-eval's own entry point, in `eval_workers` long-lived processes.
+
+    One process runs many cells (no per-cell interpreter start-up); with one env per process the env
+    steps in it (SyncVectorEnv), so two processes keep two cores busy without pipes between them.
+    """
     todo = [(c, s) for c in cells_for(preset) for s in preset.seeds
             if not (eval_dir(out, c, s) / "eval_info.json").exists()]
     if not todo:
         return
-    spec = out / "logs" / "eval_todo.json"
-    spec.parent.mkdir(parents=True, exist_ok=True)
-    spec.write_text(json.dumps([eval_argv(preset, out, c, s) for c, s in todo]))
-    run([sys.executable, str(Path(__file__).resolve()), "_eval_worker", str(spec)], out / "logs" / "eval.log")
+    workers = []
+    for w in range(min(preset.eval_workers, len(todo))):
+        spec = out / "logs" / f"eval_todo{w}.json"
+        spec.parent.mkdir(parents=True, exist_ok=True)
+        spec.write_text(json.dumps([eval_argv(preset, out, c, s, device) for c, s in todo[w::preset.eval_workers]]))
+        cmd = [sys.executable, str(Path(__file__).resolve()), "_eval_worker", str(spec)]
+        log = out / "logs" / f"eval{w}.log"
+        workers.append((start(cmd, log, threads=spare_cores(preset.eval_workers - 1)), cmd, log))
+    for proc, cmd, log in tqdm(workers, desc="eval workers"):
+        proc.wait()
+    for proc, cmd, log in workers:
+        check(proc, cmd, log)
 
 
 def _eval_worker(spec: Path) -> None:
@@ -381,6 +436,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--preset", choices=sorted(PRESETS), default="quick")
     parser.add_argument("--out", type=Path, default=None, help="default: results/<preset>")
+    parser.add_argument("--device", default=None, help="torch device for training and evaluation; "
+                        "default: cuda when available, else cpu")
     parser.add_argument("--stages", default=",".join(STAGES), help=f"comma-separated subset of {','.join(STAGES)}")
     args = parser.parse_args()
     stages = args.stages.split(",")
@@ -395,7 +452,9 @@ def main() -> None:
     os.environ.setdefault("MUJOCO_GL", "egl")
 
     start = time.time()
-    steps = {"collect": collect, "motion": pretrain_motion, "train": train, "eval": evaluate, "latency": latency}
+    device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
+    steps = {"collect": collect, "motion": pretrain_motion, "train": partial(train, device=device),
+             "eval": partial(evaluate, device=device), "latency": latency}
     for stage in STAGES[:-1]:
         if stage in stages:
             steps[stage](preset, out)

@@ -21,7 +21,9 @@ and the hand declare affinity to what they touch, so the drawer never rubs the c
   <option timestep="0.002" integrator="implicitfast"/>
 
   <visual>
-    <quality shadowsize="512" offsamples="0"/>
+    <!-- No shadows: on the software (Mesa EGL) renderer a shadow pass made every frame 4x slower
+         (2.0 vs 0.48 ms at 32 px), and rendering was 85 % of an evaluation step. -->
+    <quality offsamples="0"/>
     <headlight ambient="0.35 0.35 0.35" diffuse="0.45 0.45 0.45" specular="0.1 0.1 0.1"/>
     <global offwidth="96" offheight="96"/>
   </visual>
@@ -66,7 +68,7 @@ and the hand declare affinity to what they touch, so the drawer never rubs the c
   </default>
 
   <worldbody>
-    <light name="sun" pos="0.5 -0.1 1.6" dir="0 0 -1" directional="true" diffuse="0.55 0.55 0.55" castshadow="true"/>
+    <light name="sun" pos="0.5 -0.1 1.6" dir="0 0 -1" directional="true" diffuse="0.55 0.55 0.55" castshadow="false"/>
     <geom name="table" type="box" pos="0.35 0 -0.02" size="0.65 0.7 0.02" material="table"
           contype="1" conaffinity="0" friction="0.4 0.005 0.0001"/>
     <camera name="workspace" pos="0.92 -0.1 0.98" xyaxes="0 1 0 -0.894 0 0.447" fovy="38"/>
