@@ -128,24 +128,30 @@ class Cell:
         return "-".join(parts)
 
 
+# Table II's rows: (row, recipe, schedule). All three models take the preset's motion cue, so the rows
+# differ by schedule and training recipe only; issue #5 runs "the schedules with the privileged motion
+# source". The cue-less baseline (the paper's GR00T-style baseline) is Table III's "Baseline" row: from
+# 32 px pixels alone it did not learn in the quick budget (7/102 easy paused in the first quick run).
+MAIN_ROWS = (("Open-loop baseline", "baseline_motion", "open_loop"), ("Compute-heavy replan", "baseline_motion", "replan"),
+             ("TIDAL", "tidal", "tidal"))
+
+
 def cells_for(preset: Preset) -> list[Cell]:
     cells = []
-    main_rows = [("Open-loop baseline", "baseline", "open_loop"), ("Compute-heavy replan", "baseline_motion", "replan"),
-                 ("TIDAL", "tidal", "tidal")]
-    for row, recipe, schedule in main_rows:
+    for row, recipe, schedule in MAIN_ROWS:
         for tier in preset.tiers:
             cells.append(Cell("main", row, recipe, schedule, tier))
         for profile in DECLARED_PROFILES:
             cells.append(Cell("main", row, recipe, schedule, "easy", "non_paused", profile))
         cells.append(Cell("main", row, recipe, schedule, "easy", "non_paused", "orin", "measured"))
+    cells.append(Cell("ablation", "Baseline", "baseline", "open_loop", "easy"))
     cells.append(Cell("ablation", "w/o motion", "tidal_nomotion", "tidal", "easy"))
-    cells.append(Cell("ablation", "Base + Motion", "baseline_motion", "open_loop", "easy"))
     for refresh in preset.lifespan:
         if refresh != 16:
             cells.append(Cell("lifespan", "TIDAL", "tidal", "tidal", "static", refresh=refresh))
     for tier in preset.tiers:
         cells.append(Cell("onestep", "TIDAL model", "tidal", "tidal", tier, flow_steps=4))
-        cells.append(Cell("onestep", "Baseline model", "baseline", "open_loop", tier, flow_steps=1))
+        cells.append(Cell("onestep", "Baseline model", "baseline_motion", "open_loop", tier, flow_steps=1))
     return cells
 
 
@@ -329,7 +335,35 @@ def cell_result(preset: Preset, out: Path, cell: Cell) -> dict:
 def fmt(result: dict | None) -> str:
     if result is None:
         return "–"
-    return f"{result['rate']:.2f} [{result['ci95'][0]:.2f}, {result['ci95'][1]:.2f}] (n={result['episodes']})"
+    seeds = "/".join(str(s["successes"]) for s in result["per_seed"])
+    return (f"{result['rate']:.2f} [{result['ci95'][0]:.2f}, {result['ci95'][1]:.2f}] "
+            f"(n={result['episodes']}; {seeds})")
+
+
+def claims(get) -> list[tuple[str, dict | None, dict | None, object]]:
+    """The paper's ordering as issue #5 states it: (text, TIDAL cell, other cell, test of their rates)."""
+    tidal = dict(recipe="tidal", schedule="tidal")
+    open_loop = dict(recipe=MAIN_ROWS[0][1], schedule=MAIN_ROWS[0][2])
+    replan = dict(recipe=MAIN_ROWS[1][1], schedule=MAIN_ROWS[1][2])
+    rows = []
+    for profile in DECLARED_PROFILES:
+        moving = dict(tier="easy", protocol="non_paused", profile=profile)
+        rows += [(f"easy, non-paused ({profile}): TIDAL >= 2x open-loop", get(**tidal, **moving),
+                  get(**open_loop, **moving), lambda t, o: t >= 2 * o),
+                 (f"easy, non-paused ({profile}): TIDAL > compute-heavy replan", get(**tidal, **moving),
+                  get(**replan, **moving), lambda t, o: t > o)]
+    rows += [("easy, paused: TIDAL within 0.1 of replan", get(**tidal, tier="easy"), get(**replan, tier="easy"),
+              lambda t, o: abs(t - o) <= 0.1),
+             ("static, paused: TIDAL within 0.05 of the baseline", get(**tidal, tier="static"),
+              get(**open_loop, tier="static"), lambda t, o: abs(t - o) <= 0.05)]
+    return rows
+
+
+def claim_row(text: str, tidal: dict | None, other: dict | None, test) -> str:
+    if tidal is None or other is None:
+        return f"| {text} | – | – |"
+    holds = "yes" if test(tidal["rate"], other["rate"]) else "**no**"
+    return f"| {text} | {tidal['rate']:.2f} vs {other['rate']:.2f} | {holds} |"
 
 
 def report(preset: Preset, out: Path, preset_name: str, wall_s: float | None) -> None:
@@ -350,7 +384,8 @@ def report(preset: Preset, out: Path, preset_name: str, wall_s: float | None) ->
           f"Motion cue: **{source}**. Models trained on {', '.join(preset.train_tiers)} data "
           f"({preset.episodes} oracle episodes per tier, {preset.steps} steps, seeds {list(preset.seeds)}); "
           f"each cell pools {preset.eval_episodes} episodes x {len(preset.seeds)} seeds (same episode seeds in "
-          "every cell). Rates with 95 % Wilson intervals and the number of episodes behind them.", ""]
+          "every cell). Rates with 95 % Wilson intervals, the number of episodes behind them and the successes "
+          "of each training seed.", ""]
 
     md += ["## Table I — latency", "", "Declared profiles (what the non-paused env charges per call, 20 ms steps):", "",
            "| profile | schedule | T_inf (ms) | T_exec (ms) | T_cycle (ms) | update rate |", "|---|---|---|---|---|---|"]
@@ -362,11 +397,10 @@ def report(preset: Preset, out: Path, preset_name: str, wall_s: float | None) ->
             md.append(f"| {profile} | {schedule} | {t_inf:.0f} | {execute * 20} | {cycle:.0f} | {1000 / cycle:.1f} Hz |")
     md += ["", "Measured on this machine (`examples/bench_latency.py`):", "", (out / "latency.md").read_text(), ""]
 
-    md += ["## Table II — success rate", "",
+    md += [f"## Table II — success rate ({source} motion cue)", "",
            "| method | static paused | easy paused | easy non-paused (orin) | easy non-paused (heavy) | "
            "easy non-paused (measured) | hard paused |", "|---|---|---|---|---|---|---|"]
-    for row, recipe, schedule in (("Open-loop baseline", "baseline", "open_loop"),
-                                  ("Compute-heavy replan", "baseline_motion", "replan"), ("TIDAL", "tidal", "tidal")):
+    for row, recipe, schedule in MAIN_ROWS:
         cols = [get(recipe=recipe, schedule=schedule, tier="static"), get(recipe=recipe, schedule=schedule, tier="easy"),
                 get(recipe=recipe, schedule=schedule, tier="easy", protocol="non_paused"),
                 get(recipe=recipe, schedule=schedule, tier="easy", protocol="non_paused", profile="heavy"),
@@ -374,8 +408,11 @@ def report(preset: Preset, out: Path, preset_name: str, wall_s: float | None) ->
                 get(recipe=recipe, schedule=schedule, tier="hard")]
         md.append(f"| {row} | " + " | ".join(fmt(c) for c in cols) + " |")
 
-    md += ["", "## Table III — ablations (easy, paused)", "", "| configuration | micro loop | motion | success |",
-           "|---|---|---|---|"]
+    md += ["", "## The paper's claims on this run", "", "| claim | values | holds |", "|---|---|---|"]
+    md += [claim_row(text, tidal, other, test) for text, tidal, other, test in claims(get)]
+
+    md += ["", f"## Table III — ablations (easy, paused; {source} motion cue)", "",
+           "| configuration | micro loop | motion | success |", "|---|---|---|---|"]
     for row, micro, motion, r in (
         ("Baseline", "no", "no", get(recipe="baseline", schedule="open_loop", tier="easy")),
         ("w/o motion", "yes", "no", get(recipe="tidal_nomotion", schedule="tidal", tier="easy")),
@@ -384,20 +421,23 @@ def report(preset: Preset, out: Path, preset_name: str, wall_s: float | None) ->
     ):
         md.append(f"| {row} | {micro} | {motion} | {fmt(r)} |")
 
-    md += ["", "## One-step generator accuracy (paused; success with 1 vs 4 Euler steps)", "",
+    md += ["", f"## One-step generator accuracy (paused; success with 1 vs 4 Euler steps; {source} motion cue)", "",
            "| model | tier | 1 step | 4 steps |", "|---|---|---|---|"]
     for tier in preset.tiers:
         md.append(f"| TIDAL | {tier} | {fmt(get(recipe='tidal', schedule='tidal', tier=tier))} | "
                   f"{fmt(get(recipe='tidal', schedule='tidal', tier=tier, flow_steps=4))} |")
-        md.append(f"| Baseline | {tier} | {fmt(get(recipe='baseline', schedule='open_loop', tier=tier, flow_steps=1))} | "
-                  f"{fmt(get(recipe='baseline', schedule='open_loop', tier=tier))} |")
+        md.append(f"| Baseline + motion | {tier} | "
+                  f"{fmt(get(recipe='baseline_motion', schedule='open_loop', tier=tier, flow_steps=1))} | "
+                  f"{fmt(get(recipe='baseline_motion', schedule='open_loop', tier=tier))} |")
 
     lifespan = [(r, get(recipe="tidal", schedule="tidal", tier="static", refresh=r)) for r in preset.lifespan]
-    md += ["", "## Fig. 3 — intent lifespan (TIDAL, static, paused)", "", "| refresh steps | success |", "|---|---|"]
+    md += ["", f"## Fig. 3 — intent lifespan (TIDAL, static, paused; {source} motion cue)", "",
+           "| refresh steps | success |", "|---|---|"]
     md += [f"| {r} | {fmt(c)} |" for r, c in lifespan]
     md += ["", "![lifespan](lifespan.png) ![latency](latency.png)", ""]
     if wall_s is not None:
-        md += [f"Wall time of this run: {wall_s / 60:.1f} min (all stages that ran in it)."]
+        md += [f"Wall time of this invocation: {wall_s / 60:.1f} min (the stages that ran in it; a resumed "
+               "run's earlier invocations are not counted)."]
 
     fig, ax = plt.subplots(figsize=(5, 3.2))
     xs = [r for r, _ in lifespan]
@@ -412,8 +452,7 @@ def report(preset: Preset, out: Path, preset_name: str, wall_s: float | None) ->
     fig.savefig(out / "lifespan.png", dpi=120)
 
     fig, ax = plt.subplots(figsize=(5, 3.2))
-    for row, recipe, schedule in (("open-loop", "baseline", "open_loop"), ("replan", "baseline_motion", "replan"),
-                                  ("TIDAL", "tidal", "tidal")):
+    for row, recipe, schedule in MAIN_ROWS:
         pts = [(0, get(recipe=recipe, schedule=schedule, tier="easy"))]
         pts += [(ms["full"], get(recipe=recipe, schedule=schedule, tier="easy", protocol="non_paused", profile=p))
                 for p, ms in DECLARED_PROFILES.items()]
@@ -459,7 +498,7 @@ def main() -> None:
         if stage in stages:
             steps[stage](preset, out)
     if "report" in stages:
-        report(preset, out, args.preset, time.time() - start)
+        report(preset, out, args.preset, time.time() - start if set(stages) - {"report"} else None)
         print((out / "tables.md").read_text())
 
 

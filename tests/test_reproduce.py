@@ -9,7 +9,7 @@ import pytest
 
 REPRODUCE = Path(__file__).resolve().parents[1] / "examples" / "reproduce.py"
 sys.path.insert(0, str(REPRODUCE.parent))
-from reproduce import PRESETS, cells_for  # noqa: E402
+from reproduce import PRESETS, Cell, cells_for, claim_row, claims  # noqa: E402
 
 
 def reproduce(out: Path, *extra: str) -> str:
@@ -40,10 +40,10 @@ def test_every_table_and_plot_with_valid_rates_and_claimed_counts(tiny_run):
         assert cell["episodes"] == preset.eval_episodes * len(preset.seeds)
         assert [s["episodes"] for s in cell["per_seed"]] == [preset.eval_episodes] * len(preset.seeds)
     tables = (out / "tables.md").read_text()
-    for heading in ("Table I", "Table II", "Table III", "One-step generator", "Fig. 3"):
+    for heading in ("Table I", "Table II", "The paper's claims", "Table III", "One-step generator", "Fig. 3"):
         assert heading in tables
     assert "| orin | open_loop | 93 | 320 | 413 | 2.4 Hz |" in tables  # the paper's Table I baseline row
-    assert f"(n={preset.eval_episodes * len(preset.seeds)})" in tables
+    assert f"(n={preset.eval_episodes * len(preset.seeds)}; " in tables
 
 
 def test_rerun_resumes_without_redoing_finished_stages(tiny_run):
@@ -55,3 +55,22 @@ def test_rerun_resumes_without_redoing_finished_stages(tiny_run):
     reproduce(out)
     assert all(p.stat().st_mtime_ns == t for p, t in evals.items())
     assert all(p.stat().st_mtime_ns == t for p, t in trained.items())
+
+
+def test_claims_apply_the_issue_thresholds():
+    rates = {("tidal", "easy", "non_paused", "orin"): 0.60, ("baseline", "easy", "non_paused", "orin"): 0.30,
+             ("baseline_motion", "easy", "non_paused", "orin"): 0.60, ("tidal", "easy", "paused", "orin"): 0.80,
+             ("baseline_motion", "easy", "paused", "orin"): 0.90, ("tidal", "static", "paused", "orin"): 0.90,
+             ("baseline", "static", "paused", "orin"): 0.96}
+
+    def get(recipe, schedule, tier, protocol="paused", profile="orin"):
+        Cell("", "", recipe, schedule, tier, protocol, profile)  # the same keywords as report()'s lookups
+        rate = rates.get((recipe, tier, protocol, profile))
+        return None if rate is None else {"rate": rate}
+
+    rows = {text: claim_row(text, t, o, test) for text, t, o, test in claims(get)}
+    assert rows["easy, non-paused (orin): TIDAL >= 2x open-loop"].endswith("| 0.60 vs 0.30 | yes |")  # exactly 2x
+    assert rows["easy, non-paused (orin): TIDAL > compute-heavy replan"].endswith("| **no** |")  # a tie is not more
+    assert rows["easy, paused: TIDAL within 0.1 of replan"].endswith("| yes |")
+    assert rows["static, paused: TIDAL within 0.05 of the baseline"].endswith("| 0.90 vs 0.96 | **no** |")
+    assert rows["easy, non-paused (heavy): TIDAL >= 2x open-loop"] == "| easy, non-paused (heavy): TIDAL >= 2x open-loop | – | – |"
