@@ -62,8 +62,8 @@ QUICK_MODEL = ("--policy.backbone_dim=64", "--policy.backbone_layers=2", "--poli
 
 @dataclass(frozen=True)
 class Preset:
-    tiers: tuple[str, ...]  # tiers collected and evaluated
-    train_tiers: tuple[str, ...]  # one model per (recipe, seed, train tier); "mixed" would need one dataset
+    tiers: tuple[str, ...]  # tiers evaluated
+    train_tiers: tuple[str, ...]  # tiers collected; one model per (recipe, seed, train tier)
     episodes: int  # oracle episodes per tier
     steps: int  # training steps per model
     batch_size: int
@@ -132,7 +132,8 @@ class Cell:
 # differ by schedule and training recipe only; issue #5 runs "the schedules with the privileged motion
 # source". The cue-less baseline (the paper's GR00T-style baseline) is Table III's "Baseline" row: from
 # 32 px pixels alone it did not learn in the quick budget (7/102 easy paused in the first quick run).
-MAIN_ROWS = (("Open-loop baseline", "baseline_motion", "open_loop"), ("Compute-heavy replan", "baseline_motion", "replan"),
+MAIN_ROWS = (("Open-loop baseline", "baseline_motion", "open_loop"),
+             ("Compute-heavy replan", "baseline_motion", "replan"),
              ("TIDAL", "tidal", "tidal"))
 
 
@@ -151,7 +152,7 @@ def cells_for(preset: Preset) -> list[Cell]:
             cells.append(Cell("lifespan", "TIDAL", "tidal", "tidal", "static", refresh=refresh))
     for tier in preset.tiers:
         cells.append(Cell("onestep", "TIDAL model", "tidal", "tidal", tier, flow_steps=4))
-        cells.append(Cell("onestep", "Baseline model", "baseline_motion", "open_loop", tier, flow_steps=1))
+        cells.append(Cell("onestep", "Base + Motion model", "baseline_motion", "open_loop", tier, flow_steps=1))
     return cells
 
 
@@ -170,7 +171,7 @@ def start(cmd: list[str], log: Path, threads: int | None = None) -> subprocess.P
     env = dict(os.environ)
     if threads is not None:
         env["OMP_NUM_THREADS"] = str(threads)
-    with open(log, "w") as f:
+    with open(log, "a") as f:  # appended: a resumed run keeps the logs of earlier invocations
         return subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=env)
 
 
@@ -304,7 +305,7 @@ def latency(preset: Preset, out: Path) -> None:
         run([sys.executable, str(EXAMPLES / "bench_latency.py"), "--image-size", str(preset.image_size),
              "--repeats", "50", "--episodes", "5"], out / "logs" / "latency.log")
         text = (out / "logs" / "latency.log").read_text()
-        target.write_text(text[text.index("TIDAL default model"):])  # drop import-time warnings
+        target.write_text(text[text.rindex("TIDAL default model"):])  # this run's table, no import warnings
 
 
 # ---------------------------------------------------------------------------------------------- report
@@ -490,7 +491,7 @@ def main() -> None:
     os.environ.setdefault("WANDB_MODE", "disabled")
     os.environ.setdefault("MUJOCO_GL", "egl")
 
-    start = time.time()
+    began = time.time()
     device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
     steps = {"collect": collect, "motion": pretrain_motion, "train": partial(train, device=device),
              "eval": partial(evaluate, device=device), "latency": latency}
@@ -498,7 +499,7 @@ def main() -> None:
         if stage in stages:
             steps[stage](preset, out)
     if "report" in stages:
-        report(preset, out, args.preset, time.time() - start if set(stages) - {"report"} else None)
+        report(preset, out, args.preset, time.time() - began if set(stages) - {"report"} else None)
         print((out / "tables.md").read_text())
 
 

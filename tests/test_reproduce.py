@@ -58,14 +58,17 @@ def test_rerun_resumes_without_redoing_finished_stages(tiny_run):
 
 
 def test_claims_apply_the_issue_thresholds():
-    rates = {("tidal", "easy", "non_paused", "orin"): 0.60, ("baseline", "easy", "non_paused", "orin"): 0.30,
-             ("baseline_motion", "easy", "non_paused", "orin"): 0.60, ("tidal", "easy", "paused", "orin"): 0.80,
-             ("baseline_motion", "easy", "paused", "orin"): 0.90, ("tidal", "static", "paused", "orin"): 0.90,
-             ("baseline", "static", "paused", "orin"): 0.96}
+    rates = {("tidal", "tidal", "easy", "non_paused", "orin"): 0.60,
+             ("baseline_motion", "open_loop", "easy", "non_paused", "orin"): 0.30,
+             ("baseline_motion", "replan", "easy", "non_paused", "orin"): 0.60,
+             ("tidal", "tidal", "easy", "paused", "orin"): 0.80,
+             ("baseline_motion", "replan", "easy", "paused", "orin"): 0.90,
+             ("tidal", "tidal", "static", "paused", "orin"): 0.90,
+             ("baseline_motion", "open_loop", "static", "paused", "orin"): 0.96}
 
     def get(recipe, schedule, tier, protocol="paused", profile="orin"):
         Cell("", "", recipe, schedule, tier, protocol, profile)  # the same keywords as report()'s lookups
-        rate = rates.get((recipe, tier, protocol, profile))
+        rate = rates.get((recipe, schedule, tier, protocol, profile))
         return None if rate is None else {"rate": rate}
 
     rows = {text: claim_row(text, t, o, test) for text, t, o, test in claims(get)}
@@ -73,4 +76,5 @@ def test_claims_apply_the_issue_thresholds():
     assert rows["easy, non-paused (orin): TIDAL > compute-heavy replan"].endswith("| **no** |")  # a tie is not more
     assert rows["easy, paused: TIDAL within 0.1 of replan"].endswith("| yes |")
     assert rows["static, paused: TIDAL within 0.05 of the baseline"].endswith("| 0.90 vs 0.96 | **no** |")
-    assert rows["easy, non-paused (heavy): TIDAL >= 2x open-loop"] == "| easy, non-paused (heavy): TIDAL >= 2x open-loop | – | – |"
+    heavy = "easy, non-paused (heavy): TIDAL >= 2x open-loop"
+    assert rows[heavy] == f"| {heavy} | – | – |"  # a cell the run lacks is shown as missing, not judged
