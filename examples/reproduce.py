@@ -3,10 +3,11 @@
     python examples/reproduce.py --preset quick --out results/quick
 
 Stages (each skipped when its output exists, so an interrupted run resumes where it stopped):
-  collect  oracle demonstrations per tier            (python -m gym_intercept.collect, resumable itself)
+  collect  oracle demonstrations per training tier   (python -m gym_intercept.collect, resumable itself)
   motion   pretrain φ_motion (only for motion_source=predicted)   (python -m lerobot_policy_tidal.motion)
   train    every recipe x seed                        (lerobot-train subprocesses)
-  eval     every cell x seed                          (lerobot-eval's entry point, one process, one JSON each)
+  eval     every cell x seed                          (lerobot-eval's entry point in `eval_workers` processes;
+                                                       one JSON each; progress in logs/eval<w>.log)
   latency  the latency table of this machine          (examples/bench_latency.py)
   report   results.json, tables.md, lifespan.png, latency.png
 """
