@@ -55,7 +55,7 @@ RECIPES = {
 
 
 # The quick preset's model: 0.4 M parameters, and a higher learning rate for its short schedule (1,500
-# steps of 32 samples: lr 1e-3 reached loss 0.034 where 3e-4 reached 0.141; easy paused success 14/20 vs 4/20).
+# steps of 32 samples: lr 1e-3 reached loss 0.032 where 3e-4 reached 0.141; easy paused success 14/20 vs 4/20).
 QUICK_MODEL = ("--policy.backbone_dim=64", "--policy.backbone_layers=2", "--policy.dim_model=64",
                "--policy.n_head_layers=2", "--policy.dim_feedforward=192", "--policy.optimizer_lr=1e-3",
                "--policy.scheduler_warmup_steps=100")

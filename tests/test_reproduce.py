@@ -9,7 +9,7 @@ import pytest
 
 REPRODUCE = Path(__file__).resolve().parents[1] / "examples" / "reproduce.py"
 sys.path.insert(0, str(REPRODUCE.parent))
-from reproduce import PRESETS, Cell, cells_for, claim_row, claims  # noqa: E402
+from reproduce import PRESETS, cells_for, claim_row, claims  # noqa: E402
 
 
 def reproduce(out: Path, *extra: str) -> str:
@@ -67,7 +67,6 @@ def test_claims_apply_the_issue_thresholds():
              ("baseline_motion", "open_loop", "static", "paused", "orin"): 0.96}
 
     def get(recipe, schedule, tier, protocol="paused", profile="orin"):
-        Cell("", "", recipe, schedule, tier, protocol, profile)  # the same keywords as report()'s lookups
         rate = rates.get((recipe, schedule, tier, protocol, profile))
         return None if rate is None else {"rate": rate}
 

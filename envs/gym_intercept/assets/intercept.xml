@@ -22,7 +22,7 @@ and the hand declare affinity to what they touch, so the drawer never rubs the c
 
   <visual>
     <!-- No shadows: on the software (Mesa EGL) renderer a shadow pass made every frame 4x slower
-         (2.0 vs 0.48 ms at 32 px), and rendering was 85 % of an evaluation step. -->
+         (2.0 vs 0.48 ms at 32 px), and rendering was 85 % of env.step under lerobot-eval. -->
     <quality offsamples="0"/>
     <headlight ambient="0.35 0.35 0.35" diffuse="0.45 0.45 0.45" specular="0.1 0.1 0.1"/>
     <global offwidth="96" offheight="96"/>
