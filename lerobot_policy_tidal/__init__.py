@@ -1,13 +1,19 @@
 """TIDAL (Temporally Interleaved Diffusion and Action Loop) as a LeRobot policy plugin.
 
-Importing the package registers the `tidal` policy type and the `intercept` env (gym_intercept);
+Importing the package registers the `tidal` policy type, the `intercept` env (gym_intercept) and
+the env's call patterns `tidal`, `open_loop` and `replan` (each schedule at TidalConfig's defaults);
 lerobot's plugin discovery imports it because the distribution is named `lerobot_policy_tidal`.
 """
 
 import gym_intercept  # noqa: F401  (registers the interception env with gymnasium and lerobot)
+from gym_intercept.latency import register_call_pattern
 
 from lerobot_policy_tidal.configuration_tidal import TidalConfig
 from lerobot_policy_tidal.modeling_tidal import TidalPolicy
 from lerobot_policy_tidal.processor_tidal import make_tidal_pre_post_processors
+from lerobot_policy_tidal.scheduler import SCHEDULES
+
+for _schedule in SCHEDULES:
+    register_call_pattern(_schedule, TidalConfig(schedule=_schedule, device="cpu").call_pattern)
 
 __all__ = ["TidalConfig", "TidalPolicy", "make_tidal_pre_post_processors"]

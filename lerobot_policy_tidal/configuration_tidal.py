@@ -3,8 +3,6 @@
 Registered as `tidal`, so `lerobot-train --policy.type=tidal` and `--policy.<field>=...` reach every field.
 """
 
-from __future__ import annotations
-
 from dataclasses import dataclass, field
 
 from lerobot.configs import NormalizationMode, PreTrainedConfig
@@ -12,13 +10,16 @@ from lerobot.configs.types import FeatureType
 from lerobot.optim import AdamWConfig
 from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 
-from lerobot_policy_tidal.latency_sampler import observation_offsets
-from lerobot_policy_tidal.scheduler import SCHEDULES, Schedule
+from gym_intercept.latency import held_pattern, held_steps_for, parse_latency_profile
+
+from lerobot_policy_tidal.latency_sampler import deployment_offsets, observation_offsets
+from lerobot_policy_tidal.scheduler import SCHEDULES, Schedule, call_kinds, call_pattern
 
 ALIGNMENTS = ("misaligned", "aligned")
 FLOW_TIME_SAMPLINGS = ("beta", "uniform")
 BACKBONES = ("conv_transformer", "transformers")
 MOTION_SOURCES = ("none", "predicted", "privileged")
+MOTION_REPRESENTATIONS = ("embedding", "decoded")
 
 
 @PreTrainedConfig.register_subclass("tidal")
@@ -38,6 +39,12 @@ class TidalConfig(PreTrainedConfig):
     schedule: str = "tidal"  # tidal | open_loop | replan
     intent_refresh_steps: int | None = None  # control steps per macro cycle; None means chunk_size
     num_flow_steps: int | None = None  # Euler steps per chunk; None: 1 for tidal, 4 for the baselines
+
+    # Deployment latency: the time that passes while a call computes, in the env's declared-latency format.
+    deployment_latency: str | None = None  # None: paused (none passes) | orin | heavy | "full=93,macro=63,micro=19,queued=0"
+    deployment_fps: float = 50.0  # control rate the latency is counted in (held steps = round(ms * fps / 1000))
+    latency_matched_training: bool = False  # stage k's state/targets/motion pair at the deployment timeline's offsets, not kN
+    skip_elapsed_actions: bool = False  # execute a chunk from action d, d = control steps its call took
 
     # Training (§III-B).
     training_alignment: str = "misaligned"  # misaligned (k ~ U{0..K-1}) | aligned (k = 0)
@@ -67,6 +74,9 @@ class TidalConfig(PreTrainedConfig):
     # Motion cue fused into the state (§III-C, Eq. 5): s~ = concat(s_prop, (1 - c) m).
     motion_source: str = "none"  # none | predicted (φ_motion on frame differences) | privileged (true target)
     motion_dim: int = 64  # size of m for `predicted`
+    # `predicted` only: embedding feeds m (the paper); decoded feeds φ_motion's estimate of the target's position
+    # and velocity (its pretraining head), in the privileged cue's units and normalisation.
+    motion_representation: str = "embedding"
     motion_image_size: int = 64  # T(I): frames are resized to this before differencing
     motion_camera: str | None = None  # camera for the frame differences; None means the first one
     motion_pretrained_path: str | None = None  # φ_motion weights from `python -m lerobot_policy_tidal.motion`
@@ -115,6 +125,20 @@ class TidalConfig(PreTrainedConfig):
             "must name a local directory or Hub repo id when backbone='transformers'",
         )
         _require_choice(self.motion_source, "motion_source", MOTION_SOURCES)
+        _require_choice(self.motion_representation, "motion_representation", MOTION_REPRESENTATIONS)
+        _require(self.deployment_fps > 0, "deployment_fps", f"must be > 0, got {self.deployment_fps}")
+        if self.deployment_latency is not None:
+            try:
+                parse_latency_profile(self.deployment_latency, "TidalConfig.deployment_latency")
+            except ValueError as err:
+                raise ValueError(str(err)) from None
+        for name in ("latency_matched_training", "skip_elapsed_actions"):
+            _require(
+                not getattr(self, name) or self.deployment_latency is not None,
+                name,
+                "needs deployment_latency (a profile such as orin, or the measured ms of each call kind "
+                "'full=..,macro=..,micro=..,queued=..'); without one no time passes while the policy computes",
+            )
         refresh = self.refresh_steps
         _require(
             refresh >= self.n_action_steps and refresh % self.n_action_steps == 0,
@@ -146,6 +170,18 @@ class TidalConfig(PreTrainedConfig):
             "motion_image_size",
             f"must be a positive multiple of 16 (four stride-2 convolutions), got {self.motion_image_size}",
         )
+        if self.skip_elapsed_actions:
+            kinds = set(call_kinds(self.schedule, **self._plan_kwargs(elapsed=None)))
+            for kind in sorted(kinds - {"queued"}):
+                d = self.elapsed_steps[kind]
+                _require(
+                    d + self.n_action_steps <= self.chunk_size,
+                    "skip_elapsed_actions",
+                    f"skips d={d} actions of a chunk from a '{kind}' call (deployment_latency="
+                    f"{self.deployment_latency!r} at {self.deployment_fps:g} Hz), and d + n_action_steps "
+                    f"({d} + {self.n_action_steps}) must not exceed chunk_size ({self.chunk_size}): raise chunk_size, "
+                    "lower n_action_steps or turn skip_elapsed_actions off",
+                )
         if self.n_obs_steps != 1:
             raise ValueError(
                 f"`n_obs_steps` must be 1 for TIDAL (got {self.n_obs_steps}); the observation window is "
@@ -154,9 +190,44 @@ class TidalConfig(PreTrainedConfig):
 
     # Derived quantities.
     @property
+    def elapsed_steps(self) -> dict[str, int]:
+        """Control steps that pass while a call of each kind computes under `deployment_latency` (0 if None)."""
+        if self.deployment_latency is None:
+            return {kind: 0 for kind in ("full", "macro", "micro", "queued")}
+        profile = parse_latency_profile(self.deployment_latency, "TidalConfig.deployment_latency")
+        return {kind: held_steps_for(ms, 1000.0 / self.deployment_fps) for kind, ms in profile.items()}
+
+    def _plan_kwargs(self, elapsed) -> dict:
+        return dict(chunk_size=self.chunk_size, n_action_steps=self.n_action_steps,
+                    intent_refresh_steps=self.refresh_steps, flow_steps=self.flow_steps, elapsed=elapsed)
+
+    @property
+    def plan_kwargs(self) -> dict:
+        """The scheduler's settings, with the skipped actions of `skip_elapsed_actions`."""
+        return self._plan_kwargs(self.elapsed_steps if self.skip_elapsed_actions else None)
+
+    @property
+    def call_pattern(self) -> str:
+        """What this policy computes in each call, as gym_intercept's `--env.call_pattern`."""
+        return call_pattern(self.schedule, **self.plan_kwargs)
+
+    @property
+    def stage_offsets(self) -> tuple[list[int], list[int]]:
+        """(state offset, motion-partner offset) of each training stage k, in frames after the intent image.
+
+        kN and kN - N (paused); with `latency_matched_training`, the frames the deployment timeline
+        of this schedule and `deployment_latency` observes (gym_intercept.latency.observation_steps).
+        """
+        held = [0]
+        if self.latency_matched_training:
+            kinds = call_kinds(self.schedule, **self.plan_kwargs)
+            held = held_pattern(kinds, parse_latency_profile(self.deployment_latency), 1000.0 / self.deployment_fps)
+        return deployment_offsets(held, self.n_action_steps, self.training_stages, self.refresh_steps)
+
+    @property
     def window_size(self) -> int:
-        """L = H + (K - 1) N: the action window that gives every stage k an H-step target (Eq. 3)."""
-        return self.chunk_size + (self.training_stages - 1) * self.n_action_steps
+        """L = H + max_k offset_k (paused: H + (K - 1) N): the action window that gives every stage an H-step target."""
+        return self.chunk_size + max(self.stage_offsets[0])
 
     @property
     def training_stages(self) -> int:
@@ -175,8 +246,8 @@ class TidalConfig(PreTrainedConfig):
     # lerobot's dataset windows: one list for every `observation.*` key, one for `action`.
     @property
     def observation_offsets(self) -> list[int]:
-        """kN for every stage; with the predicted motion cue also kN - N (the frame-difference partner)."""
-        return observation_offsets(self.n_action_steps, self.training_stages, self.motion_source == "predicted")
+        """Every stage's state offset; with the predicted motion cue also its frame-difference partner."""
+        return observation_offsets(*self.stage_offsets, with_motion=self.motion_source == "predicted")
 
     @property
     def observation_delta_indices(self) -> list[int] | None:
@@ -263,9 +334,10 @@ class TidalConfig(PreTrainedConfig):
     @property
     def motion_slot_dim(self) -> int:
         """Size of the motion part of s~."""
-        return {"none": 0, "predicted": self.motion_dim, "privileged": len(self.privileged_motion_indices)}[
-            self.motion_source
-        ]
+        if self.motion_source == "predicted" and self.motion_representation == "embedding":
+            return self.motion_dim
+        return {"none": 0, "predicted": len(self.privileged_motion_indices),
+                "privileged": len(self.privileged_motion_indices)}[self.motion_source]
 
 
 def _require(ok: bool, name: str, message: str) -> None:

@@ -1,24 +1,42 @@
 """Temporally misaligned training samples (paper §III-B, Eq. 3, "Dynamic Latency Injection").
 
 From lerobot's windows (every `observation.*` key at the same offsets, actions at [0, L)), pick per
-sample a stage k ~ U{0..K-1}: image at offset 0 (the frozen intent), state at kN, target actions
-[kN, kN + H), and for the motion cue (§III-C) the frame pair (kN - N, kN). Padded targets get zero
-loss weight. `aligned` mode is K = 1 (k = 0).
+sample a stage k ~ U{0..K-1}: image at offset 0 (the frozen intent), state at o_k = kN, target
+actions [o_k, o_k + H), and for the motion cue (§III-C) the frame pair (p_k, o_k), p_k = kN - N.
+Trained for a deployment latency, o_k and p_k are the frames that deployment observes instead
+(`deployment_offsets`). Padded targets get zero loss weight. `aligned` mode is K = 1 (k = 0).
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
+from gym_intercept.latency import observation_steps
 from torch import Tensor
 
 
-def observation_offsets(n_action_steps: int, stages: int, with_motion: bool) -> list[int]:
-    """Frame offsets of the observation window: kN for each stage, plus kN - N for the motion pairs."""
-    offsets = {k * n_action_steps for k in range(stages)}
+def deployment_offsets(held: Sequence[int], n_action_steps: int, stages: int,
+                       refresh_steps: int) -> tuple[list[int], list[int]]:
+    """(o_k, p_k) for k < stages: the frames stage k's micro step and its micro-cam partner observe, counted
+    from the macro call's frame, when call i holds held[i % len(held)] steps (all 0: o_k = kN, p_k = kN - N).
+
+    Read in the second macro cycle of an episode, where the partner of stage 0 (the last micro step of the
+    previous cycle) exists and the timeline has reached its steady state.
+    """
+    start = refresh_steps
+    steps = observation_steps(held, start + stages * n_action_steps + 1)
+    state = [steps[start + k * n_action_steps] - steps[start] for k in range(stages)]
+    partner = [steps[start + (k - 1) * n_action_steps] - steps[start] for k in range(stages)]
+    return state, partner
+
+
+def observation_offsets(state_offsets: Sequence[int], partner_offsets: Sequence[int], with_motion: bool) -> list[int]:
+    """Frame offsets of the observation window: every stage's state, plus the motion partners."""
+    offsets = set(state_offsets)
     if with_motion:
-        offsets |= {(k - 1) * n_action_steps for k in range(stages)}
+        offsets |= set(partner_offsets)
     return sorted(offsets)
 
 
@@ -26,9 +44,9 @@ def observation_offsets(n_action_steps: int, stages: int, with_motion: bool) -> 
 class MisalignedSample:
     stage: Tensor  # (B,) latency stage k
     intent: dict[str, Tensor]  # camera key -> (B, C, H, W) at offset 0
-    state: dict[str, Tensor]  # state key -> (B, D) at offset kN
-    motion: dict[str, tuple[Tensor, Tensor]]  # camera key -> frames at (kN - N, kN)
-    actions: Tensor  # (B, H, A) target chunk a[kN, kN + H)
+    state: dict[str, Tensor]  # state key -> (B, D) at offset o_k
+    motion: dict[str, tuple[Tensor, Tensor]]  # camera key -> frames at (p_k, o_k)
+    actions: Tensor  # (B, H, A) target chunk a[o_k, o_k + H)
     valid: Tensor  # (B, H) bool, False where the target action is padding
 
 
@@ -44,7 +62,8 @@ def pick_misaligned(
     stage: Tensor,
     offsets: list[int],
     chunk_size: int,
-    n_action_steps: int,
+    state_offsets: Sequence[int],
+    partner_offsets: Sequence[int],
     intent_keys: list[str],
     state_keys: list[str],
     motion_keys: tuple[str, ...] = (),
@@ -63,12 +82,11 @@ def pick_misaligned(
     def at(offset: Tensor) -> Tensor:  # (B,) frame offsets -> (B,) window positions
         return lookup[offset - min(offsets)]
 
-    now = stage * n_action_steps  # (B,)
+    now = torch.tensor(list(state_offsets), device=stage.device)[stage]  # (B,) o_k
+    before = torch.tensor(list(partner_offsets), device=stage.device)[stage]  # (B,) p_k
     intent = {key: batch[key][:, position[0]] for key in intent_keys}
     state = {key: batch[key][rows, at(now)] for key in state_keys}
-    motion = {
-        key: (batch[key][rows, at(now - n_action_steps)], batch[key][rows, at(now)]) for key in motion_keys
-    }
+    motion = {key: (batch[key][rows, at(before)], batch[key][rows, at(now)]) for key in motion_keys}
 
     idx = now[:, None] + torch.arange(chunk_size, device=stage.device)[None]  # (B, H)
     actions = batch[action_key][rows[:, None], idx]  # (B, H, A)

@@ -5,8 +5,6 @@
 The action head `FlowActionHead` is a small DiT over the H action tokens.
 """
 
-from __future__ import annotations
-
 import math
 from pathlib import Path
 
@@ -71,10 +69,7 @@ class TidalPolicy(PreTrainedPolicy):
             torch.no_grad()(self.encode_intent),
             torch.no_grad()(self.generate_chunk),
             schedule=config.schedule,
-            chunk_size=config.chunk_size,
-            n_action_steps=config.n_action_steps,
-            intent_refresh_steps=config.refresh_steps,
-            flow_steps=config.flow_steps,
+            **config.plan_kwargs,
         )
 
     @staticmethod
@@ -108,6 +103,8 @@ class TidalPolicy(PreTrainedPolicy):
         else:
             current = obs[cfg.motion_camera_key]
             motion = self.motion(obs.get(MOTION_PREV_FRAME, current), current)  # no buffered frame: ΔI = 0
+            if cfg.motion_representation == "decoded":
+                motion = self.motion.pretrain_head(motion)  # the target's normalised position and velocity
         contact = None
         if cfg.contact_key:
             # lerobot loads a (1,)-shaped feature as a scalar per frame: (B,) in training, (B, 1) from the env.
@@ -137,7 +134,8 @@ class TidalPolicy(PreTrainedPolicy):
             stage=stage,
             offsets=cfg.observation_offsets,
             chunk_size=cfg.chunk_size,
-            n_action_steps=cfg.n_action_steps,
+            state_offsets=cfg.stage_offsets[0],
+            partner_offsets=cfg.stage_offsets[1],
             intent_keys=self.image_keys,
             state_keys=self.state_keys,
             motion_keys=(cfg.motion_camera_key,) if self.motion is not None else (),

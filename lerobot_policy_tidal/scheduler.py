@@ -2,16 +2,20 @@
 
 Which control step refreshes the cached intent (macro loop), which one re-samples an action chunk
 (micro loop) and which one only pops a queued action, for the three schedules `tidal`, `open_loop`
-and `replan`. Pure Python over two callables, so it is testable without a network.
+and `replan`, and which actions of a new chunk are executed. Pure Python over two callables, so it
+is testable without a network.
 """
 
 from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Mapping
 from dataclasses import dataclass
 from enum import Enum
 from typing import Any, Callable
+
+from gym_intercept.latency import format_call_pattern
 
 
 class Schedule(str, Enum):
@@ -24,7 +28,7 @@ SCHEDULES = tuple(s.value for s in Schedule)
 
 
 class CallKind(str, Enum):
-    """What one control step costs; keys of a declared latency profile."""
+    """What one control step costs; its value is the call kind of `gym_intercept.latency`'s profiles."""
 
     FULL = "full"  # backbone + multi-step integration (open_loop / replan inference)
     MACRO = "macro"  # backbone + the micro step that follows it (start of a TIDAL macro cycle)
@@ -38,6 +42,7 @@ class StepPlan:
     resample: bool  # run the action head and replace the queue
     flow_steps: int  # head evaluations if `resample`
     execute: int  # how many actions of the new chunk are queued
+    start: int = 0  # index of the first queued action: actions whose time passed while computing are skipped
 
     @property
     def kind(self) -> CallKind:
@@ -56,16 +61,45 @@ def plan_step(
     n_action_steps: int,
     intent_refresh_steps: int,
     flow_steps: int,
+    elapsed: Mapping[str, int] | None = None,
 ) -> StepPlan:
-    """The plan for control step `step` (0-based, counted from `reset`)."""
+    """The plan for control step `step` (0-based, counted from `reset`).
+
+    `elapsed` maps a call kind to the control steps that pass while such a call computes (d); a chunk
+    from that call is then executed from its action d: `tidal` and `replan` execute actions d..d+N-1,
+    `open_loop` the remaining H - d (so its cycle is H - d calls). None executes from action 0.
+    """
     schedule = Schedule(schedule)
+    elapsed = elapsed or {}
     if schedule is Schedule.OPEN_LOOP:
-        boundary = step % chunk_size == 0
-        return StepPlan(boundary, boundary, flow_steps, chunk_size)
+        skip = elapsed.get(CallKind.FULL.value if flow_steps > 1 else CallKind.MACRO.value, 0)
+        boundary = step % (chunk_size - skip) == 0
+        return StepPlan(boundary, boundary, flow_steps, chunk_size - skip, skip)
     resample = step % n_action_steps == 0
-    if schedule is Schedule.REPLAN:
-        return StepPlan(resample, resample, flow_steps, n_action_steps)
-    return StepPlan(step % intent_refresh_steps == 0, resample, flow_steps, n_action_steps)
+    refresh = resample if schedule is Schedule.REPLAN else step % intent_refresh_steps == 0
+    plan = StepPlan(refresh, resample, flow_steps, n_action_steps)
+    return StepPlan(refresh, resample, flow_steps, n_action_steps, elapsed.get(plan.kind.value, 0) if resample else 0)
+
+
+def call_period(schedule: Schedule | str, *, chunk_size: int, n_action_steps: int, intent_refresh_steps: int,
+                elapsed: Mapping[str, int] | None = None, flow_steps: int = 1) -> int:
+    """Calls after which the plans repeat."""
+    if Schedule(schedule) is Schedule.OPEN_LOOP:
+        skip = (elapsed or {}).get(CallKind.FULL.value if flow_steps > 1 else CallKind.MACRO.value, 0)
+        return chunk_size - skip
+    if Schedule(schedule) is Schedule.REPLAN:
+        return n_action_steps
+    return math.lcm(n_action_steps, intent_refresh_steps)
+
+
+def call_kinds(schedule: Schedule | str, **plan) -> tuple[str, ...]:
+    """One period of call kinds: what a declared-latency env charges (see gym_intercept.latency)."""
+    return tuple(plan_step(schedule, step, **plan).kind.value for step in range(call_period(schedule, **plan)))
+
+
+def call_pattern(schedule: Schedule | str, **plan) -> str:
+    """`call_kinds` as the env's `call_pattern` string, e.g. "macro,queued*3,micro,queued*3,..."."""
+    return format_call_pattern(call_kinds(schedule, **plan))
 
 
 @dataclass
@@ -96,23 +130,15 @@ class InterleavedScheduler:
         n_action_steps: int,
         intent_refresh_steps: int,
         flow_steps: int,
+        elapsed: Mapping[str, int] | None = None,
     ):
         self.encode = encode
         self.generate = generate
         self.schedule = Schedule(schedule)
+        plan = dict(chunk_size=chunk_size, n_action_steps=n_action_steps, intent_refresh_steps=intent_refresh_steps,
+                    flow_steps=flow_steps, elapsed=elapsed)
         # Plans repeat with this period; precomputing them keeps queued steps nearly free.
-        period = math.lcm(chunk_size, n_action_steps, intent_refresh_steps)
-        self._plans = [
-            plan_step(
-                self.schedule,
-                step,
-                chunk_size=chunk_size,
-                n_action_steps=n_action_steps,
-                intent_refresh_steps=intent_refresh_steps,
-                flow_steps=flow_steps,
-            )
-            for step in range(period)
-        ]
+        self._plans = [plan_step(self.schedule, step, **plan) for step in range(call_period(self.schedule, **plan))]
         self.reset()
 
     def reset(self) -> None:
@@ -132,7 +158,7 @@ class InterleavedScheduler:
             chunk = self.generate(self.intent, obs, plan.flow_steps)  # (B, H, A)
             self.counts.head_evals += plan.flow_steps
             self.counts.chunks += 1
-            # Execute the chunk's prefix, discard the tail (Alg. 1 line 15).
-            self.queue = deque(chunk[:, i] for i in range(plan.execute))
+            # Execute the chunk's prefix (from its first action still in the future), discard the tail (Alg. 1 line 15).
+            self.queue = deque(chunk[:, i] for i in range(plan.start, plan.start + plan.execute))
         self.counts.steps += 1
         return self.queue.popleft()

@@ -84,7 +84,7 @@ class InterceptEnv(gym.Env):
     | `protocol` | `paused` | `paused` or `non_paused` |
     | `latency_source` | `declared` | `declared`, `measured` or `replay` |
     | `latency_profile` | `orin` | `orin`, `heavy`, `zero` or "full=..,macro=..,micro=..,queued=.." |
-    | `schedule`, `chunk_size`, `n_action_steps`, `intent_refresh_steps`, `flow_steps` | `tidal`, 16, 4, 16, None | the declared schedule |
+    | `call_pattern` | None | the policy's periodic call pattern, a registered name (e.g. `tidal`) or "full,queued*15"; required for `declared` non-paused |
     | `latency_scale` | 1.0 | multiplies measured latency |
     | `held_log_path` | None | append each episode's held steps (JSONL) |
     | `replay_log_path` | None | the log `replay` reads |
@@ -111,11 +111,7 @@ class InterceptEnv(gym.Env):
         protocol: str = "paused",
         latency_source: str = "declared",
         latency_profile="orin",
-        schedule: str = "tidal",
-        chunk_size: int = 16,
-        n_action_steps: int = 4,
-        intent_refresh_steps: int = 16,
-        flow_steps: int | None = None,
+        call_pattern: str | None = None,
         latency_scale: float = 1.0,
         held_log_path: str | None = None,
         replay_log_path: str | None = None,
@@ -129,9 +125,8 @@ class InterceptEnv(gym.Env):
         if self.episode_steps < 1:
             raise ValueError(f"episode_steps={episode_steps} must be >= 1.")
         self.latency = make_latency_model(
-            protocol, latency_source, latency_profile=latency_profile, schedule=schedule,
-            chunk_size=chunk_size, n_action_steps=n_action_steps, intent_refresh_steps=intent_refresh_steps,
-            flow_steps=flow_steps, latency_scale=latency_scale, replay_log_path=replay_log_path,
+            protocol, latency_source, latency_profile=latency_profile, call_pattern=call_pattern,
+            latency_scale=latency_scale, replay_log_path=replay_log_path,
         )
         self.protocol = protocol
         self.image_size = image_size

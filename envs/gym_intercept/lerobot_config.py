@@ -2,8 +2,6 @@
 `lerobot-eval --env.type=intercept --env.task=easy --env.protocol=non_paused` runs any policy on it.
 """
 
-from __future__ import annotations
-
 from dataclasses import dataclass, field
 from functools import partial
 
@@ -13,6 +11,8 @@ from lerobot.envs.configs import EnvConfig
 from lerobot.envs.utils import freeze_after_episode_end
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGE, OBS_STATE
 
+from gym_intercept.latency import format_call_pattern, parse_call_pattern
+from gym_intercept.protocol import make_latency_model
 from gym_intercept.tiers import get_tier
 
 # Element names of the vector features (also the `names` of the collected dataset's features).
@@ -44,12 +44,9 @@ class InterceptEnvConfig(EnvConfig):
     protocol: str = "paused"  # paused | non_paused
     latency_source: str = "declared"  # declared | measured | replay
     latency_profile: str = "orin"  # orin | heavy | zero | "full=93,macro=63,micro=19,queued=0"
-    # The policy's declared schedule, which `declared` latency charges per call.
-    schedule: str = "tidal"  # tidal | open_loop | replan
-    chunk_size: int = 16
-    n_action_steps: int = 4
-    intent_refresh_steps: int = 16
-    flow_steps: int | None = None  # None: 1 for tidal, 4 otherwise
+    # What the evaluated policy computes in each call, which `declared` latency charges: a registered name
+    # (lerobot_policy_tidal registers tidal | open_loop | replan) or one period "full,queued*15".
+    call_pattern: str | None = None
     latency_scale: float = 1.0  # multiplies measured latency
     held_log_path: str | None = None  # append each episode's held steps here (JSONL)
     replay_log_path: str | None = None  # the log `latency_source=replay` replays
@@ -80,19 +77,15 @@ class InterceptEnvConfig(EnvConfig):
         if self.episode_length is None:
             self.episode_length = tier.episode_steps
         self.features["pixels"] = PolicyFeature(type=FeatureType.VISUAL, shape=(self.image_size, self.image_size, 3))
-        # Import here: the protocol module needs the policy package's scheduler, which imports this package.
-        from gym_intercept.protocol import make_latency_model
-
+        if self.call_pattern is not None:
+            # Resolved here, where the policy plugin has registered its names; env workers get the kinds.
+            self.call_pattern = format_call_pattern(parse_call_pattern(self.call_pattern, "call_pattern"))
         make_latency_model(self.protocol, self.latency_source, **self._latency_kwargs())
 
     def _latency_kwargs(self) -> dict:
         return dict(
             latency_profile=self.latency_profile,
-            schedule=self.schedule,
-            chunk_size=self.chunk_size,
-            n_action_steps=self.n_action_steps,
-            intent_refresh_steps=self.intent_refresh_steps,
-            flow_steps=self.flow_steps,
+            call_pattern=self.call_pattern,
             latency_scale=self.latency_scale,
             replay_log_path=self.replay_log_path,
         )

@@ -186,16 +186,17 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--episodes", type=int, default=50)
     parser.add_argument("--protocol", default="paused")
     parser.add_argument("--latency-profile", default="orin", help="preset or 'full=..,macro=..,micro=..,queued=..'")
-    parser.add_argument("--schedule", default="tidal")
+    parser.add_argument("--call-pattern", default="full,queued*15",
+                        help="declared per-call pattern for non_paused (default: full inference every 16 calls)")
     parser.add_argument("--episode-steps", type=int, default=None, help="budget in simulated steps (default: tier's)")
     args = parser.parse_args(argv)
     env = InterceptEnv(task=args.task, pixels=False, protocol=args.protocol, latency_profile=args.latency_profile,
-                       schedule=args.schedule, episode_steps=args.episode_steps)
+                       call_pattern=args.call_pattern, episode_steps=args.episode_steps)
     oracle = InterceptOracle(env)
     results = [run_episode(env, oracle, seed) for seed in range(args.episodes)]
     successes = [r for r in results if r["success"]]
     print(
-        f"task={args.task} protocol={args.protocol} latency_profile={args.latency_profile} schedule={args.schedule} "
+        f"task={args.task} protocol={args.protocol} latency_profile={args.latency_profile} call_pattern={args.call_pattern} "
         f"episode_steps={env.episode_steps}: success {len(successes)}/{len(results)} = {len(successes) / len(results):.2f}, "
         f"mean calls of successes {np.mean([r['steps'] for r in successes]) if successes else float('nan'):.0f}"
     )

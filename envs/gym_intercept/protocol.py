@@ -5,13 +5,11 @@
 steps with the robot holding its previous command (the target keeps moving), then one step with `a`,
 where held = round_half_up(latency_ms / 20). Where latency_ms comes from (`latency_source`):
 
-- `declared`: deterministic, from the policy's declared schedule. Call `i` (0-based since reset;
-  one env.step == one `select_action` in lerobot-eval) has kind full | macro | micro | queued by
-  `lerobot_policy_tidal.scheduler.plan_step`; a latency profile maps kinds to ms. Presets: `orin`
-  (the paper's Jetson-Orin figures: full 93, macro 63 = backbone + one flow step, consistent with
-  TIDAL's ~30 ms average over a 4-call cycle, (63 + 3 * 19) / 4 = 30; micro 19; queued 0), `heavy`
-  (a 200 ms backbone: full 200, macro 170, micro 19) and `zero`; or a custom
-  "full=93,macro=63,micro=19,queued=0". E.g. `orin` + `tidal` holds 3, 0, 0, 0, 1, 0, 0, 0, 1, ...
+- `declared`: deterministic, from the policy's declared call pattern (`call_pattern`, see
+  `gym_intercept.latency`): call `i` (0-based since reset; one env.step == one `select_action` in
+  lerobot-eval) has the kind full | macro | micro | queued at position i of the periodic pattern,
+  and a latency profile maps kinds to ms (presets `orin`, `heavy`, `zero`, or a custom
+  "full=93,macro=63,micro=19,queued=0"). E.g. `orin` + TIDAL's pattern holds 3, 0, 0, 0, 1, 0, 0, 0, 1, ...
 - `measured`: wall-clock time from the end of the previous env.step (or reset) to the start of
   this one, minus the time this env spent in `render()` in between, times `latency_scale`. Works
   for any policy. In a vector env every sub-env measures its own gap, which then contains the whole
@@ -27,57 +25,15 @@ call and `info["held_log"]` (the episode's list) when the episode ends; with `he
 finished episode is appended to that file as one JSON line {"seed", "task", "held", "end"}.
 """
 
-from __future__ import annotations
-
 import json
 import math
 import time
-from collections.abc import Mapping
 from pathlib import Path
 
-from lerobot_policy_tidal.scheduler import SCHEDULES, CallKind, plan_step
+from gym_intercept.latency import CALL_PATTERNS, held_pattern, held_steps_for, parse_call_pattern, parse_latency_profile
 
-CONTROL_PERIOD_MS = 20.0
 PROTOCOLS = ("paused", "non_paused")
 LATENCY_SOURCES = ("declared", "measured", "replay")
-LATENCY_PROFILES: dict[str, dict[CallKind, float]] = {
-    "orin": {CallKind.FULL: 93.0, CallKind.MACRO: 63.0, CallKind.MICRO: 19.0, CallKind.QUEUED: 0.0},
-    "heavy": {CallKind.FULL: 200.0, CallKind.MACRO: 170.0, CallKind.MICRO: 19.0, CallKind.QUEUED: 0.0},
-    "zero": {kind: 0.0 for kind in CallKind},
-}
-
-
-def held_steps_for(latency_ms: float) -> int:
-    """Control steps that pass during `latency_ms`: round half up, so 170 ms -> 9 and 50 ms -> 3."""
-    return int(math.floor(latency_ms / CONTROL_PERIOD_MS + 0.5))
-
-
-def parse_latency_profile(profile: str | Mapping[str, float]) -> dict[CallKind, float]:
-    """A preset name, a "full=93,macro=63,micro=19,queued=0" string or a mapping kind -> ms."""
-    if isinstance(profile, str) and profile in LATENCY_PROFILES:
-        return dict(LATENCY_PROFILES[profile])
-    if isinstance(profile, str):
-        try:
-            profile = dict(item.split("=", 1) for item in profile.replace(" ", "").split(","))
-        except ValueError:
-            raise ValueError(_profile_help(profile)) from None
-    kinds = {kind.value for kind in CallKind}
-    if set(profile) != kinds:
-        raise ValueError(_profile_help(profile))
-    try:
-        parsed = {CallKind(kind): float(ms) for kind, ms in profile.items()}
-    except ValueError:
-        raise ValueError(_profile_help(profile)) from None
-    if any(not math.isfinite(ms) or ms < 0 for ms in parsed.values()):
-        raise ValueError(f"latency_profile={profile!r}: every latency must be a finite number of ms >= 0.")
-    return parsed
-
-
-def _profile_help(profile) -> str:
-    return (
-        f"Bad latency_profile={profile!r}: give a preset ({', '.join(LATENCY_PROFILES)}) or ms for every call "
-        f"kind, e.g. 'full=93,macro=63,micro=19,queued=0'."
-    )
 
 
 class LatencyModel:
@@ -102,28 +58,16 @@ class Paused(LatencyModel):
 
 
 class DeclaredLatency(LatencyModel):
-    def __init__(self, profile, *, schedule: str, chunk_size: int, n_action_steps: int,
-                 intent_refresh_steps: int, flow_steps: int | None):
-        if schedule not in SCHEDULES:
-            raise ValueError(f"Unknown schedule={schedule!r}; choose one of {list(SCHEDULES)}.")
-        for name, value in (("chunk_size", chunk_size), ("n_action_steps", n_action_steps),
-                            ("intent_refresh_steps", intent_refresh_steps)):
-            if value < 1:
-                raise ValueError(f"{name}={value} must be >= 1.")
-        if flow_steps is None:
-            flow_steps = 1 if schedule == "tidal" else 4  # the paper's pairing of schedule and integrator
-        if flow_steps < 1:
-            raise ValueError(f"flow_steps={flow_steps} must be >= 1 (or None for the schedule's default).")
+    def __init__(self, profile, call_pattern: str):
         self.profile = parse_latency_profile(profile)
-        self.schedule = schedule
-        self._plan = dict(chunk_size=chunk_size, n_action_steps=n_action_steps,
-                          intent_refresh_steps=intent_refresh_steps, flow_steps=flow_steps)
+        self.pattern = parse_call_pattern(call_pattern)
+        self._held = held_pattern(self.pattern, self.profile)
 
-    def kind(self, call: int) -> CallKind:
-        return plan_step(self.schedule, call, **self._plan).kind
+    def kind(self, call: int) -> str:
+        return self.pattern[call % len(self.pattern)]
 
     def held_steps(self, call: int) -> int:
-        return held_steps_for(self.profile[self.kind(call)])
+        return self._held[call % len(self._held)]
 
 
 class MeasuredLatency(LatencyModel):
@@ -201,11 +145,7 @@ def make_latency_model(
     latency_source: str,
     *,
     latency_profile,
-    schedule: str,
-    chunk_size: int,
-    n_action_steps: int,
-    intent_refresh_steps: int,
-    flow_steps: int | None,
+    call_pattern: str | None,
     latency_scale: float,
     replay_log_path: str | None,
 ) -> LatencyModel:
@@ -214,15 +154,22 @@ def make_latency_model(
     if latency_source not in LATENCY_SOURCES:
         raise ValueError(f"Unknown latency_source={latency_source!r}; choose one of {list(LATENCY_SOURCES)}.")
     # Settings are validated even where the protocol ignores them, so a typo never passes silently.
-    declared = DeclaredLatency(latency_profile, schedule=schedule, chunk_size=chunk_size,
-                               n_action_steps=n_action_steps, intent_refresh_steps=intent_refresh_steps,
-                               flow_steps=flow_steps)
+    parse_latency_profile(latency_profile)
+    if call_pattern is not None:
+        parse_call_pattern(call_pattern)
     if latency_source == "replay" and replay_log_path is None:
         raise ValueError("latency_source='replay' needs replay_log_path= (a log written with held_log_path=).")
     if protocol == "paused":
         return Paused()
     if latency_source == "declared":
-        return declared
+        if call_pattern is None:
+            raise ValueError(
+                "call_pattern is required with protocol='non_paused' and latency_source='declared': the env "
+                "charges each call by what the evaluated policy computes in it. State the policy's pattern, e.g. "
+                f"--env.call_pattern=tidal (registered: {', '.join(CALL_PATTERNS) or 'none'}; match the schedule "
+                "the policy runs) or 'full,queued*15' for a policy that runs full inference every 16 calls."
+            )
+        return DeclaredLatency(latency_profile, call_pattern)
     if latency_source == "measured":
         return MeasuredLatency(latency_scale)
     return ReplayLatency(replay_log_path)

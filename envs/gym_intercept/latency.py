@@ -1,0 +1,107 @@
+"""Declared latency, for any chunked policy: per-call costs by call kind and a periodic call pattern.
+
+The one home of the latency profiles, the control period and the rule that turns a call's cost into
+control steps that pass while it computes. The non-paused env charges these steps; a policy that is
+trained or executed for a deployment latency derives its offsets from the same functions.
+"""
+
+import math
+from collections.abc import Mapping, Sequence
+
+CONTROL_PERIOD_MS = 20.0  # 50 Hz control
+CALL_KINDS = ("full", "macro", "micro", "queued")
+# full: backbone + multi-step integration; macro: backbone + one flow step; micro: action head only;
+# queued: pop an action computed earlier (no network).
+LATENCY_PROFILES: dict[str, dict[str, float]] = {
+    # The paper's Jetson-Orin figures; macro 63 = backbone + one flow step, consistent with TIDAL's
+    # ~30 ms average over a 4-call cycle: (63 + 3 * 19) / 4 = 30.
+    "orin": {"full": 93.0, "macro": 63.0, "micro": 19.0, "queued": 0.0},
+    # A 200 ms backbone.
+    "heavy": {"full": 200.0, "macro": 170.0, "micro": 19.0, "queued": 0.0},
+    "zero": {kind: 0.0 for kind in CALL_KINDS},
+}
+# Named call patterns; policy packages register theirs (lerobot_policy_tidal: tidal, open_loop, replan).
+CALL_PATTERNS: dict[str, str] = {}
+
+
+def held_steps_for(latency_ms: float, period_ms: float = CONTROL_PERIOD_MS) -> int:
+    """Control steps that pass during `latency_ms`: round half up, so 170 ms -> 9 and 50 ms -> 3."""
+    return int(math.floor(latency_ms / period_ms + 0.5))
+
+
+def parse_latency_profile(profile: str | Mapping[str, float], field: str = "latency_profile") -> dict[str, float]:
+    """A preset name, a "full=93,macro=63,micro=19,queued=0" string or a mapping kind -> ms."""
+    if isinstance(profile, str) and profile in LATENCY_PROFILES:
+        return dict(LATENCY_PROFILES[profile])
+    if isinstance(profile, str):
+        try:
+            profile = dict(item.split("=", 1) for item in profile.replace(" ", "").split(","))
+        except ValueError:
+            raise ValueError(_profile_help(field, profile)) from None
+    if set(profile) != set(CALL_KINDS):
+        raise ValueError(_profile_help(field, profile))
+    try:
+        parsed = {str(kind): float(ms) for kind, ms in profile.items()}
+    except ValueError:
+        raise ValueError(_profile_help(field, profile)) from None
+    if any(not math.isfinite(ms) or ms < 0 for ms in parsed.values()):
+        raise ValueError(f"{field}={profile!r}: every latency must be a finite number of ms >= 0.")
+    return parsed
+
+
+def _profile_help(field: str, profile) -> str:
+    return (
+        f"Bad {field}={profile!r}: give a preset ({', '.join(LATENCY_PROFILES)}) or ms for every call "
+        f"kind, e.g. 'full=93,macro=63,micro=19,queued=0'."
+    )
+
+
+def register_call_pattern(name: str, pattern: str) -> None:
+    parse_call_pattern(pattern)
+    CALL_PATTERNS[name] = pattern
+
+
+def parse_call_pattern(pattern: str, field: str = "call_pattern") -> tuple[str, ...]:
+    """A registered name or "kind[*count],..." (one period, repeated), e.g. "full,queued*15" for a
+    policy that runs full inference every 16 calls."""
+    text = CALL_PATTERNS.get(pattern, pattern)
+    kinds: list[str] = []
+    for item in text.replace(" ", "").split(","):
+        kind, _, count = item.partition("*")
+        if kind not in CALL_KINDS or (count and not (count.isdigit() and int(count) >= 1)):
+            raise ValueError(
+                f"Bad {field}={pattern!r} at {item!r}: give a registered pattern ({', '.join(CALL_PATTERNS) or 'none'}) "
+                f"or one period of call kinds ({', '.join(CALL_KINDS)}) as 'kind*count,...', e.g. 'full,queued*15'."
+            )
+        kinds += [kind] * (int(count) if count else 1)
+    return tuple(kinds)
+
+
+def format_call_pattern(kinds: Sequence[str]) -> str:
+    """The inverse of `parse_call_pattern`, with runs compressed: ("full", "queued", "queued") -> "full,queued*2"."""
+    items: list[str] = []
+    i = 0
+    while i < len(kinds):
+        j = i
+        while j < len(kinds) and kinds[j] == kinds[i]:
+            j += 1
+        items.append(kinds[i] if j - i == 1 else f"{kinds[i]}*{j - i}")
+        i = j
+    return ",".join(items)
+
+
+def held_pattern(kinds: Sequence[str], profile: Mapping[str, float], period_ms: float = CONTROL_PERIOD_MS) -> list[int]:
+    """Held control steps of each call of one period."""
+    return [held_steps_for(profile[kind], period_ms) for kind in kinds]
+
+
+def observation_steps(held: Sequence[int], calls: int) -> list[int]:
+    """Simulated step at which calls 0..calls-1 observe, with the periodic `held` steps per call.
+
+    Call i observes at S_i, holds held[i] steps with the previous command while it computes, then applies its
+    action for one step: S_0 = 0, S_{i+1} = S_i + held[i] + 1.
+    """
+    steps = [0]
+    for i in range(calls - 1):
+        steps.append(steps[-1] + held[i % len(held)] + 1)
+    return steps
