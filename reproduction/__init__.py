@@ -1,0 +1,1 @@
+"""Statistics and helpers for the reproduction report."""
