@@ -5,8 +5,6 @@ The saved pipelines keep the named steps (`rename_observations_processor`, `devi
 The binary contact signal is left unnormalised, so that the contact gate can read c in {0, 1}.
 """
 
-from __future__ import annotations
-
 from lerobot.processor.factory import make_default_policy_processor_steps, make_policy_processor_pipelines
 
 from lerobot_policy_tidal.configuration_tidal import TidalConfig
