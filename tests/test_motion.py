@@ -1,5 +1,8 @@
 """Motion predictor, contact gate, micro-cam buffer and the motion sources of TidalPolicy (§III-C)."""
 
+import subprocess
+import sys
+
 import pytest
 import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
@@ -125,10 +128,10 @@ def test_motion_none_keeps_state_only():
 def test_pretraining_beats_the_zero_motion_baseline_on_held_out_episodes(tmp_path, intercept_dataset):
     from safetensors.torch import load_file
 
-    from lerobot_policy_tidal import motion
+    from lerobot_policy_tidal.cli import pretrain_motion
 
     out = tmp_path / "motion.safetensors"
-    report = motion.main(["--dataset-root", str(intercept_dataset), "--out", str(out), "--steps", "100",
+    report = pretrain_motion.main(["--dataset-root", str(intercept_dataset), "--out", str(out), "--steps", "100",
                           "--batch-size", "32", "--image-size", "32", "--val-fraction", "0.5"])
     assert report["val_episodes"] == 1 and report["val_frames"] > 100
     assert report["motion_predictor"] < 0.7 * report["zero_motion"], report
@@ -136,6 +139,21 @@ def test_pretraining_beats_the_zero_motion_baseline_on_held_out_episodes(tmp_pat
     net = MotionPredictor(64, 32)
     net.load_state_dict(weights)  # the file is what TidalConfig.motion_pretrained_path loads
     assert (tmp_path / "motion.json").exists()
+
+
+def test_pretraining_refuses_a_training_split_smaller_than_one_batch(tmp_path):
+    root = tmp_path / "tiny"
+    collect = subprocess.run([sys.executable, "-m", "gym_intercept.collect", "--task", "easy", "--episodes", "3",
+                              "--root", str(root), "--image-size", "32", "--no-video"],
+                             capture_output=True, text=True, timeout=300)
+    assert collect.returncode == 0, collect.stderr[-4000:]
+    proc = subprocess.run([sys.executable, "-m", "lerobot_policy_tidal.cli.pretrain_motion", "--dataset-root", str(root),
+                           "--out", str(tmp_path / "m.safetensors"), "--batch-size", "4096", "--image-size", "32",
+                           "--steps", "5"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0
+    assert "fewer than --batch-size=4096" in proc.stderr, proc.stderr[-4000:]
+    assert not (tmp_path / "m.safetensors").exists()
 
 
 def test_policy_loads_pretrained_motion_weights_frozen(tmp_path):

@@ -1,0 +1,4 @@
+"""Command-line tools of the policy package, each run as `python -m lerobot_policy_tidal.cli.<name>`.
+
+`pretrain_motion`: pretrain φ_motion (§III-C) on a collected dataset; `time_backbone`: cost per macro step.
+"""
