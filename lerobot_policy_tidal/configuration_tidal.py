@@ -79,7 +79,7 @@ class TidalConfig(PreTrainedConfig):
     motion_representation: str = "embedding"
     motion_image_size: int = 64  # T(I): frames are resized to this before differencing
     motion_camera: str | None = None  # camera for the frame differences; None means the first one
-    motion_pretrained_path: str | None = None  # φ_motion weights from `python -m lerobot_policy_tidal.motion`
+    motion_pretrained_path: str | None = None  # φ_motion weights from `python -m lerobot_policy_tidal.cli.pretrain_motion`
     motion_trainable: bool | None = None  # train φ_motion through the flow loss; None: only without pretrained weights
     privileged_motion_indices: list[int] = field(default_factory=lambda: [0, 1, 2, 3, 4, 5])  # env-state entries
     contact_key: str | None = "observation.contact"  # binary gripper contact c; None disables the gate
