@@ -3,6 +3,7 @@ paused-physics oracle episodes for fine-tuning), seeded and resumable.
 
     python -m gym_intercept.collect --task easy --episodes 200 --root DIR [--seed 0] [--image-size 64] [--no-video]
 
+`--task static,easy,hard` collects one mixed-tier dataset: attempt `i` runs tier i mod 3.
 Attempt `i` runs the env with the seed derived from (--seed, i); only successful attempts are kept,
 so a rerun with the same flags writes the same episodes. Resuming: lerobot writes parquet footers
 only in `finalize()`, and a killed process leaves the files of its unfinalized episodes unreadable.
@@ -134,11 +135,11 @@ def collect(
 ) -> Path:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    tier = get_tier(task)
+    tiers = [get_tier(name) for name in task.split(",")]
     if episodes < 1 or checkpoint_every < 1:
         raise ValueError(f"--episodes ({episodes}) and --checkpoint-every ({checkpoint_every}) must be >= 1.")
     root = Path(root)
-    repo_id = repo_id or f"local/intercept_{task}"
+    repo_id = repo_id or f"local/intercept_{'_'.join(t.name for t in tiers)}"
     settings = dict(task=task, seed=seed, image_size=image_size, video=video)
     checkpoints = Checkpoints(root)
     state = checkpoints.load() if root.exists() else None
@@ -170,8 +171,8 @@ def collect(
             return root
         dataset = LeRobotDataset.resume(repo_id, root=root)
 
-    env = gym.make(tier.gym_id, image_size=image_size)
-    oracle = InterceptOracle(env)
+    envs = [gym.make(tier.gym_id, image_size=image_size) for tier in tiers]
+    oracles = [InterceptOracle(env) for env in envs]
     max_attempts = max_attempts if max_attempts is not None else 2 * episodes + 20
     saved, attempt, attempts = state["episodes"], state["next_attempt"], list(state["attempts"])
     progress = tqdm(total=episodes, initial=saved, desc=f"collect {task}", unit="ep")
@@ -184,6 +185,7 @@ def collect(
                     f"task {task!r} (raise --max-attempts to keep trying)."
                 )
             frames: list[dict] = []
+            tier, env, oracle = tiers[attempt % len(tiers)], envs[attempt % len(tiers)], oracles[attempt % len(tiers)]
 
             def keep(obs, action):
                 frames.append({
@@ -215,7 +217,8 @@ def collect(
                     dataset = LeRobotDataset.resume(repo_id, root=root)
     finally:
         progress.close()
-        env.close()
+        for env in envs:
+            env.close()
     minutes = (time.perf_counter() - start) / 60
     print(f"{root}: {saved} episodes ({new_episodes} new in {minutes:.2f} min, "
           f"{new_episodes / max(minutes, 1e-9):.1f} episodes/min), {attempt} attempts.")
@@ -224,7 +227,7 @@ def collect(
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--task", required=True, help="static | easy | hard")
+    parser.add_argument("--task", required=True, help="static | easy | hard, or a comma list for a mixed-tier dataset")
     parser.add_argument("--episodes", type=int, required=True, help="successful episodes the dataset should hold")
     parser.add_argument("--root", required=True, help="dataset directory (created, or resumed if collected before)")
     parser.add_argument("--seed", type=int, default=0, help="base seed; attempt i uses a seed derived from (seed, i)")
@@ -232,7 +235,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--video", action=argparse.BooleanOptionalAction, default=True,
                         help="store images as AV1 video (default) or as PNG frames (--no-video)")
     parser.add_argument("--checkpoint-every", type=int, default=10, help="finalize after this many episodes")
-    parser.add_argument("--repo-id", default=None, help="dataset label (default local/intercept_<task>)")
+    parser.add_argument("--repo-id", default=None, help="dataset label (default local/intercept_<tiers>)")
     parser.add_argument("--max-attempts", type=int, default=None, help="give up after this many attempts")
     args = parser.parse_args(argv)
     collect(

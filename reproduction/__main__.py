@@ -1,0 +1,65 @@
+"""Command line of the reproduction: `python -m reproduction --help`."""
+
+import argparse
+import json
+import os
+import time
+from functools import partial
+from pathlib import Path
+
+from reproduction import report, stages
+from reproduction.presets import PRESETS
+
+STAGES = ("collect", "motion", "train", "eval", "latency", "report")
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m reproduction", description=__import__("reproduction").__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--preset", choices=sorted(PRESETS), default="quick")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="run directory (default results/<preset>); with --report-only: a published results dir")
+    parser.add_argument("--publish", type=Path, default=None, help="where the report stage writes results.json, "
+                        "tables, figures and eval summaries (default docs/results/<preset>)")
+    parser.add_argument("--device", default=None, help="torch device; default: cuda when available, else cpu")
+    parser.add_argument("--stages", default=",".join(STAGES), help=f"comma-separated subset of {','.join(STAGES)}")
+    parser.add_argument("--report-only", action="store_true",
+                        help="rebuild tables.md and the figures in --out from its results.json; runs nothing")
+    args = parser.parse_args(argv)
+    if args.report_only:
+        if args.out is None or not (args.out / "results.json").is_file():
+            parser.error("--report-only needs --out DIR holding a results.json (e.g. docs/results/quick)")
+        report.render(json.loads((args.out / "results.json").read_text()), args.out)
+        print((args.out / "tables.md").read_text())
+        return
+    chosen = args.stages.split(",")
+    unknown = set(chosen) - set(STAGES)
+    if unknown:
+        parser.error(f"--stages: unknown {sorted(unknown)}; choose from {list(STAGES)}")
+    preset = PRESETS[args.preset]
+    out = (args.out or Path("results") / args.preset).resolve()
+    publish = (args.publish or Path("docs") / "results" / args.preset).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    for key, value in (("HF_HUB_OFFLINE", "1"), ("WANDB_MODE", "disabled"), ("MUJOCO_GL", "egl")):
+        os.environ.setdefault(key, value)
+
+    import torch
+
+    device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
+    run = {"collect": stages.collect, "motion": stages.pretrain_motion, "train": partial(stages.train, device=device),
+           "eval": partial(stages.evaluate, device=device), "latency": stages.latency}
+    times = out / "stage_times.json"
+    for stage in STAGES[:-1]:
+        if stage in chosen:
+            began = time.time()
+            run[stage](preset, out)
+            log = json.loads(times.read_text()) if times.exists() else []
+            log.append({"stage": stage, "seconds": round(time.time() - began, 1), "ended": time.strftime("%FT%T")})
+            times.write_text(json.dumps(log, indent=1))
+    if "report" in chosen:
+        report.publish(report.collect_results(args.preset, preset, out, device), out, publish)
+        print((publish / "tables.md").read_text())
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,85 @@
+"""The evaluated configurations ("cells"): a trained recipe run with a schedule on a tier under a protocol."""
+
+from dataclasses import dataclass
+
+from reproduction.presets import RECIPES, Preset
+
+# Table II's paper rows: (row, recipe, schedule). Every model takes the preset's learned motion cue, so the
+# rows differ by schedule and training recipe only.
+MAIN_ROWS = (("Open-loop baseline", "baseline_motion", "open_loop"),
+             ("Compute-heavy replan", "baseline_motion", "replan"),
+             ("TIDAL", "tidal", "tidal"))
+CUE_ROWS = (("TIDAL, φ_motion embedding (the paper's cue)", "tidal_embedding"),
+            ("TIDAL, privileged cue (upper bound)", "tidal_privileged"))
+MOVING_TIERS = ("easy", "hard")
+
+
+@dataclass(frozen=True)
+class Cell:
+    table: str
+    row: str
+    recipe: str
+    schedule: str
+    tier: str
+    protocol: str = "paused"
+    profile: str = "orin"
+    source: str = "declared"  # declared | measured | replay
+    refresh: int = 16
+    flow_steps: int | None = None
+    skip: bool = False  # skip_elapsed_actions at the cell's declared profile
+    first_seed_only: bool = False
+
+    @property
+    def name(self) -> str:
+        parts = [self.recipe, self.schedule, self.tier, self.protocol]
+        if self.protocol == "non_paused":
+            parts += [self.source, self.profile]
+        if self.skip:
+            parts.append("skip")
+        if self.refresh != 16:
+            parts.append(f"refresh{self.refresh}")
+        if self.flow_steps is not None:
+            parts.append(f"euler{self.flow_steps}")
+        return "-".join(parts)
+
+    def seeds(self, preset: Preset) -> tuple[int, ...]:
+        seeds = preset.seeds_of(self.recipe)
+        return seeds[:1] if self.first_seed_only else seeds
+
+
+def cells_for(preset: Preset) -> list[Cell]:
+    """Every cell of the report, the most important first (evaluation runs them in this order)."""
+    cells = []
+    for row, recipe, schedule in MAIN_ROWS:
+        cells += [Cell("main", row, recipe, schedule, tier) for tier in preset.tiers]
+        cells += [Cell("main", row, recipe, schedule, tier, "non_paused", profile)
+                  for profile in preset.profiles for tier in MOVING_TIERS]
+    for row, recipe, schedule in MAIN_ROWS:
+        cells += [Cell("compensation", f"{row} + skip", recipe, schedule, tier, "non_paused", profile, skip=True)
+                  for profile in preset.profiles for tier in MOVING_TIERS]
+    for profile in preset.profiles:
+        recipe = f"tidal_matched_{profile}"
+        if recipe in RECIPES:
+            for skip in (False, True):
+                row = "TIDAL, latency-matched training" + (" + skip" if skip else "")
+                cells += [Cell("compensation", row, recipe, "tidal", tier, "non_paused", profile, skip=skip)
+                          for tier in MOVING_TIERS]
+    for row, recipe in CUE_ROWS:
+        cells += [Cell("cue", row, recipe, "tidal", tier) for tier in MOVING_TIERS]
+        cells += [Cell("cue", row, recipe, "tidal", tier, "non_paused", preset.profiles[0]) for tier in MOVING_TIERS]
+    # A measured cell and the same cell replayed from its held-step log (run in this order, in one worker).
+    for source in ("measured", "replay"):
+        cells.append(Cell("measured", "TIDAL", "tidal", "tidal", "easy", "non_paused", preset.profiles[0], source,
+                          first_seed_only=True))
+    cells.append(Cell("ablation", "Baseline", "baseline", "open_loop", "easy"))
+    cells.append(Cell("ablation", "w/o motion", "tidal_nomotion", "tidal", "easy"))
+    for refresh in preset.lifespan:
+        if refresh != 16:
+            cells.append(Cell("lifespan", "TIDAL", "tidal", "tidal", "easy", refresh=refresh))
+            cells.append(Cell("lifespan", "TIDAL", "tidal", "tidal", "easy", "non_paused", preset.profiles[0],
+                              refresh=refresh))
+    for tier in preset.tiers:
+        cells.append(Cell("onestep", "TIDAL model", "tidal", "tidal", tier, flow_steps=4, first_seed_only=True))
+        cells.append(Cell("onestep", "Base + Motion model", "baseline_motion", "open_loop", tier, flow_steps=1,
+                          first_seed_only=True))
+    return cells

@@ -1,0 +1,33 @@
+"""Runs a list of lerobot-eval argument lists in this one process (one JSON file of them):
+
+    python -m reproduction.eval_worker SPEC.json
+"""
+
+import shutil
+import sys
+from pathlib import Path
+
+from tqdm import tqdm
+
+
+def flag(argv: list[str], name: str) -> str | None:
+    return next((a.split("=", 1)[1] for a in argv if a.startswith(f"--{name}=")), None)
+
+
+def main(spec: Path) -> None:
+    import json
+
+    from lerobot.scripts import lerobot_eval
+
+    for argv in tqdm(json.loads(spec.read_text()), desc="eval"):
+        shutil.rmtree(flag(argv, "output_dir"), ignore_errors=True)  # a cell interrupted midway is redone whole
+        held = flag(argv, "env.held_log_path")
+        if held:
+            Path(held).unlink(missing_ok=True)
+            Path(held).parent.mkdir(parents=True, exist_ok=True)
+        sys.argv = ["lerobot-eval", *argv]
+        lerobot_eval.main()
+
+
+if __name__ == "__main__":
+    main(Path(sys.argv[1]))

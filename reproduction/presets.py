@@ -1,0 +1,78 @@
+"""Presets (data, budgets, seeds) and training recipes of the reproduction."""
+
+from dataclasses import dataclass, field
+
+# The paper's TIDAL recipe: misaligned samples, Beta(5, 1) flow time, w = 2 on the prefix (TidalConfig's
+# defaults), and its GR00T-style baseline: aligned samples, uniform flow time, flat weights, open-loop.
+TIDAL = ("--policy.schedule=tidal",)
+BASELINE = ("--policy.schedule=open_loop", "--policy.training_alignment=aligned",
+            "--policy.flow_time_sampling=uniform", "--policy.horizon_prefix_weight=1.0")
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """One trained model: the paper recipe it follows, its motion cue and its deployment-latency matching."""
+
+    flags: tuple[str, ...]
+    motion: str = "none"  # none | learned (the preset's φ_motion variant) | embedding | decoded | privileged
+    matched_latency: str | None = None  # latency profile the misaligned offsets are matched to
+    all_seeds: bool = True  # False: the first training seed only (rows that no claim uses)
+
+
+RECIPES = {
+    "tidal": Recipe(TIDAL, "learned"),
+    "baseline_motion": Recipe(BASELINE, "learned"),
+    "tidal_privileged": Recipe(TIDAL, "privileged", all_seeds=False),
+    "tidal_embedding": Recipe(TIDAL, "embedding", all_seeds=False),
+    "tidal_matched_orin": Recipe(TIDAL, "learned", matched_latency="orin", all_seeds=False),
+    "tidal_matched_heavy": Recipe(TIDAL, "learned", matched_latency="heavy", all_seeds=False),
+    "tidal_nomotion": Recipe(TIDAL, "none", all_seeds=False),
+    "baseline": Recipe(BASELINE, "none", all_seeds=False),
+}
+
+# 0.4 M parameters and lr 1e-3 for the short CPU schedule (README "Reproduction" says how it was chosen).
+QUICK_MODEL = ("--policy.backbone_dim=64", "--policy.backbone_layers=2", "--policy.dim_model=64",
+               "--policy.n_head_layers=2", "--policy.dim_feedforward=192", "--policy.optimizer_lr=1e-3",
+               "--policy.scheduler_warmup_steps=100")
+
+
+@dataclass(frozen=True)
+class Preset:
+    tiers: tuple[str, ...]  # tiers evaluated; the training data mixes all of them
+    episodes: int  # oracle episodes in the mixed-tier dataset
+    steps: int  # training steps per model
+    batch_size: int
+    seeds: tuple[int, ...]  # training seeds
+    eval_episodes: int  # per cell and training seed
+    learned_motion: str  # embedding | decoded: what `learned` recipes feed into the motion slot
+    motion_steps: int  # φ_motion pretraining steps
+    lifespan: tuple[int, ...]  # intent_refresh_steps of the Fig. 3 sweep
+    profiles: tuple[str, ...] = ("orin", "heavy")  # declared latency profiles of the non-paused cells
+    image_size: int = 64
+    episode_length: int | None = None  # eval budget in simulated steps; None = the tier's (300/400/400)
+    model: tuple[str, ...] = ()  # extra --policy.* flags (model size); () = TidalConfig's defaults
+    num_workers: int = 1  # lerobot-train data-loader workers
+    eval_workers: int = 1  # parallel evaluation processes; with eval_batch=1 each steps its env itself
+    eval_batch: int = 1
+    recipes: tuple[str, ...] = field(default=tuple(RECIPES))
+
+    def seeds_of(self, recipe: str) -> tuple[int, ...]:
+        return self.seeds if RECIPES[recipe].all_seeds else self.seeds[:1]
+
+
+PRESETS = {
+    # CI: every stage, table and plot, at a size that says nothing about the method.
+    "tiny": Preset(tiers=("static", "easy", "hard"), episodes=3, steps=10, batch_size=8, seeds=(0,),
+                   eval_episodes=1, learned_motion="decoded", motion_steps=5, lifespan=(16, 32), image_size=32,
+                   episode_length=40, eval_workers=2,
+                   recipes=("tidal", "baseline_motion", "tidal_privileged", "tidal_matched_orin")),
+    # CPU, 2 cores, about 90 min (README "Reproduction" has the measured wall time): 32 px frames, a 0.4 M
+    # parameter model and 1,500 steps of 24 samples; lerobot's per-sample data loading bounds training here.
+    "quick": Preset(tiers=("static", "easy", "hard"), episodes=300, steps=1500, batch_size=24, seeds=(0, 1, 2),
+                    eval_episodes=34, learned_motion="decoded", motion_steps=2000, lifespan=(16, 32, 48),
+                    image_size=32, model=QUICK_MODEL, num_workers=2, eval_workers=2),
+    # GPU machine: paper-sized data.
+    "full": Preset(tiers=("static", "easy", "hard"), episodes=6000, steps=60_000, batch_size=64, seeds=(0, 1, 2),
+                   eval_episodes=100, learned_motion="decoded", motion_steps=20_000,
+                   lifespan=(16, 20, 24, 28, 32, 36, 40, 44, 48), eval_batch=8),
+}

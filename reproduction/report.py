@@ -1,0 +1,340 @@
+"""The report: `collect_results` gathers a run into results.json (with per-episode outcomes, argv, commit,
+machine, stage times); `publish` copies the small artifacts beside it; `render` rebuilds tables.md and
+the figures from results.json alone, byte for byte.
+"""
+
+import json
+import platform
+import subprocess
+from dataclasses import asdict
+from pathlib import Path
+
+from reproduction import stats
+from reproduction.cells import CUE_ROWS, MAIN_ROWS, MOVING_TIERS, Cell, cells_for
+from reproduction.presets import Preset
+from reproduction.stages import checkpoint, eval_argv, eval_dir, held_log_file, motion_weights, train_argv, train_jobs
+
+RESAMPLES = 10_000
+
+
+# ------------------------------------------------------------------------------------------- collect
+
+
+def _versions() -> dict:
+    from importlib.metadata import version
+
+    return {name: version(name) for name in ("torch", "lerobot", "mujoco", "gymnasium", "numpy")}
+
+
+def _commit() -> str:
+    repo = Path(__file__).resolve().parents[1]
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=repo, capture_output=True, text=True, check=True)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=repo,
+                               capture_output=True, text=True, check=True)
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return head.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
+
+
+def _cpu() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def collect_results(preset_name: str, preset: Preset, out: Path, device: str) -> dict:
+    """Everything the report shows, from the run directory `out`; a cell not evaluated yet has no seeds."""
+    from gym_intercept.latency import LATENCY_PROFILES
+
+    cells = []
+    for cell in cells_for(preset):
+        seeds = []
+        for seed in cell.seeds(preset):
+            info_path = eval_dir(out, cell, seed) / "eval_info.json"
+            if not info_path.exists():
+                continue
+            info = json.loads(info_path.read_text())
+            episodes = info["per_episode"]
+            record = {"seed": seed, "episode_seeds": [int(e["seed"]) for e in episodes],
+                      "successes": [int(bool(e["success"])) for e in episodes],
+                      "argv": ["lerobot-eval", *eval_argv(preset, out, cell, seed, device)]}
+            if cell.protocol == "non_paused":
+                log = held_log_file(out, cell, seed)
+                record["held_log"] = [json.loads(line) for line in log.read_text().splitlines()] if log.exists() else []
+            seeds.append(record)
+        cells.append({**asdict(cell), "name": cell.name, "seeds": seeds})
+    motion_report = motion_weights(out).with_suffix(".json")
+    times = out / "stage_times.json"
+    return {
+        "preset": preset_name,
+        "preset_config": asdict(preset),
+        "commit": _commit(),
+        "machine": {"cpu": _cpu(), "cores": __import__("os").cpu_count(), "device": device,
+                    "python": platform.python_version(), **_versions()},
+        "stage_times": json.loads(times.read_text()) if times.exists() else [],
+        "declared_profiles": {p: LATENCY_PROFILES[p] for p in preset.profiles},
+        "motion_pretraining": json.loads(motion_report.read_text()) if motion_report.exists() else None,
+        "latency_table": (out / "latency.md").read_text() if (out / "latency.md").exists() else None,
+        "train_argv": {f"{r}-seed{s}": train_argv(preset, out, r, s, device) for r, s in train_jobs(preset)
+                       if checkpoint(out, r, s).exists()},
+        "train_loss": {f"{r}-seed{s}": _last_loss(out / "logs" / f"train_{r}-seed{s}.log")
+                       for r, s in train_jobs(preset)},
+        "cells": cells,
+    }
+
+
+def _last_loss(log: Path) -> float | None:
+    import re
+
+    if not log.exists():
+        return None
+    losses = re.findall(r"loss:([0-9.eE+-]+)", log.read_text())
+    return float(losses[-1]) if losses else None
+
+
+def publish(results: dict, out: Path, dest: Path) -> None:
+    """results.json, per-cell eval summaries (no videos) and the figures and tables, into `dest`."""
+    dest.mkdir(parents=True, exist_ok=True)
+    for cell in results["cells"]:
+        for seed in cell["seeds"]:
+            info = json.loads((out / "eval" / cell["name"] / f"seed{seed['seed']}" / "eval_info.json").read_text())
+            summary = {"aggregated": info.get("aggregated"), "per_episode": info.get("per_episode")}
+            target = dest / "eval" / cell["name"] / f"seed{seed['seed']}.json"
+            target.parent.mkdir(parents=True, exist_ok=True)
+            target.write_text(json.dumps(summary, indent=2) + "\n")
+    (dest / "results.json").write_text(json.dumps(results, indent=1) + "\n")
+    render(json.loads((dest / "results.json").read_text()), dest)
+
+
+# -------------------------------------------------------------------------------------------- render
+
+
+class Cells:
+    """Lookup of result cells by their fields, with seed-level statistics."""
+
+    def __init__(self, results: dict):
+        self.by_name = {c["name"]: c for c in results["cells"]}
+
+    def get(self, **fields) -> dict | None:
+        name = Cell(**{"table": "", "row": "", **fields}).name
+        cell = self.by_name.get(name)
+        return cell if cell and cell["seeds"] else None
+
+
+def _outcomes(cell: dict | None) -> list[dict] | None:
+    if cell is None:
+        return None
+    return [{"seed": s["seed"], "episode_seeds": s["episode_seeds"], "successes": s["successes"]} for s in cell["seeds"]]
+
+
+def fmt(cell: dict | None) -> str:
+    if cell is None:
+        return "–"
+    summary = stats.bootstrap_rate(_outcomes(cell), resamples=RESAMPLES)
+    seeds = "/".join(f"{sum(s['successes'])}" for s in cell["seeds"])
+    lo, hi = summary["ci95"]
+    return f"{summary['mean']:.2f} [{lo:.2f}, {hi:.2f}] (n={summary['episodes']}; {seeds})"
+
+
+def claims(cells: Cells, preset: dict) -> list[tuple[str, str, dict | None, dict | None, float]]:
+    """(text, kind, TIDAL cell, other cell, threshold): the paper's ordering, and the learned-cue goal."""
+    tidal = dict(recipe="tidal", schedule="tidal")
+    open_loop = dict(recipe=MAIN_ROWS[0][1], schedule=MAIN_ROWS[0][2])
+    replan = dict(recipe=MAIN_ROWS[1][1], schedule=MAIN_ROWS[1][2])
+    rows = []
+    for profile in preset["profiles"]:
+        for tier in MOVING_TIERS:
+            moving = dict(tier=tier, protocol="non_paused", profile=profile)
+            rows += [(f"{tier}, non-paused ({profile}): TIDAL ≥ 2× open-loop", "ratio_at_least",
+                      cells.get(**tidal, **moving), cells.get(**open_loop, **moving), 2.0),
+                     (f"{tier}, non-paused ({profile}): TIDAL > compute-heavy replan", "greater",
+                      cells.get(**tidal, **moving), cells.get(**replan, **moving), 0.0)]
+    rows += [("easy, paused: TIDAL within 0.1 of replan", "within", cells.get(**tidal, tier="easy"),
+              cells.get(**replan, tier="easy"), 0.1),
+             ("static, paused: TIDAL within 0.05 of the open-loop baseline", "within", cells.get(**tidal, tier="static"),
+              cells.get(**open_loop, tier="static"), 0.05),
+             ("easy, paused: learned cue within 0.1 of the privileged cue (TIDAL)", "within",
+              cells.get(**tidal, tier="easy"), cells.get(recipe="tidal_privileged", schedule="tidal", tier="easy"), 0.1)]
+    return rows
+
+
+def claim_row(text: str, kind: str, a: dict | None, b: dict | None, threshold: float) -> str:
+    v = stats.verdict(kind, _outcomes(a), _outcomes(b), threshold, resamples=RESAMPLES)
+    if v["verdict"] in ("missing", "too few episodes", "not defined"):
+        values = "–" if v["a"] is None or v["b"] is None else f"{v['a']:.2f} vs {v['b']:.2f}"
+        return f"| {text} | {values} | – | {v['verdict']} ({v['reason']}) |"
+    lo, hi = v["difference"]["ci95"]
+    what = "TIDAL − 2 × open-loop" if kind == "ratio_at_least" else "difference"
+    mark = f"**{v['verdict']}**" if v["verdict"] != "holds" else v["verdict"]
+    return (f"| {text} | {v['a']:.2f} vs {v['b']:.2f} | {what} {v['difference']['mean']:+.2f} "
+            f"[{lo:+.2f}, {hi:+.2f}] | {mark} |")
+
+
+def _table_one(results: dict) -> list[str]:
+    md = ["## Table I — latency", "", "Declared profiles (what the non-paused env charges per call; 20 ms control "
+          "steps; `gym_intercept.latency`):", "",
+          "| profile | schedule | T_inf (ms) | T_exec (ms) | T_cycle (ms) | update rate |", "|---|---|---|---|---|---|"]
+    for profile, ms in results["declared_profiles"].items():
+        for schedule, t_inf, execute in (("open_loop", ms["full"], 16), ("replan", ms["full"], 4),
+                                         ("tidal (avg)", (ms["macro"] + 3 * ms["micro"]) / 4, 4),
+                                         ("tidal (micro)", ms["micro"], 4)):
+            cycle = t_inf + execute * 20
+            md.append(f"| {profile} | {schedule} | {t_inf:.0f} | {execute * 20} | {cycle:.0f} | {1000 / cycle:.1f} Hz |")
+    if results["latency_table"]:
+        md += ["", "Measured on this machine (`examples/bench_latency.py`, the default 1.83 M model):", "",
+               results["latency_table"].strip()]
+    return md + [""]
+
+
+def render(results: dict, dest: Path) -> None:
+    """tables.md, lifespan.png and latency.png from results.json alone (deterministic)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cells = Cells(results)
+    preset = results["preset_config"]
+    get = cells.get
+    md = [f"# TIDAL reproduction — preset `{results['preset']}`", "",
+          f"Commit `{results['commit']}`; {results['machine']['cpu']}, {results['machine']['cores']} cores, "
+          f"device {results['machine']['device']}; torch {results['machine']['torch']}, lerobot "
+          f"{results['machine']['lerobot']}, mujoco {results['machine']['mujoco']}.", "",
+          f"Data: one mixed-tier dataset of {preset['episodes']} oracle episodes ({', '.join(preset['tiers'])}); "
+          f"{preset['steps']} training steps of {preset['batch_size']}; training seeds {preset['seeds']} (rows marked "
+          f"n=34 ran the first seed only); {preset['eval_episodes']} test episodes per cell and seed, the same "
+          "episode seeds in every cell. Learned motion cue: φ_motion's "
+          f"**{preset['learned_motion']}** output. Each cell: mean over training seeds of the per-seed success rate, "
+          "its 95 % two-level bootstrap interval (training seeds, then episodes within a seed), the episodes "
+          "behind it and each seed's successes.", ""]
+    md += _table_one(results)
+
+    motion = results["motion_pretraining"]
+    if motion:
+        md += ["## φ_motion pretraining (held-out episodes of the training data)", "",
+               "| predictor | held-out MSE (normalised labels) |", "|---|---|",
+               f"| φ_motion | {motion['motion_predictor']:.3f} |", f"| zero motion (label mean) | {motion['zero_motion']:.3f} |",
+               f"| constant velocity from the true state (privileged reference) | {motion['constant_velocity']:.3f} |",
+               "", f"{motion['val_frames']} frames of {motion['val_episodes']} held-out episodes; {motion['steps']} steps.", ""]
+
+    columns = [("static", "paused", None), ("easy", "paused", None), ("hard", "paused", None)]
+    columns += [(tier, "non_paused", profile) for profile in preset["profiles"] for tier in MOVING_TIERS]
+    header = " | ".join(f"{t} {'paused' if p == 'paused' else f'non-paused ({prof})'}" for t, p, prof in columns)
+    md += ["## Table II — success rate", "", f"| method | {header} |", "|---|" + "---|" * len(columns)]
+    rows = [(row, recipe, schedule, False) for row, recipe, schedule in MAIN_ROWS]
+    rows += [(f"{row} + skip", recipe, schedule, True) for row, recipe, schedule in MAIN_ROWS]
+    rows += [("TIDAL, latency-matched training", "matched", "tidal", False),
+             ("TIDAL, latency-matched training + skip", "matched", "tidal", True)]
+    rows += [(row, recipe, "tidal", False) for row, recipe in CUE_ROWS]
+    for row, recipe, schedule, skip in rows:
+        cols = []
+        for tier, protocol, profile in columns:
+            if recipe == "matched":
+                cols.append(get(recipe=f"tidal_matched_{profile}", schedule=schedule, tier=tier, protocol=protocol,
+                                profile=profile, skip=skip) if protocol == "non_paused" else None)
+            elif skip and protocol == "paused":
+                cols.append(None)  # paused: no time passes, nothing to skip
+            else:
+                cols.append(get(recipe=recipe, schedule=schedule, tier=tier, protocol=protocol,
+                                profile=profile or "orin", skip=skip))
+        md.append(f"| {row} | " + " | ".join(fmt(c) for c in cols) + " |")
+    md += ["", "Skip: `--policy.skip_elapsed_actions=true` at the column's profile. Latency-matched: trained with "
+           "`--policy.deployment_latency=<the column's profile> --policy.latency_matched_training=true`.", ""]
+
+    md += ["## The paper's claims on this run", "",
+           "Paired over the same (training seed, episode seed) in both cells; 95 % two-level bootstrap interval of "
+           "the difference. *holds*: the interval clears the threshold; *not shown*: it straddles it; *fails*: it is "
+           "on the wrong side. Claims need ≥ 3 training seeds and ≥ 100 episodes per cell.", "",
+           "| claim | rates | paired difference [95 %] | verdict |", "|---|---|---|---|"]
+    md += [claim_row(*claim) for claim in claims(cells, preset)]
+
+    md += ["", "## Table III — ablations (easy, paused)", "", "| configuration | micro loop | motion | success |",
+           "|---|---|---|---|"]
+    for row, micro, motion_in, cell in (
+        ("Baseline", "no", "no", get(recipe="baseline", schedule="open_loop", tier="easy")),
+        ("w/o motion", "yes", "no", get(recipe="tidal_nomotion", schedule="tidal", tier="easy")),
+        ("Base + Motion", "no", "learned", get(recipe="baseline_motion", schedule="open_loop", tier="easy")),
+        ("TIDAL (full)", "yes", "learned", get(recipe="tidal", schedule="tidal", tier="easy")),
+        ("TIDAL, privileged cue", "yes", "privileged", get(recipe="tidal_privileged", schedule="tidal", tier="easy")),
+    ):
+        md.append(f"| {row} | {micro} | {motion_in} | {fmt(cell)} |")
+
+    md += ["", "## One-step generator accuracy (paused; success with 1 vs 4 Euler steps; first seed)", "",
+           "| model | tier | 1 step | 4 steps |", "|---|---|---|---|"]
+    first = lambda cell: None if cell is None else {**cell, "seeds": cell["seeds"][:1]}  # noqa: E731
+    for tier in preset["tiers"]:
+        md.append(f"| TIDAL | {tier} | {fmt(first(get(recipe='tidal', schedule='tidal', tier=tier)))} | "
+                  f"{fmt(get(recipe='tidal', schedule='tidal', tier=tier, flow_steps=4))} |")
+        md.append(f"| Baseline + motion | {tier} | "
+                  f"{fmt(get(recipe='baseline_motion', schedule='open_loop', tier=tier, flow_steps=1))} | "
+                  f"{fmt(first(get(recipe='baseline_motion', schedule='open_loop', tier=tier)))} |")
+
+    profile0 = preset["profiles"][0]
+    lifespan = {protocol: [(r, get(recipe="tidal", schedule="tidal", tier="easy", protocol=protocol, profile=profile0,
+                                   refresh=r)) for r in preset["lifespan"]] for protocol in ("paused", "non_paused")}
+    md += ["", f"## Fig. 3 — intent lifespan (TIDAL, easy; paused and non-paused {profile0})", "",
+           f"| refresh steps | paused | non-paused ({profile0}) |", "|---|---|---|"]
+    md += [f"| {r} | {fmt(p)} | {fmt(n)} |" for (r, p), (_, n) in zip(lifespan["paused"], lifespan["non_paused"])]
+
+    measured = get(recipe="tidal", schedule="tidal", tier="easy", protocol="non_paused", profile=profile0,
+                   source="measured")
+    replay = get(recipe="tidal", schedule="tidal", tier="easy", protocol="non_paused", profile=profile0,
+                 source="replay")
+    md += ["", f"## Measured latency and its replay (TIDAL, easy, non-paused; first seed)", "",
+           "| latency source | success | held steps per call (mean) |", "|---|---|---|"]
+    for label, cell in (("measured (wall clock of this machine)", measured), ("replay of the measured log", replay)):
+        held = [h for s in (cell or {}).get("seeds", []) for ep in s.get("held_log", []) for h in ep["held"]]
+        md.append(f"| {label} | {fmt(cell)} | {sum(held) / len(held):.2f} |" if held else f"| {label} | {fmt(cell)} | – |")
+    if measured and replay:
+        same = [s["held_log"] for s in measured["seeds"]] == [s["held_log"] for s in replay["seeds"]]
+        md.append("")
+        md.append(f"Replayed held steps identical to the measured log: **{'yes' if same else 'no'}**. Reported "
+                  "non-paused numbers elsewhere come from declared latency.")
+
+    times = results["stage_times"]
+    if times:
+        md += ["", "## Wall time by stage", "", "| stage | minutes |", "|---|---|"]
+        totals: dict[str, float] = {}
+        for entry in times:
+            totals[entry["stage"]] = totals.get(entry["stage"], 0.0) + entry["seconds"]
+        md += [f"| {stage} | {seconds / 60:.1f} |" for stage, seconds in totals.items()]
+        md.append(f"| total | {sum(totals.values()) / 60:.1f} |")
+    md += ["", "![lifespan](lifespan.png) ![latency](latency.png)", ""]
+    (dest / "tables.md").write_text("\n".join(md) + "\n")
+
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    for protocol, label in (("paused", "paused"), ("non_paused", f"non-paused ({profile0})")):
+        pts = [(r, stats.bootstrap_rate(_outcomes(c), resamples=RESAMPLES)) for r, c in lifespan[protocol] if c]
+        if pts:
+            ys = [s["mean"] for _, s in pts]
+            ax.errorbar([r for r, _ in pts], ys, yerr=[[y - s["ci95"][0] for y, (_, s) in zip(ys, pts)],
+                                                       [s["ci95"][1] - y for y, (_, s) in zip(ys, pts)]],
+                        marker="o", capsize=3, label=label)
+    ax.axvline(16, color="gray", ls="--", lw=1)
+    ax.set(xlabel="control steps per intent refresh (16 = native chunk)", ylabel="success rate", ylim=(0, 1),
+           title="Intent lifespan (TIDAL, easy)")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(dest / "lifespan.png", dpi=120, metadata={"Software": None})
+
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.2), sharey=True)
+    for ax, tier in zip(axes, MOVING_TIERS):
+        for row, recipe, schedule in MAIN_ROWS:
+            pts = [(0, get(recipe=recipe, schedule=schedule, tier=tier))]
+            pts += [(results["declared_profiles"][p]["full"], get(recipe=recipe, schedule=schedule, tier=tier,
+                                                                  protocol="non_paused", profile=p))
+                    for p in preset["profiles"]]
+            pts = [(x, stats.bootstrap_rate(_outcomes(c), resamples=RESAMPLES)["mean"]) for x, c in pts if c]
+            if pts:
+                ax.plot([x for x, _ in pts], [y for _, y in pts], marker="o", label=row)
+        ax.set(xlabel="declared full-inference latency (ms; 0 = paused)", ylim=(0, 1), title=tier)
+    axes[0].set_ylabel("success rate")
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(dest / "latency.png", dpi=120, metadata={"Software": None})
+    plt.close("all")

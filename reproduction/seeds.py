@@ -1,0 +1,23 @@
+"""Episode seeds: the one definition of which episodes are test episodes and which are for tuning.
+
+Training seed s is evaluated on `--seed=TEST_BASE + 1000 s` (lerobot-eval runs episode i of a cell with
+seed base + i), in every cell, so cells are paired episode by episode. Tuning uses VALIDATION_BASE.
+"""
+
+TEST_BASE = 1000
+VALIDATION_BASE = 500_000
+MAX_EPISODES = 1000  # per training seed and cell: keeps the ranges below disjoint
+
+
+def test_seed_base(training_seed: int) -> int:
+    return TEST_BASE + MAX_EPISODES * training_seed
+
+
+def validation_seed_base(training_seed: int) -> int:
+    return VALIDATION_BASE + MAX_EPISODES * training_seed
+
+
+def episode_seeds(base: int, episodes: int) -> list[int]:
+    if episodes > MAX_EPISODES:
+        raise ValueError(f"{episodes} episodes per seed exceed MAX_EPISODES={MAX_EPISODES}.")
+    return list(range(base, base + episodes))

@@ -1,0 +1,200 @@
+"""The pipeline's stages, each skipped where its output exists, so an interrupted run resumes:
+collect (one mixed-tier oracle dataset), motion (φ_motion pretraining), train (lerobot-train per recipe
+and seed), eval (lerobot-eval's entry point in long-lived worker processes), latency (bench table).
+"""
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+from tqdm import tqdm
+
+from reproduction.cells import Cell, cells_for
+from reproduction.presets import RECIPES, Preset
+from reproduction.seeds import test_seed_base
+
+BIN = Path(sys.executable).parent
+REPO = Path(__file__).resolve().parents[1]
+DATASET = "mixed"
+
+
+def run(cmd: list[str], log: Path, threads: int | None = None) -> None:
+    proc = start(cmd, log, threads)
+    proc.wait()
+    check(proc, cmd, log)
+
+
+def start(cmd: list[str], log: Path, threads: int | None = None) -> subprocess.Popen:
+    """Start `cmd` with its output appended to `log`; `threads` pins torch's intra-op threads."""
+    log.parent.mkdir(parents=True, exist_ok=True)
+    env = dict(os.environ)
+    if threads is not None:
+        env["OMP_NUM_THREADS"] = str(threads)
+    with open(log, "a") as f:  # appended: a resumed run keeps the logs of earlier invocations
+        return subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=env)
+
+
+def check(proc: subprocess.Popen, cmd: list[str], log: Path) -> None:
+    if proc.returncode != 0:
+        tail = log.read_text()[-3000:]
+        raise RuntimeError(f"{' '.join(cmd[:3])} ... exited {proc.returncode}; log {log}:\n{tail}")
+
+
+def spare_cores(busy: int) -> int:
+    """Intra-op threads for a torch process beside `busy` other busy processes: oversubscribed threads
+    wait on each other (2 cores: lerobot-train's update took 0.29 s with 2 threads beside 2 loader
+    workers, 0.11 s with 1)."""
+    return max(1, (os.cpu_count() or 1) - busy)
+
+
+def dataset_root(out: Path) -> Path:
+    return out / "data" / DATASET
+
+
+def collect(preset: Preset, out: Path) -> None:
+    run([sys.executable, "-m", "gym_intercept.collect", "--task", ",".join(preset.tiers),
+         "--episodes", str(preset.episodes), "--root", str(dataset_root(out)),
+         "--image-size", str(preset.image_size)], out / "logs" / "collect.log")
+
+
+def motion_weights(out: Path) -> Path:
+    return out / "motion" / f"{DATASET}.safetensors"
+
+
+def pretrain_motion(preset: Preset, out: Path) -> None:
+    if not any(RECIPES[r].motion != "privileged" and RECIPES[r].motion != "none" for r in preset.recipes):
+        return
+    if not motion_weights(out).exists():
+        run([sys.executable, "-m", "lerobot_policy_tidal.cli.pretrain_motion", "--dataset-root", str(dataset_root(out)),
+             "--out", str(motion_weights(out)), "--steps", str(preset.motion_steps),
+             "--image-size", str(preset.image_size)], out / "logs" / "motion.log")
+
+
+def checkpoint(out: Path, recipe: str, seed: int) -> Path:
+    return out / "train" / f"{recipe}-seed{seed}" / "checkpoints" / "last" / "pretrained_model"
+
+
+def train_argv(preset: Preset, out: Path, recipe: str, seed: int, device: str) -> list[str]:
+    spec = RECIPES[recipe]
+    motion = preset.learned_motion if spec.motion == "learned" else spec.motion
+    flags = []
+    if motion == "privileged":
+        flags.append("--policy.motion_source=privileged")
+    elif motion in ("embedding", "decoded"):
+        flags += ["--policy.motion_source=predicted", f"--policy.motion_representation={motion}",
+                  f"--policy.motion_pretrained_path={motion_weights(out)}",
+                  f"--policy.motion_image_size={preset.image_size}"]
+    if spec.matched_latency:
+        flags += [f"--policy.deployment_latency={spec.matched_latency}", "--policy.latency_matched_training=true"]
+    run_dir = checkpoint(out, recipe, seed).parents[2]
+    return ["lerobot-train", "--policy.type=tidal", *preset.model, *spec.flags, *flags,
+            f"--dataset.repo_id=local/intercept_{DATASET}", f"--dataset.root={dataset_root(out)}",
+            f"--steps={preset.steps}", f"--batch_size={preset.batch_size}", f"--num_workers={preset.num_workers}",
+            f"--save_freq={preset.steps}", f"--log_freq={max(1, preset.steps // 10)}", f"--seed={seed}",
+            f"--policy.device={device}", "--policy.push_to_hub=false", "--wandb.enable=false",
+            f"--output_dir={run_dir}"]
+
+
+def train_jobs(preset: Preset) -> list[tuple[str, int]]:
+    return [(r, s) for r in preset.recipes for s in preset.seeds_of(r)]
+
+
+def train(preset: Preset, out: Path, device: str) -> None:
+    for recipe, seed in tqdm(train_jobs(preset), desc="train"):
+        ckpt = checkpoint(out, recipe, seed)
+        if ckpt.exists():
+            continue
+        shutil.rmtree(ckpt.parents[2], ignore_errors=True)  # an interrupted run restarts: lerobot refuses a used dir
+        argv = train_argv(preset, out, recipe, seed, device)
+        run([str(BIN / argv[0]), *argv[1:]], out / "logs" / f"train_{recipe}-seed{seed}.log",
+            threads=spare_cores(preset.num_workers))
+
+
+def eval_dir(out: Path, cell: Cell, seed: int) -> Path:
+    return out / "eval" / cell.name / f"seed{seed}"
+
+
+def call_pattern(cell: Cell) -> str:
+    """What the evaluated policy computes per call, from the policy's own definition of its schedule."""
+    from lerobot_policy_tidal import TidalConfig
+
+    cfg = TidalConfig(device="cpu", schedule=cell.schedule, intent_refresh_steps=cell.refresh,
+                      num_flow_steps=cell.flow_steps, deployment_latency=cell.profile if cell.skip else None,
+                      skip_elapsed_actions=cell.skip)
+    return cfg.call_pattern
+
+
+def eval_argv(preset: Preset, out: Path, cell: Cell, seed: int, device: str) -> list[str]:
+    argv = [
+        f"--policy.path={checkpoint(out, cell.recipe, seed)}", f"--policy.device={device}",
+        f"--policy.schedule={cell.schedule}", f"--policy.intent_refresh_steps={cell.refresh}",
+        "--env.type=intercept", f"--env.task={cell.tier}", f"--env.image_size={preset.image_size}",
+        f"--env.protocol={cell.protocol}", f"--env.latency_source={cell.source}",
+        f"--env.latency_profile={cell.profile}", f"--env.call_pattern={call_pattern(cell)}",
+        f"--eval.n_episodes={preset.eval_episodes}", f"--eval.batch_size={preset.eval_batch}",
+        f"--seed={test_seed_base(seed)}",  # the same episodes in every cell: paired comparisons
+        f"--output_dir={eval_dir(out, cell, seed)}",
+    ]
+    if cell.skip:
+        argv += [f"--policy.deployment_latency={cell.profile}", "--policy.skip_elapsed_actions=true"]
+    if cell.flow_steps is not None:
+        argv.append(f"--policy.num_flow_steps={cell.flow_steps}")
+    if cell.protocol == "non_paused":
+        # Every non-paused cell logs its held steps; a replay cell replays its measured twin's log.
+        argv.append(f"--env.held_log_path={held_log_file(out, cell, seed)}")
+        if cell.source == "replay":
+            twin = Cell(**{**cell.__dict__, "source": "measured"})
+            argv.append(f"--env.replay_log_path={held_log_file(out, twin, seed)}")
+    if preset.episode_length is not None:
+        argv.append(f"--env.episode_length={preset.episode_length}")
+    return argv
+
+
+def held_log_file(out: Path, cell: Cell, seed: int) -> Path:
+    """Held-step log of a non-paused cell (outside its eval dir, which lerobot-eval recreates)."""
+    return out / "eval" / f"{cell.name}.held" / f"seed{seed}.jsonl"
+
+
+def evaluate(preset: Preset, out: Path, device: str) -> None:
+    """All cells through lerobot-eval's own entry point, in `eval_workers` long-lived processes.
+
+    One process runs many cells (no per-cell interpreter start-up); with one env per process the env
+    steps in it (SyncVectorEnv), so two processes keep two cores busy without pipes between them. A replay
+    cell goes to the worker of its measured twin, after it.
+    """
+    todo = [(c, s) for c in cells_for(preset) for s in c.seeds(preset)
+            if not (eval_dir(out, c, s) / "eval_info.json").exists()]
+    if not todo:
+        return
+    queues: list[list[tuple[Cell, int]]] = [[] for _ in range(min(preset.eval_workers, len(todo)))]
+    for i, (cell, seed) in enumerate(todo):
+        if cell.source == "replay":
+            twin = Cell(**{**cell.__dict__, "source": "measured"})
+            owner = next((q for q in queues if (twin, seed) in q), queues[i % len(queues)])
+            owner.append((cell, seed))
+        else:
+            queues[i % len(queues)].append((cell, seed))
+    workers = []
+    for w, queue in enumerate(queues):
+        spec = out / "logs" / f"eval_todo{w}.json"
+        spec.parent.mkdir(parents=True, exist_ok=True)
+        spec.write_text(json.dumps([eval_argv(preset, out, c, s, device) for c, s in queue]))
+        cmd = [sys.executable, "-m", "reproduction.eval_worker", str(spec)]
+        log = out / "logs" / f"eval{w}.log"
+        workers.append((start(cmd, log, threads=spare_cores(len(queues) - 1)), cmd, log))
+    for proc, _, _ in tqdm(workers, desc="eval workers"):
+        proc.wait()
+    for proc, cmd, log in workers:
+        check(proc, cmd, log)
+
+
+def latency(preset: Preset, out: Path) -> None:
+    target = out / "latency.md"
+    if not target.exists():
+        run([sys.executable, str(REPO / "examples" / "bench_latency.py"), "--image-size", str(preset.image_size),
+             "--repeats", "50", "--episodes", "5"], out / "logs" / "latency.log")
+        text = (out / "logs" / "latency.log").read_text()
+        target.write_text(text[text.rindex("TIDAL default model"):])  # this run's table, no import warnings
