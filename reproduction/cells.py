@@ -48,7 +48,12 @@ class Cell:
 
 
 def cells_for(preset: Preset) -> list[Cell]:
-    """Every cell of the report, the most important first (evaluation runs them in this order)."""
+    """Every cell of the report whose recipe the preset trains, the most important first (evaluation runs
+    them in this order)."""
+    return [cell for cell in _all_cells(preset) if cell.recipe in preset.recipes]
+
+
+def _all_cells(preset: Preset) -> list[Cell]:
     cells = []
     for row, recipe, schedule in MAIN_ROWS:
         cells += [Cell("main", row, recipe, schedule, tier) for tier in preset.tiers]
