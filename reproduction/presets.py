@@ -49,6 +49,7 @@ class Preset:
     lifespan: tuple[int, ...]  # intent_refresh_steps of the Fig. 3 sweep
     profiles: tuple[str, ...] = ("orin", "heavy")  # declared latency profiles of the non-paused cells
     image_size: int = 64
+    video: bool = True  # store frames as AV1 video; False: PNG frames, decoded ~20x faster by the data loader
     episode_length: int | None = None  # eval budget in simulated steps; None = the tier's (300/400/400)
     model: tuple[str, ...] = ()  # extra --policy.* flags (model size); () = TidalConfig's defaults
     num_workers: int = 1  # lerobot-train data-loader workers
@@ -70,7 +71,7 @@ PRESETS = {
     # parameter model and 1,500 steps of 24 samples; lerobot's per-sample data loading bounds training here.
     "quick": Preset(tiers=("static", "easy", "hard"), episodes=300, steps=1500, batch_size=24, seeds=(0, 1, 2),
                     eval_episodes=34, learned_motion="decoded", motion_steps=2000, lifespan=(16, 32, 48),
-                    image_size=32, model=QUICK_MODEL, num_workers=2, eval_workers=2),
+                    image_size=32, video=False, model=QUICK_MODEL, num_workers=2, eval_workers=2),
     # GPU machine: paper-sized data.
     "full": Preset(tiers=("static", "easy", "hard"), episodes=6000, steps=60_000, batch_size=64, seeds=(0, 1, 2),
                    eval_episodes=100, learned_motion="decoded", motion_steps=20_000,

@@ -57,7 +57,8 @@ def dataset_root(out: Path) -> Path:
 def collect(preset: Preset, out: Path) -> None:
     run([sys.executable, "-m", "gym_intercept.collect", "--task", ",".join(preset.tiers),
          "--episodes", str(preset.episodes), "--root", str(dataset_root(out)),
-         "--image-size", str(preset.image_size)], out / "logs" / "collect.log")
+         "--image-size", str(preset.image_size), "--video" if preset.video else "--no-video"],
+        out / "logs" / "collect.log")
 
 
 def motion_weights(out: Path) -> Path:
@@ -70,7 +71,8 @@ def pretrain_motion(preset: Preset, out: Path) -> None:
     if not motion_weights(out).exists():
         run([sys.executable, "-m", "lerobot_policy_tidal.cli.pretrain_motion", "--dataset-root", str(dataset_root(out)),
              "--out", str(motion_weights(out)), "--steps", str(preset.motion_steps),
-             "--image-size", str(preset.image_size)], out / "logs" / "motion.log")
+             "--image-size", str(preset.image_size), "--num-workers", str(preset.num_workers)],
+            out / "logs" / "motion.log")
 
 
 def checkpoint(out: Path, recipe: str, seed: int) -> Path:
