@@ -12,6 +12,7 @@ from pathlib import Path
 from reproduction import stats
 from reproduction.cells import CUE_ROWS, MAIN_ROWS, MOVING_TIERS, Cell, cells_for
 from reproduction.presets import Preset
+from reproduction.seeds import episode_seeds, test_seed_base
 from reproduction.stages import checkpoint, eval_argv, eval_dir, held_log_file, motion_weights, train_argv, train_jobs
 
 RESAMPLES = 10_000
@@ -59,9 +60,10 @@ def collect_results(preset_name: str, preset: Preset, out: Path, device: str) ->
             if not info_path.exists():
                 continue
             info = json.loads(info_path.read_text())
-            episodes = info["per_episode"]
-            record = {"seed": seed, "episode_seeds": [int(e["seed"]) for e in episodes],
-                      "successes": [int(bool(e["success"])) for e in episodes],
+            successes = [int(bool(ok)) for task in info["per_task"] for ok in task["metrics"]["successes"]]
+            # lerobot-eval runs episode i of a cell with seed --seed + i (one env per batch).
+            record = {"seed": seed, "episode_seeds": episode_seeds(test_seed_base(seed), len(successes)),
+                      "successes": successes,
                       "argv": ["lerobot-eval", *eval_argv(preset, out, cell, seed, device)]}
             if cell.protocol == "non_paused":
                 log = held_log_file(out, cell, seed)
@@ -97,13 +99,18 @@ def _last_loss(log: Path) -> float | None:
     return float(losses[-1]) if losses else None
 
 
+def _without_videos(metrics: dict) -> dict:
+    return {key: value for key, value in metrics.items() if "video" not in key}
+
+
 def publish(results: dict, out: Path, dest: Path) -> None:
     """results.json, per-cell eval summaries (no videos) and the figures and tables, into `dest`."""
     dest.mkdir(parents=True, exist_ok=True)
     for cell in results["cells"]:
         for seed in cell["seeds"]:
             info = json.loads((out / "eval" / cell["name"] / f"seed{seed['seed']}" / "eval_info.json").read_text())
-            summary = {"aggregated": info.get("aggregated"), "per_episode": info.get("per_episode")}
+            summary = {"per_task": [{**task, "metrics": _without_videos(task["metrics"])} for task in info["per_task"]],
+                       "overall": _without_videos(info["overall"])}
             target = dest / "eval" / cell["name"] / f"seed{seed['seed']}.json"
             target.parent.mkdir(parents=True, exist_ok=True)
             target.write_text(json.dumps(summary, indent=2) + "\n")
@@ -206,8 +213,8 @@ def render(results: dict, dest: Path) -> None:
           f"device {results['machine']['device']}; torch {results['machine']['torch']}, lerobot "
           f"{results['machine']['lerobot']}, mujoco {results['machine']['mujoco']}.", "",
           f"Data: one mixed-tier dataset of {preset['episodes']} oracle episodes ({', '.join(preset['tiers'])}); "
-          f"{preset['steps']} training steps of {preset['batch_size']}; training seeds {preset['seeds']} (rows marked "
-          f"n=34 ran the first seed only); {preset['eval_episodes']} test episodes per cell and seed, the same "
+          f"{preset['steps']} training steps of {preset['batch_size']}; training seeds {preset['seeds']} (a cell "
+          "with one seed's successes ran the first training seed only); {preset['eval_episodes']} test episodes per cell and seed, the same "
           "episode seeds in every cell. Learned motion cue: φ_motion's "
           f"**{preset['learned_motion']}** output. Each cell: mean over training seeds of the per-seed success rate, "
           "its 95 % two-level bootstrap interval (training seeds, then episodes within a seed), the episodes "

@@ -1,79 +1,108 @@
-"""The `tiny` preset of examples/reproduce.py end to end, and its resumable layout."""
+"""The reproduction package: the `tiny` preset end to end and resumed, report regeneration from a
+committed results.json byte for byte, the claim rows, and the episode-seed ranges."""
 
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 
-REPRODUCE = Path(__file__).resolve().parents[1] / "examples" / "reproduce.py"
-sys.path.insert(0, str(REPRODUCE.parent))
-from reproduce import PRESETS, cells_for, claim_row, claims  # noqa: E402
+from reproduction import report, seeds
+from reproduction.cells import cells_for
+from reproduction.presets import PRESETS
+
+REPO = Path(__file__).resolve().parents[1]
+FIXTURE = Path(__file__).parent / "fixtures" / "report_tiny"
 
 
-def reproduce(out: Path, *extra: str) -> str:
-    proc = subprocess.run([sys.executable, str(REPRODUCE), "--preset", "tiny", "--out", str(out), *extra],
-                          capture_output=True, text=True, timeout=900)
+def reproduce(*args: str) -> str:
+    proc = subprocess.run([sys.executable, "-m", "reproduction", *args], cwd=REPO, capture_output=True, text=True,
+                          timeout=1200)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-6000:]
     return proc.stdout
 
 
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
-    out = tmp_path_factory.mktemp("reproduce") / "tiny"
-    reproduce(out, "--stages", "collect,train")  # a run interrupted after training ...
+    root = tmp_path_factory.mktemp("reproduce")
+    out, publish = root / "run", root / "published"
+    reproduce("--preset", "tiny", "--out", str(out), "--publish", str(publish), "--stages", "collect,motion,train")
     trained = {p: p.stat().st_mtime_ns for p in (out / "train").rglob("model.safetensors")}
-    reproduce(out)  # ... is resumed by the full command
-    return out, trained
+    reproduce("--preset", "tiny", "--out", str(out), "--publish", str(publish))  # resumes after training
+    return out, publish, trained
 
 
-def test_every_table_and_plot_with_valid_rates_and_claimed_counts(tiny_run):
-    out, _ = tiny_run
+def test_every_cell_table_and_artifact_of_the_tiny_run(tiny_run):
+    out, publish, _ = tiny_run
     preset = PRESETS["tiny"]
-    for name in ("tables.md", "results.json", "lifespan.png", "latency.png", "latency.md"):
-        assert (out / name).stat().st_size > 0, name
-    results = json.loads((out / "results.json").read_text())
-    assert len(results["cells"]) == len(cells_for(preset))
+    for name in ("tables.md", "results.json", "lifespan.png", "latency.png"):
+        assert (publish / name).stat().st_size > 0, name
+    results = json.loads((publish / "results.json").read_text())
+    assert [c["name"] for c in results["cells"]] == [c.name for c in cells_for(preset)]
     for cell in results["cells"]:
-        assert 0.0 <= cell["rate"] <= 1.0 and 0.0 <= cell["ci95"][0] <= cell["rate"] <= cell["ci95"][1] <= 1.0
-        assert cell["episodes"] == preset.eval_episodes * len(preset.seeds)
-        assert [s["episodes"] for s in cell["per_seed"]] == [preset.eval_episodes] * len(preset.seeds)
-    tables = (out / "tables.md").read_text()
-    for heading in ("Table I", "Table II", "The paper's claims", "Table III", "One-step generator", "Fig. 3"):
+        assert [s["seed"] for s in cell["seeds"]] == list(preset.seeds)
+        for s in cell["seeds"]:
+            assert s["episode_seeds"] == seeds.episode_seeds(seeds.test_seed_base(s["seed"]), preset.eval_episodes)
+            assert s["argv"][0] == "lerobot-eval" and f"--seed={seeds.test_seed_base(s['seed'])}" in s["argv"]
+            assert (publish / "eval" / cell["name"] / f"seed{s['seed']}.json").is_file()
+            if cell["protocol"] == "non_paused":  # every non-paused cell keeps its held steps
+                assert s["held_log"] and all(len(ep["held"]) >= 1 for ep in s["held_log"])
+    assert set(results["train_argv"]) == {f"{r}-seed0" for r in preset.recipes}
+    assert results["motion_pretraining"]["steps"] == preset.motion_steps
+    assert {"cpu", "cores", "torch", "lerobot", "mujoco"} <= set(results["machine"])
+    assert {t["stage"] for t in results["stage_times"]} == {"collect", "motion", "train", "eval", "latency"}
+    tables = (publish / "tables.md").read_text()
+    for heading in ("Table I", "Table II", "The paper's claims", "Table III", "One-step generator", "Fig. 3",
+                    "Measured latency and its replay", "φ_motion pretraining"):
         assert heading in tables
     assert "| orin | open_loop | 93 | 320 | 413 | 2.4 Hz |" in tables  # the paper's Table I baseline row
-    assert f"(n={preset.eval_episodes * len(preset.seeds)}; " in tables
+    assert "Replayed held steps identical to the measured log: **yes**" in tables
+    assert "too few episodes" in tables  # one seed x 1 episode supports no claim
 
 
 def test_rerun_resumes_without_redoing_finished_stages(tiny_run):
-    out, trained = tiny_run
-    # The resumed run did not retrain the models written before the "interruption".
+    out, publish, trained = tiny_run
     assert trained and all(p.stat().st_mtime_ns == t for p, t in trained.items())
     evals = {p: p.stat().st_mtime_ns for p in (out / "eval").rglob("eval_info.json")}
-    assert len(evals) == len(cells_for(PRESETS["tiny"]))
-    reproduce(out)
+    assert len(evals) == sum(len(c.seeds(PRESETS["tiny"])) for c in cells_for(PRESETS["tiny"]))
+    reproduce("--preset", "tiny", "--out", str(out), "--publish", str(publish))
     assert all(p.stat().st_mtime_ns == t for p, t in evals.items())
     assert all(p.stat().st_mtime_ns == t for p, t in trained.items())
 
 
-def test_claims_apply_the_issue_thresholds():
-    rates = {("tidal", "tidal", "easy", "non_paused", "orin"): 0.60,
-             ("baseline_motion", "open_loop", "easy", "non_paused", "orin"): 0.30,
-             ("baseline_motion", "replan", "easy", "non_paused", "orin"): 0.60,
-             ("tidal", "tidal", "easy", "paused", "orin"): 0.80,
-             ("baseline_motion", "replan", "easy", "paused", "orin"): 0.90,
-             ("tidal", "tidal", "static", "paused", "orin"): 0.90,
-             ("baseline_motion", "open_loop", "static", "paused", "orin"): 0.96}
+def test_report_only_regenerates_tables_and_figures_byte_for_byte(tmp_path):
+    for name in ("results.json", "tables.md", "lifespan.png", "latency.png"):
+        shutil.copy(FIXTURE / name, tmp_path / name)
+    for name in ("tables.md", "lifespan.png", "latency.png"):
+        (tmp_path / name).unlink()
+    reproduce("--report-only", "--out", str(tmp_path))
+    for name in ("tables.md", "lifespan.png", "latency.png"):
+        assert (tmp_path / name).read_bytes() == (FIXTURE / name).read_bytes(), name
 
-    def get(recipe, schedule, tier, protocol="paused", profile="orin"):
-        rate = rates.get((recipe, schedule, tier, protocol, profile))
-        return None if rate is None else {"rate": rate}
 
-    rows = {text: claim_row(text, t, o, test) for text, t, o, test in claims(get)}
-    assert rows["easy, non-paused (orin): TIDAL >= 2x open-loop"].endswith("| 0.60 vs 0.30 | yes |")  # exactly 2x
-    assert rows["easy, non-paused (orin): TIDAL > compute-heavy replan"].endswith("| **no** |")  # a tie is not more
-    assert rows["easy, paused: TIDAL within 0.1 of replan"].endswith("| yes |")
-    assert rows["static, paused: TIDAL within 0.05 of the baseline"].endswith("| 0.90 vs 0.96 | **no** |")
-    heavy = "easy, non-paused (heavy): TIDAL >= 2x open-loop"
-    assert rows[heavy] == f"| {heavy} | – | – |"  # a cell the run lacks is shown as missing, not judged
+def _cell(rates_per_seed: list[float], episodes: int = 40) -> dict:
+    return {"seeds": [{"seed": s, "episode_seeds": list(range(1000 * s, 1000 * s + episodes)),
+                       "successes": [int(i < round(r * episodes)) for i in range(episodes)]}
+                      for s, r in enumerate(rates_per_seed)]}
+
+
+def test_claim_rows_use_paired_seed_level_verdicts():
+    tidal, weak = _cell([0.8, 0.75, 0.85]), _cell([0.2, 0.25, 0.15])
+    assert report.claim_row("x", "ratio_at_least", tidal, weak, 2.0).endswith("| holds |")
+    assert report.claim_row("x", "greater", weak, tidal, 0.0).endswith("| **fails** |")
+    assert "not defined" in report.claim_row("x", "ratio_at_least", tidal, _cell([0.0, 0.0, 0.0]), 2.0)
+    assert "too few episodes" in report.claim_row("x", "within", tidal, _cell([0.8]), 0.1)
+    assert report.claim_row("x", "greater", tidal, None, 0.0) == "| x | – | – | missing (no cell b) |"
+
+
+def test_validation_and_test_episode_seeds_are_disjoint():
+    preset = PRESETS["quick"]
+    test = {e for s in range(10) for e in seeds.episode_seeds(seeds.test_seed_base(s), seeds.MAX_EPISODES)}
+    validation = {e for s in range(10)
+                  for e in seeds.episode_seeds(seeds.validation_seed_base(s), seeds.MAX_EPISODES)}
+    assert not test & validation
+    assert all(seeds.test_seed_base(s) >= seeds.TEST_BASE for s in preset.seeds)
+    with pytest.raises(ValueError, match="MAX_EPISODES"):
+        seeds.episode_seeds(0, seeds.MAX_EPISODES + 1)
