@@ -67,11 +67,13 @@ PRESETS = {
                    eval_episodes=1, learned_motion="decoded", motion_steps=5, lifespan=(16, 32), image_size=32,
                    episode_length=40, eval_workers=2,
                    recipes=("tidal", "baseline_motion", "tidal_privileged", "tidal_matched_orin")),
-    # CPU, 2 cores, about 90 min (README "Reproduction" has the measured wall time): 32 px frames, a 0.4 M
-    # parameter model and 1,500 steps of 24 samples; lerobot's per-sample data loading bounds training here.
+    # CPU, 2 cores (docs/results/quick/tables.md has the measured wall time): 32 px frames, a 0.4 M parameter
+    # model and 1,500 steps of 24 samples; lerobot's per-sample data loading bounds training here, so quick
+    # trains the models its claims and the learned-vs-privileged and latency-matching rows need.
     "quick": Preset(tiers=("static", "easy", "hard"), episodes=300, steps=1500, batch_size=24, seeds=(0, 1, 2),
-                    eval_episodes=34, learned_motion="decoded", motion_steps=2000, lifespan=(16, 32, 48),
-                    image_size=32, video=False, model=QUICK_MODEL, num_workers=2, eval_workers=2),
+                    eval_episodes=34, learned_motion="decoded", motion_steps=1000, lifespan=(16, 32, 48),
+                    image_size=32, video=False, model=QUICK_MODEL, num_workers=2, eval_workers=2,
+                    recipes=("tidal", "baseline_motion", "tidal_privileged", "tidal_matched_orin")),
     # GPU machine: paper-sized data.
     "full": Preset(tiers=("static", "easy", "hard"), episodes=6000, steps=60_000, batch_size=64, seeds=(0, 1, 2),
                    eval_episodes=100, learned_motion="decoded", motion_steps=20_000,
