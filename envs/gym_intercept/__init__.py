@@ -8,6 +8,7 @@ Importing registers the gym ids `gym_intercept/{Static,Easy,Hard}-v0` and the Le
 import gymnasium as gym
 
 from gym_intercept.lerobot_config import InterceptEnvConfig
+from gym_intercept.sim_robot import InterceptSim, InterceptSimConfig  # lerobot robot type `intercept_sim`
 from gym_intercept.tiers import TIERS
 
 for _tier in TIERS.values():
@@ -19,4 +20,4 @@ for _tier in TIERS.values():
             kwargs={"task": _tier.name},
         )
 
-__all__ = ["InterceptEnvConfig", "TIERS"]
+__all__ = ["InterceptEnvConfig", "InterceptSim", "InterceptSimConfig", "TIERS"]

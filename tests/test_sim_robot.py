@@ -1,0 +1,182 @@
+"""The `intercept_sim` robot on the wall clock: alone (50 Hz real-time ticks, held commands, automatic
+resets, the episode log) and driven by a real `lerobot-rollout` with a checkpoint from a real `lerobot-train`."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gym_intercept.sim_robot import ACTION_KEYS, ENV_STATE_KEYS, STATE_KEYS, InterceptSim, InterceptSimConfig
+from gym_intercept.tiers import TIERS
+
+BIN = Path(sys.executable).parent
+DT = 0.02
+RECORD_FIELDS = {"episode", "seed", "tier", "success", "end", "duration_s", "sim_steps", "commands", "ticks_missed"}
+
+
+def _robot(tmp_path: Path, **kwargs) -> InterceptSim:
+    config = InterceptSimConfig(calibration_dir=tmp_path / "calibration", image_size=32,
+                                episode_log_path=str(tmp_path / "episodes.jsonl"), **kwargs)
+    return InterceptSim(config)
+
+
+def _records(robot: InterceptSim) -> list[dict]:
+    path = Path(robot.config.episode_log_path)
+    return [json.loads(line) for line in path.read_text().splitlines()] if path.is_file() else []
+
+
+def _wait_for_records(robot: InterceptSim, n: int, timeout: float) -> list[dict]:
+    deadline = time.monotonic() + timeout
+    while len(records := _records(robot)) < n and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert len(records) >= n, f"{len(records)} episodes logged after {timeout} s, expected {n}"
+    return records
+
+
+def test_ticks_on_the_wall_clock_and_resets_after_the_budget(tmp_path):
+    robot = _robot(tmp_path, task="easy", episode_steps=25, seed=7, wait_for_first_command=False)
+    robot.connect()
+    try:
+        obs = robot.get_observation()
+        assert set(obs) == set(robot.observation_features)
+        assert obs["workspace"].shape == (32, 32, 3) and obs["workspace"].dtype == np.uint8
+        assert obs["drawer_opening"] == pytest.approx(0.15, abs=1e-3)
+        first = _wait_for_records(robot, 2, timeout=10)
+        assert robot.is_connected
+        time.sleep(0.1)  # a few ticks into the next episode
+    finally:
+        robot.disconnect()
+    assert not robot.is_connected
+    records = _records(robot)
+    for k, record in enumerate(records):
+        assert set(record) == RECORD_FIELDS
+        assert (record["episode"], record["seed"], record["tier"]) == (k, 7 + k, "easy")
+        assert record["commands"] == 0 and not record["success"]
+        # Real time: one tick per 20 ms slot, the slots it skipped included, never faster.
+        slots = record["sim_steps"] + record["ticks_missed"]
+        assert slots * DT - 1e-3 <= record["duration_s"] < (slots + 2) * DT + 1e-3, record
+    assert [r["end"] for r in first[:2]] == ["budget", "budget"] and first[0]["sim_steps"] == 25
+    assert records[-1]["end"] == "interrupted"  # disconnect logs the episode it cut short
+
+
+def test_holds_the_last_command_and_rejects_foreign_actions(tmp_path):
+    robot = _robot(tmp_path, task="static", episode_steps=100)
+    robot.connect()
+    try:
+        before = robot.get_observation()
+        time.sleep(0.2)
+        assert robot.get_observation()["workspace"] is before["workspace"]  # the world waits for a first command
+        home = np.array([before[k] for k in STATE_KEYS[:3]])
+        target = home + np.array([0.10, -0.05, -0.08])
+        sent = robot.send_action({**dict(zip(ACTION_KEYS[:3], target.tolist())), "gripper.pos": 5.0})
+        assert sent["gripper.pos"] == 1.0  # clipped to the gripper's range
+        time.sleep(0.6)  # 0.14 m at 0.5 m/s takes 0.28 s: one command, many ticks
+        obs = robot.get_observation()
+        np.testing.assert_allclose([obs[k] for k in STATE_KEYS[:3]], target, atol=5e-3)
+        assert obs["gripper_opening.pos"] < 0.01
+        with pytest.raises(ValueError, match=r"missing \['gripper.pos'\], unexpected \['gripper'\]"):
+            robot.send_action({**dict(zip(ACTION_KEYS[:3], target.tolist())), "gripper": 0.0})
+        with pytest.raises(ValueError, match="non-finite"):
+            robot.send_action(dict.fromkeys(ACTION_KEYS, float("nan")))
+    finally:
+        robot.disconnect()
+    assert _records(robot)[0]["commands"] == 1
+    with pytest.raises(ConnectionError, match="not connected"):
+        robot.get_observation()
+    with pytest.raises(ValueError, match="episode_steps"):
+        InterceptSimConfig(episode_steps=0)
+    with pytest.raises(ValueError, match="Unknown interception tier"):
+        InterceptSimConfig(task="medium")
+
+
+def test_an_oracle_at_50_hz_succeeds_and_the_cell_resets(tmp_path):
+    from gym_intercept.env import InterceptEnv
+    from gym_intercept.oracle import InterceptOracle
+
+    oracle = InterceptOracle(InterceptEnv(task="static", pixels=False, render_mode=None))
+    robot = _robot(tmp_path, task="static")
+    robot.connect()
+    try:
+        deadline = time.monotonic() + 12
+        while not _records(robot) and time.monotonic() < deadline:
+            tick = time.monotonic()
+            obs = robot.get_observation()
+            action = oracle.act({
+                "agent_pos": np.array([obs[k] for k in STATE_KEYS], np.float32),
+                "contact": np.array([obs["contact"]], np.float32),
+                "environment_state": np.array([obs[k] for k in ENV_STATE_KEYS], np.float32),
+            })
+            robot.send_action(dict(zip(ACTION_KEYS, action.tolist())))
+            time.sleep(max(0.0, DT - (time.monotonic() - tick)))
+        (record,) = _records(robot)
+        assert record["success"] and record["end"] == "success", record
+        assert record["commands"] > 0
+        assert robot.get_observation()["drawer_opening"] == pytest.approx(0.15, abs=0.01)  # a fresh episode
+    finally:
+        robot.disconnect()
+
+
+def test_deployment_md_lists_every_robot_config_field_with_its_default():
+    import ast
+    from dataclasses import fields
+
+    from lerobot.robots.config import RobotConfig
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "deployment.md").read_text()
+    table = text.split("| field | default | meaning |\n|---|---|---|\n", 1)[1].split("\n\n", 1)[0]
+    documented = {}
+    for row in table.splitlines():
+        name, default = (cell.strip().strip("`") for cell in row.strip("|").split(" | ")[:2])
+        documented[name] = ast.literal_eval(default)
+    inherited = {f.name for f in fields(RobotConfig)}
+    assert documented == {f.name: f.default for f in fields(InterceptSimConfig) if f.name not in inherited}
+
+
+@pytest.fixture(scope="module")
+def tiny_checkpoint(tmp_path_factory) -> Path:
+    """A real 5-step `lerobot-train` of a tiny TIDAL on two collected oracle episodes at 32 px.
+
+    motion_source=none: lerobot-rollout passes a policy only `observation.state` and the camera frames,
+    so a checkpoint that reads the privileged cube state cannot be deployed with it.
+    """
+    root = tmp_path_factory.mktemp("sim_robot")
+    _run(sys.executable, "-m", "gym_intercept.collect", "--task", "easy", "--episodes", "2",
+         "--root", root / "data", "--image-size", "32", "--no-video", timeout=240)
+    _run(BIN / "lerobot-train", "--policy.type=tidal", "--policy.backbone_dim=32", "--policy.backbone_layers=1",
+         "--policy.dim_model=32", "--policy.n_head_layers=1", "--policy.dim_feedforward=64",
+         "--policy.motion_source=none", "--dataset.repo_id=local/x", f"--dataset.root={root / 'data'}",
+         "--steps=5", "--batch_size=4", "--num_workers=0", "--policy.push_to_hub=false", "--wandb.enable=false",
+         "--policy.device=cpu", f"--output_dir={root / 'train'}", timeout=300)
+    return root / "train" / "checkpoints" / "last" / "pretrained_model"
+
+
+def _run(*cmd, timeout: float) -> subprocess.CompletedProcess:
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", "MUJOCO_GL": "egl"}
+    proc = subprocess.run([str(c) for c in cmd], capture_output=True, text=True, timeout=timeout, env=env)
+    assert proc.returncode == 0, f"{cmd[0]} exited {proc.returncode}\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}"
+    return proc
+
+
+def test_lerobot_rollout_drives_the_robot(tiny_checkpoint, tmp_path):
+    log = tmp_path / "episodes.jsonl"
+    proc = _run(
+        BIN / "lerobot-rollout", "--robot.type=intercept_sim", "--robot.image_size=32", "--robot.episode_steps=50",
+        f"--robot.episode_log_path={log}", f"--robot.calibration_dir={tmp_path / 'calibration'}",
+        f"--policy.path={tiny_checkpoint}", "--inference.type=sync", "--duration=3", "--fps=50",
+        '--rename_map={"observation.images.workspace": "observation.image"}',
+        "--return_to_initial_position=false", f"--task={TIERS['easy'].description}",
+        timeout=240,
+    )
+    records = [json.loads(line) for line in log.read_text().splitlines()]
+    assert [r["end"] for r in records[:2]] == ["budget", "budget"] and records[-1]["end"] == "interrupted", records
+    assert sum(r["commands"] for r in records) > 0, records  # the policy's actions reached the robot
+    output = proc.stdout + proc.stderr
+    assert "intercept_sim episode 0 (easy, seed 0): budget after 50 ticks" in output
+    assert "Rollout finished" in output
