@@ -13,14 +13,16 @@ import time
 import gymnasium as gym
 import mujoco
 
-import gym_intercept  # noqa: F401  (registers the gym ids)
+import lerobot_policy_tidal  # noqa: F401  (registers the gym ids and the call patterns tidal/open_loop/replan)
 from gym_intercept.oracle import InterceptOracle
+from gym_intercept.scene import N_SUBSTEPS, Scene
+from gym_intercept.tiers import TIERS, get_tier
 
 
 def time_env_steps(task: str, steps: int, **kwargs) -> tuple[float, float]:
     """(env.step calls per second, simulated control steps per second) with the oracle acting;
     only the time inside env.step is counted."""
-    env = gym.make(f"gym_intercept/{task.capitalize()}-v0", **kwargs)
+    env = gym.make(get_tier(task).gym_id, **kwargs)
     oracle = InterceptOracle(env)
     obs, _ = env.reset(seed=0)
     oracle.reset()
@@ -42,8 +44,6 @@ def time_env_steps(task: str, steps: int, **kwargs) -> tuple[float, float]:
 
 def time_physics(steps: int) -> float:
     """Bare MuJoCo: N_SUBSTEPS mj_step per control step, no Python control code."""
-    from gym_intercept.scene import N_SUBSTEPS, Scene
-
     scene = Scene()
     scene.reset(scene.layout.region_low)
     start = time.perf_counter()
@@ -54,7 +54,7 @@ def time_physics(steps: int) -> float:
 
 def time_oracle_episodes(task: str, episodes: int, **kwargs) -> tuple[float, float]:
     """(episodes per minute, success rate) of whole oracle episodes, resets included."""
-    env = gym.make(f"gym_intercept/{task.capitalize()}-v0", **kwargs)
+    env = gym.make(get_tier(task).gym_id, **kwargs)
     oracle = InterceptOracle(env)
     start, successes = time.perf_counter(), 0
     for seed in range(episodes):
@@ -73,17 +73,18 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=2000)
     parser.add_argument("--episodes", type=int, default=10)
-    parser.add_argument("--task", default="hard", choices=sorted(gym_intercept.TIERS))
+    parser.add_argument("--task", default="hard", choices=sorted(TIERS))
     args = parser.parse_args()
     print(f"cpus={os.cpu_count()} load={os.getloadavg()[0]:.2f} MUJOCO_GL={os.environ.get('MUJOCO_GL')} task={args.task}")
 
-    rows = [("physics: 10 x mj_step (one control step)", f"{time_physics(args.steps):,.0f} steps/s", "")]
+    rows = [(f"physics: {N_SUBSTEPS} x mj_step (one control step)", f"{time_physics(args.steps):,.0f} steps/s", "")]
     calls, _ = time_env_steps(args.task, args.steps, pixels=False)
     rows.append(("env.step, no pixels", f"{calls:,.0f} steps/s", "target >= 2,000"))
     for size in (64, 96):
         calls, _ = time_env_steps(args.task, args.steps, image_size=size)
         rows.append((f"env.step, pixels {size}x{size}", f"{calls:,.0f} steps/s", "target >= 150" if size == 64 else ""))
-    calls, sim = time_env_steps(args.task, args.steps, protocol="non_paused", latency_profile="orin")
+    calls, sim = time_env_steps(args.task, args.steps, protocol="non_paused", latency_profile="orin",
+                               call_pattern="tidal")
     rows.append(("env.step, non_paused orin/tidal, pixels 64", f"{calls:,.0f} calls/s", f"{sim:,.0f} sim steps/s"))
     per_min, success = time_oracle_episodes(args.task, args.episodes)
     rows.append((f"oracle episodes, pixels 64 ({args.episodes})", f"{per_min:,.0f} episodes/min", f"success {success:.2f}"))

@@ -1,9 +1,9 @@
 """Latency benchmark of the default TIDAL model (paper Table I, measured on this machine).
 
 Median latency of: backbone forward, one micro step (one head evaluation from fresh noise), one full
-open-loop inference (backbone + 4 Euler steps), and `select_action` over 64 control steps per schedule,
-all in one process. Prints the micro/full ratio, the share of `select_action` time spent outside the
-network forwards, and the update rate each schedule gives at 50 Hz control.
+open-loop inference (backbone + the baselines' Euler steps), and `select_action` over `STEPS` control steps
+per schedule, all in one process. Prints the micro/full ratio, the share of `select_action` time spent outside the
+network forwards, and the update rate each schedule gives at the env's control period.
 
     python examples/bench_latency.py [--image-size 64] [--repeats 200] [--threads 1]
 """
@@ -15,11 +15,13 @@ import statistics
 import time
 
 import torch
+from gym_intercept.latency import CONTROL_PERIOD_MS
 from lerobot.configs.types import FeatureType, PolicyFeature
 
 from lerobot_policy_tidal import TidalConfig, TidalPolicy
+from lerobot_policy_tidal.scheduler import plan_step
 
-CONTROL_DT_MS = 20.0  # 50 Hz
+STEPS = 64  # control steps per select_action run: a whole number of every schedule's cycle at the defaults
 
 
 def median_ms(fn, repeats: int) -> float:
@@ -80,7 +82,7 @@ def main() -> None:
     parser.add_argument("--state-dim", type=int, default=4)
     parser.add_argument("--action-dim", type=int, default=4)
     parser.add_argument("--repeats", type=int, default=200)
-    parser.add_argument("--episodes", type=int, default=20, help="64-step select_action runs per schedule")
+    parser.add_argument("--episodes", type=int, default=20, help=f"{STEPS}-step select_action runs per schedule")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -95,7 +97,8 @@ def main() -> None:
         intent = policy.encode_intent(obs)
         backbone = median_ms(lambda: policy.encode_intent(obs), args.repeats)
         micro = median_ms(lambda: policy.generate_chunk(intent, obs, 1), args.repeats)
-        full = median_ms(lambda: policy.generate_chunk(policy.encode_intent(obs), obs, 4), args.repeats)
+        full_steps = TidalConfig(device="cpu", schedule="open_loop").flow_steps
+        full = median_ms(lambda: policy.generate_chunk(policy.encode_intent(obs), obs, full_steps), args.repeats)
 
     n_params = sum(p.numel() for p in policy.parameters())
     print(f"TIDAL default model: {n_params / 1e6:.2f} M parameters, image {args.image_size}px, "
@@ -104,23 +107,23 @@ def main() -> None:
     print("|---|---|")
     print(f"| backbone forward | {backbone:.2f} |")
     print(f"| micro step (1 head evaluation) | {micro:.2f} |")
-    print(f"| full inference (backbone + 4 Euler steps) | {full:.2f} |")
+    print(f"| full inference (backbone + {full_steps} Euler steps) | {full:.2f} |")
     print(f"| ratio micro / full | {micro / full:.3f} |\n")
 
-    print("| schedule | backbone calls / 64 steps | head evals / 64 steps | select_action median (ms/step) "
-          "| outside forwards | mean T_inf per update (ms) | update rate at 50 Hz |")
+    print(f"| schedule | backbone calls / {STEPS} steps | head evals / {STEPS} steps | select_action median (ms/step) "
+          f"| outside forwards | mean T_inf per update (ms) | update rate at {1e3 / CONTROL_PERIOD_MS:g} Hz |")
     print("|---|---|---|---|---|---|---|")
     for schedule in ("open_loop", "replan", "tidal"):
         pol = make_policy(schedule, args.image_size, args.state_dim, args.action_dim)
         with torch.inference_mode():
-            runs = [timed_select_action(pol, obs, 64) for _ in range(args.episodes)]
+            runs = [timed_select_action(pol, obs, STEPS) for _ in range(args.episodes)]
         counts = pol.call_counts
         total = statistics.median(r[0] for r in runs)
         outside = statistics.median((r[0] - r[1]) / r[0] for r in runs)
-        execute = pol.config.chunk_size if schedule == "open_loop" else pol.config.n_action_steps
+        execute = plan_step(schedule, 0, **pol.config.plan_kwargs).execute  # actions run per chunk update
         t_inf = total / counts.chunks  # compute time per chunk update
-        rate = 1e3 / (t_inf + execute * CONTROL_DT_MS)
-        print(f"| {schedule} | {counts.backbone_calls} | {counts.head_evals} | {total / 64:.3f} | "
+        rate = 1e3 / (t_inf + execute * CONTROL_PERIOD_MS)
+        print(f"| {schedule} | {counts.backbone_calls} | {counts.head_evals} | {total / STEPS:.3f} | "
               f"{outside * 100:.2f} % | {t_inf:.2f} | {rate:.1f} Hz |")
 
 

@@ -1,8 +1,8 @@
-"""The README demo: oracle data -> `lerobot-train --policy.type=tidal` -> `lerobot-eval`, paused and non-paused.
+"""`make demo`: oracle data -> `lerobot-train --policy.type=tidal` -> `lerobot-eval`, paused and non-paused.
 
 Every stage runs LeRobot's own CLIs (or our collector) as a subprocess and is skipped when its output
-exists, so an interrupted demo resumes. Sized to show the chain on a 2-core CPU in a few minutes, not to
-train a good policy (see README "Reproducing the paper's tables" for what that costs).
+exists, so an interrupted demo resumes. Sized to show the chain on a CPU in a few minutes, not to train
+a good policy (docs/reproduction.md runs the experiments).
 
     python examples/demo.py [--out outputs/demo] [--episodes 30] [--steps 500] [--eval-episodes 6]
 """
@@ -15,6 +15,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from gym_intercept.tiers import TIERS
+
 BIN = Path(sys.executable).parent
 
 
@@ -26,7 +28,7 @@ def run(cmd: list[str]) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, default=Path("outputs/demo"))
-    parser.add_argument("--task", default="easy", choices=["static", "easy", "hard"])
+    parser.add_argument("--task", default="easy", choices=sorted(TIERS))
     parser.add_argument("--episodes", type=int, default=30, help="oracle episodes to collect")
     parser.add_argument("--steps", type=int, default=500, help="training steps")
     parser.add_argument("--eval-episodes", type=int, default=6)
@@ -53,7 +55,7 @@ def main() -> None:
         if not info.exists():
             run([str(BIN / "lerobot-eval"), f"--policy.path={ckpt}", "--policy.device=cpu",
                  "--env.type=intercept", f"--env.task={args.task}", f"--env.protocol={protocol}",
-                 "--env.latency_source=declared", "--env.latency_profile=orin", "--env.schedule=tidal",
+                 "--env.latency_source=declared", "--env.latency_profile=orin", "--env.call_pattern=tidal",
                  f"--eval.n_episodes={args.eval_episodes}", "--eval.batch_size=2", f"--output_dir={eval_dir}"])
         results[protocol] = json.loads(info.read_text())["overall"]
 
