@@ -18,7 +18,6 @@ DOCS = REPO / "docs"
 ALLOWED_MISSING = (
     "docs/results/quick/",  # published by `python -m reproduction --preset quick` (a run in progress)
     "docs/reliability.md",  # being written
-    "docs/deployment.md",  # being written
 )
 
 
