@@ -29,7 +29,7 @@ class TidalConfig(PreTrainedConfig):
 
     Inputs: one or more `observation.image*` cameras (intent), `observation.state` (proprioception).
     Output: `action`. With `motion_source="privileged"`, `observation.environment_state` is also read.
-    Every field is documented in README.md ("Configuration").
+    Every field is documented in docs/configuration.md.
     """
 
     # Chunking and scheduling (§III-A). H, N, K of the paper.
@@ -39,6 +39,13 @@ class TidalConfig(PreTrainedConfig):
     schedule: str = "tidal"  # tidal | open_loop | replan
     intent_refresh_steps: int | None = None  # control steps per macro cycle; None means chunk_size
     num_flow_steps: int | None = None  # Euler steps per chunk; None: 1 for tidal, 4 for the baselines
+    # tidal only: the backbone runs in a background thread from each macro boundary while micro steps use the
+    # previous intent; the new one is used from the first micro step after it is ready (the first of an episode
+    # is computed synchronously).
+    async_intent_refresh: bool = False
+    # With async_intent_refresh: None swaps as soon as ready; a number swaps exactly that many calls after the
+    # launch, waiting for the backbone there (deterministic; a multiple of n_action_steps < intent_refresh_steps).
+    async_intent_swap_calls: int | None = None
 
     # Deployment latency: the time that passes while a call computes, in the env's declared-latency format.
     deployment_latency: str | None = None  # None: paused (none passes) | orin | heavy | "full=93,macro=63,micro=19,queued=0"
@@ -63,6 +70,9 @@ class TidalConfig(PreTrainedConfig):
     # `transformers` backbone only: a local dir or Hub repo id loadable with `from_pretrained`.
     backbone_path: str | None = None
     backbone_trainable: bool = False  # False freezes the pretrained weights (the projection still trains)
+    # Not a field (never saved, no flag): while TidalPolicy.from_pretrained builds the policy, the
+    # `BackboneCheckpoint` it loads, whose model.safetensors holds the backbone weights; None otherwise.
+    backbone_checkpoint = None
 
     # Action head v_theta(x_tau, tau, s~, E): a DiT over the H action tokens.
     dim_model: int = 128
@@ -148,6 +158,32 @@ class TidalConfig(PreTrainedConfig):
         )
         if self.num_flow_steps is not None:
             _require(self.num_flow_steps >= 1, "num_flow_steps", f"must be >= 1, got {self.num_flow_steps}")
+        _require(
+            not self.async_intent_refresh or Schedule(self.schedule) is Schedule.TIDAL,
+            "async_intent_refresh",
+            f"is only meaningful for schedule='tidal' (got schedule={self.schedule!r}: open_loop and replan use an "
+            "intent on the call that computes it); set async_intent_refresh=false or schedule='tidal'",
+        )
+        _require(
+            not (self.async_intent_refresh and self.skip_elapsed_actions),
+            "async_intent_refresh",
+            "cannot be combined with skip_elapsed_actions, whose skipped actions assume the backbone runs inside "
+            "the macro call; turn one of them off",
+        )
+        swap = self.async_intent_swap_calls
+        if swap is not None:
+            _require(
+                self.async_intent_refresh,
+                "async_intent_swap_calls",
+                "needs async_intent_refresh=true; set async_intent_swap_calls=null or turn async_intent_refresh on",
+            )
+            _require(
+                0 < swap < refresh and swap % self.n_action_steps == 0,
+                "async_intent_swap_calls",
+                f"({swap}) must be a positive multiple of n_action_steps ({self.n_action_steps}) below "
+                f"intent_refresh_steps ({refresh}), so that the swap falls on a micro step before the next refresh; "
+                "or null to swap as soon as the intent is ready",
+            )
         _require(
             self.flow_beta_alpha > 0 and self.flow_beta_beta > 0,
             "flow_beta_alpha/flow_beta_beta",

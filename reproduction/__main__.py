@@ -23,6 +23,8 @@ def main(argv: list[str] | None = None) -> None:
                         "tables, figures and eval summaries (default docs/results/<preset>)")
     parser.add_argument("--device", default=None, help="torch device; default: cuda when available, else cpu")
     parser.add_argument("--stages", default=",".join(STAGES), help=f"comma-separated subset of {','.join(STAGES)}")
+    parser.add_argument("--split", choices=("test", "validation"), default="test",
+                        help="episodes to evaluate on: test (reported) or validation (tuning; never reported as results)")
     parser.add_argument("--report-only", action="store_true",
                         help="rebuild tables.md and the figures in --out from its results.json; runs nothing")
     args = parser.parse_args(argv)
@@ -38,7 +40,8 @@ def main(argv: list[str] | None = None) -> None:
         parser.error(f"--stages: unknown {sorted(unknown)}; choose from {list(STAGES)}")
     preset = PRESETS[args.preset]
     out = (args.out or Path("results") / args.preset).resolve()
-    publish = (args.publish or Path("docs") / "results" / args.preset).resolve()
+    suffix = "" if args.split == "test" else f"-{args.split}"
+    publish = (args.publish or Path("docs") / "results" / f"{args.preset}{suffix}").resolve()
     out.mkdir(parents=True, exist_ok=True)
     for key, value in (("HF_HUB_OFFLINE", "1"), ("WANDB_MODE", "disabled"), ("MUJOCO_GL", "egl")):
         os.environ.setdefault(key, value)
@@ -47,7 +50,7 @@ def main(argv: list[str] | None = None) -> None:
 
     device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
     run = {"collect": stages.collect, "motion": stages.pretrain_motion, "train": partial(stages.train, device=device),
-           "eval": partial(stages.evaluate, device=device), "latency": stages.latency}
+           "eval": partial(stages.evaluate, device=device, split=args.split), "latency": stages.latency}
     times = out / "stage_times.json"
     for stage in STAGES[:-1]:
         if stage in chosen:
@@ -57,7 +60,7 @@ def main(argv: list[str] | None = None) -> None:
             log.append({"stage": stage, "seconds": round(time.time() - began, 1), "ended": time.strftime("%FT%T")})
             times.write_text(json.dumps(log, indent=1))
     if "report" in chosen:
-        report.publish(report.collect_results(args.preset, preset, out, device), out, publish)
+        report.publish(report.collect_results(args.preset, preset, out, device, args.split), out, publish)
         print((publish / "tables.md").read_text())
 
 

@@ -30,7 +30,7 @@ RECIPES = {
     "baseline": Recipe(BASELINE, "none", all_seeds=False),
 }
 
-# 0.4 M parameters and lr 1e-3 for the short CPU schedule (README "Reproduction" says how it was chosen).
+# 0.4 M parameters and lr 1e-3 for the short CPU schedule (docs/reproduction.md says how it was chosen).
 QUICK_MODEL = ("--policy.backbone_dim=64", "--policy.backbone_layers=2", "--policy.dim_model=64",
                "--policy.n_head_layers=2", "--policy.dim_feedforward=192", "--policy.optimizer_lr=1e-3",
                "--policy.scheduler_warmup_steps=100")

@@ -12,8 +12,8 @@ from pathlib import Path
 from reproduction import stats
 from reproduction.cells import CUE_ROWS, MAIN_ROWS, MOVING_TIERS, Cell, cells_for
 from reproduction.presets import Preset
-from reproduction.seeds import episode_seeds, test_seed_base
-from reproduction.stages import checkpoint, eval_argv, eval_dir, held_log_file, motion_weights, train_argv, train_jobs
+from reproduction.seeds import episode_seeds, seed_base
+from reproduction.stages import checkpoint, eval_argv, eval_dir, eval_root, held_log_file, motion_weights, train_argv, train_jobs
 
 RESAMPLES = 10_000
 
@@ -48,7 +48,7 @@ def _cpu() -> str:
     return platform.processor() or "unknown"
 
 
-def collect_results(preset_name: str, preset: Preset, out: Path, device: str) -> dict:
+def collect_results(preset_name: str, preset: Preset, out: Path, device: str, split: str = "test") -> dict:
     """Everything the report shows, from the run directory `out`; a cell not evaluated yet has no seeds."""
     from gym_intercept.latency import LATENCY_PROFILES
 
@@ -56,17 +56,17 @@ def collect_results(preset_name: str, preset: Preset, out: Path, device: str) ->
     for cell in cells_for(preset):
         seeds = []
         for seed in cell.seeds(preset):
-            info_path = eval_dir(out, cell, seed) / "eval_info.json"
+            info_path = eval_dir(out, cell, seed, split) / "eval_info.json"
             if not info_path.exists():
                 continue
             info = json.loads(info_path.read_text())
             successes = [int(bool(ok)) for task in info["per_task"] for ok in task["metrics"]["successes"]]
             # lerobot-eval runs episode i of a cell with seed --seed + i (one env per batch).
-            record = {"seed": seed, "episode_seeds": episode_seeds(test_seed_base(seed), len(successes)),
+            record = {"seed": seed, "episode_seeds": episode_seeds(seed_base(split, seed), len(successes)),
                       "successes": successes,
-                      "argv": ["lerobot-eval", *eval_argv(preset, out, cell, seed, device)]}
+                      "argv": ["lerobot-eval", *eval_argv(preset, out, cell, seed, device, split)]}
             if cell.protocol == "non_paused":
-                log = held_log_file(out, cell, seed)
+                log = held_log_file(out, cell, seed, split)
                 record["held_log"] = [json.loads(line) for line in log.read_text().splitlines()] if log.exists() else []
             seeds.append(record)
         cells.append({**asdict(cell), "name": cell.name, "seeds": seeds})
@@ -74,6 +74,7 @@ def collect_results(preset_name: str, preset: Preset, out: Path, device: str) ->
     times = out / "stage_times.json"
     return {
         "preset": preset_name,
+        "split": split,
         "preset_config": asdict(preset),
         "commit": _commit(),
         "machine": {"cpu": _cpu(), "cores": __import__("os").cpu_count(), "device": device,
@@ -106,9 +107,10 @@ def _without_videos(metrics: dict) -> dict:
 def publish(results: dict, out: Path, dest: Path) -> None:
     """results.json, per-cell eval summaries (no videos) and the figures and tables, into `dest`."""
     dest.mkdir(parents=True, exist_ok=True)
+    root = eval_root(out, results["split"])
     for cell in results["cells"]:
         for seed in cell["seeds"]:
-            info = json.loads((out / "eval" / cell["name"] / f"seed{seed['seed']}" / "eval_info.json").read_text())
+            info = json.loads((root / cell["name"] / f"seed{seed['seed']}" / "eval_info.json").read_text())
             summary = {"per_task": [{**task, "metrics": _without_videos(task["metrics"])} for task in info["per_task"]],
                        "overall": _without_videos(info["overall"])}
             target = dest / "eval" / cell["name"] / f"seed{seed['seed']}.json"
@@ -208,13 +210,14 @@ def render(results: dict, dest: Path) -> None:
     cells = Cells(results)
     preset = results["preset_config"]
     get = cells.get
-    md = [f"# TIDAL reproduction — preset `{results['preset']}`", "",
+    split = results.get("split", "test")
+    md = [f"# TIDAL reproduction — preset `{results['preset']}`" + ("" if split == "test" else f" ({split} episodes)"), "",
           f"Commit `{results['commit']}`; {results['machine']['cpu']}, {results['machine']['cores']} cores, "
           f"device {results['machine']['device']}; torch {results['machine']['torch']}, lerobot "
           f"{results['machine']['lerobot']}, mujoco {results['machine']['mujoco']}.", "",
           f"Data: one mixed-tier dataset of {preset['episodes']} oracle episodes ({', '.join(preset['tiers'])}); "
           f"{preset['steps']} training steps of {preset['batch_size']}; training seeds {preset['seeds']} (a cell "
-          "with one seed's successes ran the first training seed only); {preset['eval_episodes']} test episodes per cell and seed, the same "
+          "with one seed's successes ran the first training seed only); {preset['eval_episodes']} {split} episodes per cell and seed, the same "
           "episode seeds in every cell. Learned motion cue: φ_motion's "
           f"**{preset['learned_motion']}** output. Each cell: mean over training seeds of the per-seed success rate, "
           "its 95 % two-level bootstrap interval (training seeds, then episodes within a seed), the episodes "

@@ -21,3 +21,11 @@ def episode_seeds(base: int, episodes: int) -> list[int]:
     if episodes > MAX_EPISODES:
         raise ValueError(f"{episodes} episodes per seed exceed MAX_EPISODES={MAX_EPISODES}.")
     return list(range(base, base + episodes))
+
+
+SPLITS = {"test": test_seed_base, "validation": validation_seed_base}
+
+
+def seed_base(split: str, training_seed: int) -> int:
+    """First episode seed of training seed `training_seed` in `split` (test | validation)."""
+    return SPLITS[split](training_seed)

@@ -14,7 +14,7 @@ from tqdm import tqdm
 
 from reproduction.cells import Cell, cells_for
 from reproduction.presets import RECIPES, Preset
-from reproduction.seeds import test_seed_base
+from reproduction.seeds import seed_base
 
 BIN = Path(sys.executable).parent
 REPO = Path(__file__).resolve().parents[1]
@@ -115,8 +115,13 @@ def train(preset: Preset, out: Path, device: str) -> None:
             threads=spare_cores(preset.num_workers))
 
 
-def eval_dir(out: Path, cell: Cell, seed: int) -> Path:
-    return out / "eval" / cell.name / f"seed{seed}"
+def eval_root(out: Path, split: str) -> Path:
+    """Test episodes under eval/, tuning episodes under eval-validation/."""
+    return out / ("eval" if split == "test" else f"eval-{split}")
+
+
+def eval_dir(out: Path, cell: Cell, seed: int, split: str = "test") -> Path:
+    return eval_root(out, split) / cell.name / f"seed{seed}"
 
 
 def call_pattern(cell: Cell) -> str:
@@ -129,7 +134,7 @@ def call_pattern(cell: Cell) -> str:
     return cfg.call_pattern
 
 
-def eval_argv(preset: Preset, out: Path, cell: Cell, seed: int, device: str) -> list[str]:
+def eval_argv(preset: Preset, out: Path, cell: Cell, seed: int, device: str, split: str = "test") -> list[str]:
     argv = [
         f"--policy.path={checkpoint(out, cell.recipe, seed)}", f"--policy.device={device}",
         f"--policy.schedule={cell.schedule}", f"--policy.intent_refresh_steps={cell.refresh}",
@@ -137,8 +142,8 @@ def eval_argv(preset: Preset, out: Path, cell: Cell, seed: int, device: str) -> 
         f"--env.protocol={cell.protocol}", f"--env.latency_source={cell.source}",
         f"--env.latency_profile={cell.profile}", f"--env.call_pattern={call_pattern(cell)}",
         f"--eval.n_episodes={preset.eval_episodes}", f"--eval.batch_size={preset.eval_batch}",
-        f"--seed={test_seed_base(seed)}",  # the same episodes in every cell: paired comparisons
-        f"--output_dir={eval_dir(out, cell, seed)}",
+        f"--seed={seed_base(split, seed)}",  # the same episodes in every cell: paired comparisons
+        f"--output_dir={eval_dir(out, cell, seed, split)}",
     ]
     if cell.skip:
         argv += [f"--policy.deployment_latency={cell.profile}", "--policy.skip_elapsed_actions=true"]
@@ -146,21 +151,21 @@ def eval_argv(preset: Preset, out: Path, cell: Cell, seed: int, device: str) -> 
         argv.append(f"--policy.num_flow_steps={cell.flow_steps}")
     if cell.protocol == "non_paused":
         # Every non-paused cell logs its held steps; a replay cell replays its measured twin's log.
-        argv.append(f"--env.held_log_path={held_log_file(out, cell, seed)}")
+        argv.append(f"--env.held_log_path={held_log_file(out, cell, seed, split)}")
         if cell.source == "replay":
             twin = Cell(**{**cell.__dict__, "source": "measured"})
-            argv.append(f"--env.replay_log_path={held_log_file(out, twin, seed)}")
+            argv.append(f"--env.replay_log_path={held_log_file(out, twin, seed, split)}")
     if preset.episode_length is not None:
         argv.append(f"--env.episode_length={preset.episode_length}")
     return argv
 
 
-def held_log_file(out: Path, cell: Cell, seed: int) -> Path:
+def held_log_file(out: Path, cell: Cell, seed: int, split: str = "test") -> Path:
     """Held-step log of a non-paused cell (outside its eval dir, which lerobot-eval recreates)."""
-    return out / "eval" / f"{cell.name}.held" / f"seed{seed}.jsonl"
+    return eval_root(out, split) / f"{cell.name}.held" / f"seed{seed}.jsonl"
 
 
-def evaluate(preset: Preset, out: Path, device: str) -> None:
+def evaluate(preset: Preset, out: Path, device: str, split: str = "test") -> None:
     """All cells through lerobot-eval's own entry point, in `eval_workers` long-lived processes.
 
     One process runs many cells (no per-cell interpreter start-up); with one env per process the env
@@ -168,7 +173,7 @@ def evaluate(preset: Preset, out: Path, device: str) -> None:
     cell goes to the worker of its measured twin, after it.
     """
     todo = [(c, s) for c in cells_for(preset) for s in c.seeds(preset)
-            if not (eval_dir(out, c, s) / "eval_info.json").exists()]
+            if not (eval_dir(out, c, s, split) / "eval_info.json").exists()]
     if not todo:
         return
     queues: list[list[tuple[Cell, int]]] = [[] for _ in range(min(preset.eval_workers, len(todo)))]
@@ -181,9 +186,9 @@ def evaluate(preset: Preset, out: Path, device: str) -> None:
             queues[i % len(queues)].append((cell, seed))
     workers = []
     for w, queue in enumerate(queues):
-        spec = out / "logs" / f"eval_todo{w}.json"
+        spec = out / "logs" / f"eval_{split}_todo{w}.json"
         spec.parent.mkdir(parents=True, exist_ok=True)
-        spec.write_text(json.dumps([eval_argv(preset, out, c, s, device) for c, s in queue]))
+        spec.write_text(json.dumps([eval_argv(preset, out, c, s, device, split) for c, s in queue]))
         cmd = [sys.executable, "-m", "reproduction.eval_worker", str(spec)]
         log = out / "logs" / f"eval{w}.log"
         workers.append((start(cmd, log, threads=spare_cores(len(queues) - 1)), cmd, log))
