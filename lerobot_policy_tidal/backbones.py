@@ -10,14 +10,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-
-class IntentBackbone(nn.Module):
-    """images: one (B, C, H, W) tensor per camera, values in [0, 1]; tasks: B strings -> (B, S, out_dim)."""
-
-    out_dim: int
-
-    def forward(self, images: list[Tensor], tasks: list[str]) -> Tensor:  # pragma: no cover - interface
-        raise NotImplementedError
+from lerobot_policy_tidal.backbone_base import IntentBackbone
+from lerobot_policy_tidal.hf_backbone import TransformersBackbone
 
 
 def byte_tokenize(tasks: list[str], max_tokens: int, device) -> tuple[Tensor, Tensor]:
@@ -76,6 +70,8 @@ class ConvTransformerBackbone(IntentBackbone):
 
 
 def make_backbone(config, num_cameras: int) -> IntentBackbone:
+    """The backbone `config.backbone` names. With `config.backbone_checkpoint` set (by `TidalPolicy.from_pretrained`)
+    its weights come from that TIDAL checkpoint, which holds them, rather than from `backbone_path`."""
     if config.backbone == "conv_transformer":
         return ConvTransformerBackbone(
             num_cameras=num_cameras,
@@ -85,7 +81,5 @@ def make_backbone(config, num_cameras: int) -> IntentBackbone:
             max_task_tokens=config.max_task_tokens,
         )
     if config.backbone == "transformers":
-        from lerobot_policy_tidal.hf_backbone import TransformersBackbone  # optional extra `hf`
-
-        return TransformersBackbone(config, num_cameras=num_cameras)
+        return TransformersBackbone(config, num_cameras=num_cameras, checkpoint=config.backbone_checkpoint)
     raise ValueError(f"TidalConfig.backbone={config.backbone!r} is unknown; use 'conv_transformer' or 'transformers'.")

@@ -7,18 +7,15 @@ states, which TidalPolicy's `intent_proj` projects to `dim_model`.
 
 from __future__ import annotations
 
-import contextlib
-import contextvars
 import inspect
 import logging
 import os
-from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F  # noqa: N812
 from torch import Tensor, nn
 
-from lerobot_policy_tidal.backbones import IntentBackbone
+from lerobot_policy_tidal.backbone_base import ASSETS_DIR, BackboneCheckpoint, IntentBackbone
 
 logger = logging.getLogger(__name__)
 
@@ -26,50 +23,19 @@ logger = logging.getLogger(__name__)
 DEFAULT_IMAGE_MEAN = (0.5, 0.5, 0.5)
 DEFAULT_IMAGE_STD = (0.5, 0.5, 0.5)
 
-# Subfolder of a TIDAL checkpoint with the backbone's config, tokenizer and image processor files (no weights:
-# those are in the checkpoint's model.safetensors), so that the checkpoint loads without `backbone_path`.
-ASSETS_DIR = "backbone"
 
-
-@dataclass(frozen=True)
-class _CheckpointLoad:
-    source: str  # local checkpoint dir or Hub repo id, as given to TidalPolicy.from_pretrained
-    revision: str | None = None
-
-
-# Set while a TIDAL checkpoint is being loaded: its model.safetensors already holds the backbone weights,
-# so the HF model is built from its config alone instead of reading (and then discarding) the weights.
-_LOADING_CHECKPOINT: contextvars.ContextVar[_CheckpointLoad | None] = contextvars.ContextVar(
-    "tidal_backbone_checkpoint_load", default=None
-)
-
-
-@contextlib.contextmanager
-def weights_from_tidal_checkpoint(source: str | os.PathLike, revision: str | None = None):
-    """Inside this block a `TransformersBackbone` is built with `AutoModel.from_config` (random init), from
-    the config/tokenizer/processor files in `<source>/backbone/` (falling back to `backbone_path`).
-
-    `TidalPolicy.from_pretrained` wraps the construction in it; the weights then come from model.safetensors.
-    """
-    token = _LOADING_CHECKPOINT.set(_CheckpointLoad(str(source), revision))
-    try:
-        yield
-    finally:
-        _LOADING_CHECKPOINT.reset(token)
-
-
-def _checkpoint_assets(load: _CheckpointLoad) -> str | None:
+def _checkpoint_assets(checkpoint: BackboneCheckpoint) -> str | None:
     """The `backbone/` folder of the checkpoint being loaded (downloaded for a repo id), or None without one."""
-    if os.path.isdir(load.source):
-        folder = os.path.join(load.source, ASSETS_DIR)
+    if os.path.isdir(checkpoint.source):
+        folder = os.path.join(checkpoint.source, ASSETS_DIR)
         return folder if os.path.isfile(os.path.join(folder, "config.json")) else None
     from huggingface_hub import snapshot_download
     from huggingface_hub.errors import HfHubHTTPError, LocalEntryNotFoundError
 
     try:
-        root = snapshot_download(load.source, revision=load.revision, allow_patterns=[f"{ASSETS_DIR}/*"])
+        root = snapshot_download(checkpoint.source, revision=checkpoint.revision, allow_patterns=[f"{ASSETS_DIR}/*"])
     except (HfHubHTTPError, LocalEntryNotFoundError, OSError, ValueError) as err:
-        logger.warning("could not fetch %s/%s/ (%s); using backbone_path", load.source, ASSETS_DIR, err)
+        logger.warning("could not fetch %s/%s/ (%s); using backbone_path", checkpoint.source, ASSETS_DIR, err)
         return None
     folder = os.path.join(root, ASSETS_DIR)
     return folder if os.path.isfile(os.path.join(folder, "config.json")) else None
@@ -140,16 +106,17 @@ class TransformersBackbone(IntentBackbone):
                    the image-prefix fusion of SmolVLA; no image placeholder tokens are needed.
     Frozen (`backbone_trainable=False`): no gradients, eval mode kept under `.train()`, forward under no_grad.
     The camera embedding (and `text_proj` for dual encoders) always trains.
+    `checkpoint` (a TIDAL checkpoint being loaded, whose model.safetensors holds these weights): the model is
+    built from its config alone, with config/tokenizer/processor from `<checkpoint>/backbone/` if present.
     """
 
-    def __init__(self, config, num_cameras: int):
+    def __init__(self, config, num_cameras: int, checkpoint: BackboneCheckpoint | None = None):
         super().__init__()
         transformers = _import_transformers()
         self.path = str(config.backbone_path)
         self.trainable = bool(config.backbone_trainable)
         self.max_text_tokens = int(config.max_task_tokens)
-        load = _LOADING_CHECKPOINT.get()
-        assets = _checkpoint_assets(load) if load is not None else None
+        assets = _checkpoint_assets(checkpoint) if checkpoint is not None else None
         # Where config/tokenizer/processor files are read: the checkpoint's own copy when it has one.
         self.source = assets or self.path
         looks_local = os.path.isabs(self.path) or self.path.startswith((".", "~")) or self.path.count("/") > 1
@@ -161,7 +128,7 @@ class TransformersBackbone(IntentBackbone):
 
         try:
             hf_config = transformers.AutoConfig.from_pretrained(self.source)
-            if load is not None:
+            if checkpoint is not None:  # the weights are in the checkpoint's model.safetensors
                 model = transformers.AutoModel.from_config(hf_config, dtype=torch.float32)
             else:
                 # float32 like the rest of the policy (real checkpoints are often stored in bf16).

@@ -10,10 +10,12 @@ from pathlib import Path
 
 import torch
 import torch.nn.functional as F  # noqa: N812
+from lerobot.configs import PreTrainedConfig
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 from torch import Tensor, nn
 
+from lerobot_policy_tidal.backbone_base import ASSETS_DIR, BackboneCheckpoint
 from lerobot_policy_tidal.backbones import make_backbone
 from lerobot_policy_tidal.configuration_tidal import TidalConfig
 from lerobot_policy_tidal.flow_matching import (
@@ -199,20 +201,23 @@ class TidalPolicy(PreTrainedPolicy):
             super()._save_pretrained(save_directory, state_dict)
         finally:
             cfg.motion_pretrained_path, cfg.motion_trainable = saved
-        # A `transformers` backbone's weights are in model.safetensors too; its config, tokenizer and image
-        # processor go to <dir>/backbone/, so the checkpoint loads where `backbone_path` does not exist.
-        save_assets = getattr(self.backbone, "save_assets", None)
-        if save_assets is not None:
-            save_assets(Path(save_directory) / "backbone")
+        # The backbone's weights are in model.safetensors too; what else rebuilding it needs (a `transformers`
+        # backbone's config, tokenizer and image processor) goes to <dir>/backbone/, so the checkpoint loads
+        # where `backbone_path` does not exist.
+        self.backbone.save_assets(Path(save_directory) / ASSETS_DIR)
 
     @classmethod
-    def from_pretrained(cls, pretrained_name_or_path, **kwargs):
-        # model.safetensors holds every weight, the intent backbone's included: a `transformers` backbone is
-        # then built from its config alone (from <checkpoint>/backbone/, else from backbone_path).
-        from lerobot_policy_tidal.hf_backbone import weights_from_tidal_checkpoint
-
-        with weights_from_tidal_checkpoint(pretrained_name_or_path, revision=kwargs.get("revision")):
-            return super().from_pretrained(pretrained_name_or_path, **kwargs)
+    def from_pretrained(cls, pretrained_name_or_path, *, config: TidalConfig | None = None, strict: bool = False,
+                        **kwargs):
+        # model.safetensors holds every weight, the intent backbone's included, so the config says so while
+        # the policy is built: a `transformers` backbone is then built from its config alone.
+        if config is None:
+            config = PreTrainedConfig.from_pretrained(pretrained_name_or_path, **kwargs)
+        config.backbone_checkpoint = BackboneCheckpoint(str(pretrained_name_or_path), kwargs.get("revision"))
+        try:
+            return super().from_pretrained(pretrained_name_or_path, config=config, strict=strict, **kwargs)
+        finally:
+            config.backbone_checkpoint = None
 
     def generate_model_card(self, dataset_repo_id, model_type, license, tags, cfg=None, dataset_meta=None):
         # Called by push_model_to_hub: a card naming the schedule, H/N/K, the backbone and the dataset,

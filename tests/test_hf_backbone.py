@@ -112,7 +112,7 @@ def test_checkpoint_is_self_contained_and_reloads_without_backbone_path(tiny, tm
     import shutil
 
     assert "from_pretrained" in TidalPolicy.__dict__, (
-        "TidalPolicy.from_pretrained must build the backbone inside hf_backbone.weights_from_tidal_checkpoint()"
+        "TidalPolicy.from_pretrained must build the policy with config.backbone_checkpoint set (weights from the checkpoint)"
     )
     backbone_dir = shutil.copytree(tiny["vlm"], tmp_path / "backbone")
     policy = make_policy(backbone_dir).eval()
