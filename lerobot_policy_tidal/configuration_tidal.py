@@ -73,9 +73,6 @@ class TidalConfig(PreTrainedConfig):
     # Not a field (never saved, no flag): while TidalPolicy.from_pretrained builds the policy, the
     # `BackboneCheckpoint` it loads, whose model.safetensors holds the backbone weights; None otherwise.
     backbone_checkpoint = None
-    # Not a field (never saved, no flag): while TidalPolicy.from_pretrained builds the policy, the
-    # `BackboneCheckpoint` it loads, whose model.safetensors holds the backbone weights; None otherwise.
-    backbone_checkpoint = None
 
     # Action head v_theta(x_tau, tau, s~, E): a DiT over the H action tokens.
     dim_model: int = 128
