@@ -60,8 +60,8 @@ def _all_cells(preset: Preset) -> list[Cell]:
         cells += [Cell("main", row, recipe, schedule, tier, "non_paused", profile)
                   for profile in preset.profiles for tier in MOVING_TIERS]
     for row, recipe, schedule in MAIN_ROWS:
-        cells += [Cell("compensation", f"{row} + skip", recipe, schedule, tier, "non_paused", profile, skip=True)
-                  for profile in preset.profiles for tier in MOVING_TIERS]
+        cells += [Cell("compensation", f"{row} + skip", recipe, schedule, tier, "non_paused", profile, skip=True,
+                       first_seed_only=preset.extras_first_seed) for profile in preset.profiles for tier in MOVING_TIERS]
     for profile in preset.profiles:
         recipe = f"tidal_matched_{profile}"
         if recipe in RECIPES:
@@ -80,9 +80,10 @@ def _all_cells(preset: Preset) -> list[Cell]:
     cells.append(Cell("ablation", "w/o motion", "tidal_nomotion", "tidal", "easy"))
     for refresh in preset.lifespan:
         if refresh != 16:
-            cells.append(Cell("lifespan", "TIDAL", "tidal", "tidal", "easy", refresh=refresh))
+            cells.append(Cell("lifespan", "TIDAL", "tidal", "tidal", "easy", refresh=refresh,
+                              first_seed_only=preset.extras_first_seed))
             cells.append(Cell("lifespan", "TIDAL", "tidal", "tidal", "easy", "non_paused", preset.profiles[0],
-                              refresh=refresh))
+                              refresh=refresh, first_seed_only=preset.extras_first_seed))
     for tier in preset.tiers:
         cells.append(Cell("onestep", "TIDAL model", "tidal", "tidal", tier, flow_steps=4, first_seed_only=True))
         cells.append(Cell("onestep", "Base + Motion model", "baseline_motion", "open_loop", tier, flow_steps=1,

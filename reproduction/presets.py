@@ -56,6 +56,7 @@ class Preset:
     eval_workers: int = 1  # parallel evaluation processes; with eval_batch=1 each steps its env itself
     eval_batch: int = 1
     recipes: tuple[str, ...] = field(default=tuple(RECIPES))
+    extras_first_seed: bool = False  # compensation (skip) and lifespan cells on the first training seed only
 
     def seeds_of(self, recipe: str) -> tuple[int, ...]:
         return self.seeds if RECIPES[recipe].all_seeds else self.seeds[:1]
@@ -68,12 +69,13 @@ PRESETS = {
                    episode_length=40, eval_workers=2,
                    recipes=("tidal", "baseline_motion", "tidal_privileged", "tidal_matched_orin")),
     # CPU, 2 cores (docs/results/quick/tables.md has the measured wall time): 32 px frames, a 0.4 M parameter
-    # model and 1,500 steps of 24 samples; lerobot's per-sample data loading bounds training here, so quick
-    # trains the models its claims and the learned-vs-privileged and latency-matching rows need.
+    # model and 1,500 steps of 24 samples; lerobot's per-sample data loading bounds training here (~7 min a
+    # model), so quick trains the models its claims and the latency-matching rows need, and runs the
+    # compensation and lifespan cells on the first training seed.
     "quick": Preset(tiers=("static", "easy", "hard"), episodes=300, steps=1500, batch_size=24, seeds=(0, 1, 2),
                     eval_episodes=34, learned_motion="decoded", motion_steps=1000, lifespan=(16, 32, 48),
                     image_size=32, video=False, model=QUICK_MODEL, num_workers=2, eval_workers=2,
-                    recipes=("tidal", "baseline_motion", "tidal_privileged", "tidal_matched_orin")),
+                    recipes=("tidal", "baseline_motion", "tidal_matched_orin"), extras_first_seed=True),
     # GPU machine: paper-sized data.
     "full": Preset(tiers=("static", "easy", "hard"), episodes=6000, steps=60_000, batch_size=64, seeds=(0, 1, 2),
                    eval_episodes=100, learned_motion="decoded", motion_steps=20_000,
