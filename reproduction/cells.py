@@ -59,6 +59,10 @@ def _all_cells(preset: Preset) -> list[Cell]:
         cells += [Cell("main", row, recipe, schedule, tier) for tier in preset.tiers]
         cells += [Cell("main", row, recipe, schedule, tier, "non_paused", profile)
                   for profile in preset.profiles for tier in MOVING_TIERS]
+    # A measured cell and the same cell replayed from its held-step log (run in this order, in one worker).
+    for source in ("measured", "replay"):
+        cells.append(Cell("measured", "TIDAL", "tidal", "tidal", "easy", "non_paused", preset.profiles[0], source,
+                          first_seed_only=True))
     for row, recipe, schedule in MAIN_ROWS:
         cells += [Cell("compensation", f"{row} + skip", recipe, schedule, tier, "non_paused", profile, skip=True,
                        first_seed_only=preset.extras_first_seed) for profile in preset.profiles for tier in MOVING_TIERS]
@@ -72,10 +76,6 @@ def _all_cells(preset: Preset) -> list[Cell]:
     for row, recipe in CUE_ROWS:
         cells += [Cell("cue", row, recipe, "tidal", tier) for tier in MOVING_TIERS]
         cells += [Cell("cue", row, recipe, "tidal", tier, "non_paused", preset.profiles[0]) for tier in MOVING_TIERS]
-    # A measured cell and the same cell replayed from its held-step log (run in this order, in one worker).
-    for source in ("measured", "replay"):
-        cells.append(Cell("measured", "TIDAL", "tidal", "tidal", "easy", "non_paused", preset.profiles[0], source,
-                          first_seed_only=True))
     cells.append(Cell("ablation", "Baseline", "baseline", "open_loop", "easy"))
     cells.append(Cell("ablation", "w/o motion", "tidal_nomotion", "tidal", "easy"))
     for refresh in preset.lifespan:

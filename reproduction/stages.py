@@ -174,6 +174,10 @@ def evaluate(preset: Preset, out: Path, device: str, split: str = "test") -> Non
     """
     todo = [(c, s) for c in cells_for(preset) for s in c.seeds(preset)
             if not (eval_dir(out, c, s, split) / "eval_info.json").exists()]
+    untrained = sorted({f"{c.recipe}-seed{s}" for c, s in todo if not checkpoint(out, c.recipe, s).exists()})
+    if untrained:  # `--stages eval` before every model is trained evaluates what is there
+        print(f"eval: skipping the cells of untrained models {untrained}", flush=True)
+        todo = [(c, s) for c, s in todo if checkpoint(out, c.recipe, s).exists()]
     if not todo:
         return
     queues: list[list[tuple[Cell, int]]] = [[] for _ in range(min(preset.eval_workers, len(todo)))]
