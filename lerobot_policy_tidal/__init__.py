@@ -8,6 +8,7 @@ lerobot's plugin discovery imports it because the distribution is named `lerobot
 import gym_intercept  # noqa: F401  (registers the interception env with gymnasium and lerobot)
 from gym_intercept.latency import register_call_pattern
 
+from lerobot_policy_tidal import cli_hooks
 from lerobot_policy_tidal.configuration_tidal import TidalConfig
 from lerobot_policy_tidal.modeling_tidal import TidalPolicy
 from lerobot_policy_tidal.processor_tidal import make_tidal_pre_post_processors
@@ -15,5 +16,7 @@ from lerobot_policy_tidal.scheduler import SCHEDULES
 
 for _schedule in SCHEDULES:
     register_call_pattern(_schedule, TidalConfig(schedule=_schedule, device="cpu").call_pattern)
+
+cli_hooks.install()  # the config's and checks' own messages reach lerobot-train/-eval users (cli_hooks.py)
 
 __all__ = ["TidalConfig", "TidalPolicy", "make_tidal_pre_post_processors"]

@@ -1,0 +1,335 @@
+"""Checks that turn bad input into one message naming what is wrong, where, and the fix.
+
+- Non-finite data (`DataChecks`, held by the policy): `check_dataset_stats` (dataset statistics, once in
+  `TidalPolicy.__init__`), `check_batch` (every training batch, top of `forward`), `check_loss` (the loss).
+- Observations a checkpoint was not trained for: `check_input_features` (config's `input_features`
+  against the env's or dataset's features, when lerobot builds the policy).
+- Checkpoint paths and files: `check_checkpoint_path` (before `config.json` is read).
+
+docs/reliability.md lists every check and the message a user sees.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import struct
+from collections.abc import Mapping
+from pathlib import Path
+
+import numpy as np
+import torch
+from draccus.utils import DecodingError
+from lerobot.configs.types import FeatureType
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
+from torch import Tensor
+
+CONFIG_NAME = "config.json"
+WEIGHTS_NAME = "model.safetensors"
+
+
+class NonFiniteDataError(ValueError):
+    """A dataset feature holds NaN or inf."""
+
+
+class NonFiniteLossError(FloatingPointError):
+    """The training loss is NaN or inf."""
+
+
+class ObservationMismatchError(ValueError):
+    """The env or dataset provides observations of another shape than the checkpoint was trained on."""
+
+
+class CheckpointError(DecodingError):
+    """A checkpoint path that does not exist, or a checkpoint file that is missing or corrupt.
+
+    A DecodingError, because lerobot reads `--policy.path` while it parses the command line: lerobot's
+    parser prints a DecodingError as one `error:` line and exits 1 instead of showing a traceback.
+    """
+
+    def __init__(self, message: str):
+        super().__init__((), message)
+
+
+# Non-finite data -----------------------------------------------------------------------------------
+
+
+class DataChecks:
+    """The training-data checks of one policy: the dataset statistics when it is built, then every batch and
+    loss. `fps` (from the dataset) turns batch timestamps into frame numbers: lerobot's preprocessor drops
+    `frame_index` from training batches."""
+
+    def __init__(self, config, dataset_stats: Mapping | None = None, dataset_meta=None):
+        self.config = config
+        self.fps = getattr(dataset_meta, "fps", None)
+        check_dataset_stats(dataset_stats, config, dataset_meta)
+
+    def batch(self, batch: Mapping) -> None:
+        check_batch(batch, self.config, self.fps)
+
+    def loss(self, loss: Tensor, batch: Mapping, policy) -> None:
+        check_loss(loss, batch, policy)
+
+
+def check_dataset_stats(stats: Mapping | None, config, dataset_meta=None) -> None:
+    """Every statistic of every feature the policy reads or predicts must be finite.
+
+    On failure, the data files are scanned for the first non-finite frames (episode, frame).
+    """
+    if not stats:
+        return
+    keys = [*config.input_features, *config.output_features]
+    for key in keys:
+        bad = [stat for stat, value in (stats.get(key) or {}).items() if not _finite(value)]
+        if bad:
+            where = _locate_in_data_files(dataset_meta, key)
+            raise NonFiniteDataError(
+                f"Dataset statistics of {key} are not finite (NaN or inf in {', '.join(bad)}): the dataset holds "
+                f"NaN or inf in {key}{where}. Repair or drop those frames, then recompute meta/stats.json."
+            )
+
+
+# Every training batch is checked: the float tensors are summed on the device and the sums checked with
+# one host sync; only a non-finite sum triggers the element-wise search. Cost measured on 2 (shared) CPU
+# cores with the default model (4 observation offsets): 4 ms per batch at 64 px / batch 8 (0.13 % of a
+# 3.3 s training step), 22 ms at 32 px / batch 24 (0.3 % of 7.3 s).
+def check_batch(batch: Mapping, config, fps: float | None = None) -> None:
+    order = [*config.input_features, *config.output_features]
+    keys = sorted(batch, key=lambda k: order.index(k) if k in order else len(order))  # observations first
+    tensors = [(k, batch[k]) for k in keys if isinstance(batch[k], Tensor) and batch[k].is_floating_point()
+               and batch[k].numel()]
+    if not tensors:
+        return
+    sums = torch.stack([v.sum(dtype=torch.float32) for _, v in tensors])
+    if bool(torch.isfinite(sums).all()):
+        return
+    for key, value in tensors:
+        finite = torch.isfinite(value)
+        if bool(finite.all()):
+            continue  # the sum overflowed; the values are finite
+        raise NonFiniteDataError(
+            f"Training batch: {key} holds NaN or inf at {_locate_in_batch(batch, key, ~finite, config, fps)}. "
+            "Repair or drop those frames of the dataset, or leave that episode out (--dataset.episodes=[...])."
+        )
+
+
+def check_loss(loss: Tensor, batch: Mapping, policy) -> None:
+    """A non-finite loss stops training before the optimizer step writes it into the weights."""
+    if bool(torch.isfinite(loss).all()):
+        return
+    broken = [name for name, p in policy.named_parameters() if not bool(torch.isfinite(p).all())]
+    episodes = _batch_values(batch, "episode_index")
+    cfg = policy.config
+    cause = (
+        f"{len(broken)} parameter tensors are already non-finite (e.g. {broken[0]})"
+        if broken
+        else "the inputs and weights are finite, so the model diverged in this step"
+    )
+    raise NonFiniteLossError(
+        f"TIDAL training loss is {loss.item()} (batch episodes {episodes[:8]}): {cause}. Lower "
+        f"--policy.optimizer_lr (now {cfg.optimizer_lr}) or --policy.optimizer_grad_clip_norm "
+        f"(now {cfg.optimizer_grad_clip_norm}), or train without AMP (--policy.use_amp=false)."
+    )
+
+
+# Observations against the checkpoint ---------------------------------------------------------------
+
+
+def read_input_keys(config) -> set[str]:
+    """The observation keys a TIDAL policy reads."""
+    keys = {*config.visual_keys, OBS_STATE}
+    if config.motion_source != "none" and config.contact_key:
+        keys.add(config.contact_key)
+    if config.motion_source == "privileged":
+        keys.add(OBS_ENV_STATE)
+    return keys
+
+
+def check_input_features(config, provided: Mapping) -> None:
+    """`config.input_features` (the trained shapes) against the features of the env or dataset."""
+    trained = config.input_features
+    missing = sorted(k for k in read_input_keys(config) if k in trained and k not in provided)
+    if missing:
+        key = missing[0]
+        raise ObservationMismatchError(
+            f"The policy was trained with {key} (shape {tuple(trained[key].shape)}), which the env or dataset "
+            f"does not provide (it provides {sorted(k for k in provided if k != ACTION)}). Evaluate on the "
+            "observations it was trained on, or retrain on these."
+        )
+    for key, feature in trained.items():
+        if key not in provided:
+            continue
+        want, got = tuple(feature.shape), tuple(provided[key].shape)
+        if want != got:
+            hint = ""
+            if feature.type is FeatureType.VISUAL and len(want) == 3 and want[1] == want[2]:
+                hint = f" (for gym_intercept: --env.image_size={want[1]})"
+            raise ObservationMismatchError(
+                f"The policy was trained on {key} of shape {want} (input_features in its config.json), but the "
+                f"env or dataset provides {got}. Evaluate with the observations it was trained on{hint}, or "
+                "retrain on these."
+            )
+
+
+# Checkpoints ---------------------------------------------------------------------------------------
+
+
+def check_checkpoint_path(path: str | os.PathLike) -> bool:
+    """A local checkpoint directory must exist and hold an intact config.json and *.safetensors files.
+
+    Returns False for a string that names no local path and is a valid Hub repo id: that is left to the Hub
+    download (see `hub_checkpoint_error`). True for a local checkpoint that passed.
+    """
+    text = str(path)
+    local = Path(text).expanduser()
+    if not local.exists():
+        if _is_repo_id(text):
+            return False
+        raise CheckpointError(
+            f"Checkpoint path {text} does not exist (and is not a Hub repo id): pass the pretrained_model "
+            "directory of a training run, e.g. --policy.path=OUTPUT_DIR/checkpoints/last/pretrained_model."
+        )
+    if not local.is_dir():
+        raise CheckpointError(
+            f"Checkpoint path {text} is a file: pass the directory that holds {CONFIG_NAME} and "
+            f"{WEIGHTS_NAME} (e.g. {local.parent})."
+        )
+    config_file = local / CONFIG_NAME
+    if not config_file.is_file():
+        inner = next((c for c in (local / "pretrained_model", local / "checkpoints/last/pretrained_model")
+                      if (c / CONFIG_NAME).is_file()), None)
+        hint = f"did you mean {inner}?" if inner else "pass the pretrained_model directory of a checkpoint"
+        raise CheckpointError(f"Checkpoint directory {text} has no {CONFIG_NAME}: {hint}.")
+    try:
+        json.loads(config_file.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise CheckpointError(
+            f"Checkpoint file {config_file} is corrupt (not valid JSON: {e}): restore it or use another checkpoint."
+        ) from None
+    for weights in sorted(local.glob("*.safetensors")):
+        problem = safetensors_problem(weights)
+        if problem:
+            raise CheckpointError(
+                f"Checkpoint file {weights} is corrupt ({problem}): restore it or use another checkpoint "
+                "(e.g. an earlier step under checkpoints/)."
+            )
+    if not (local / WEIGHTS_NAME).is_file() and not any(local.glob("adapter_*")):
+        raise CheckpointError(
+            f"Checkpoint directory {text} has no {WEIGHTS_NAME}: the checkpoint is incomplete; use another one."
+        )
+    return True
+
+
+def hub_checkpoint_error(text: str, error: Exception) -> CheckpointError:
+    """For a checkpoint string that is no local path and whose Hub download failed."""
+    cause = (str(error).strip().splitlines() or [type(error).__name__])[0]
+    return CheckpointError(
+        f"Checkpoint {text} is neither a local directory (there is none at {Path(text).absolute()}) nor loadable "
+        f"from the Hub ({type(error).__name__}: {cause}): pass the pretrained_model directory of a training run, "
+        "e.g. --policy.path=OUTPUT_DIR/checkpoints/last/pretrained_model, or a Hub repo id that exists."
+    )
+
+
+def safetensors_problem(path: Path) -> str | None:
+    """What is wrong with a .safetensors file, judged from its header and size; None if it looks intact."""
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        head = f.read(8)
+        if len(head) < 8:
+            return f"{size} bytes, shorter than the 8-byte header length"
+        (header_len,) = struct.unpack("<Q", head)
+        if header_len > size - 8:
+            return f"truncated: the header alone needs {header_len} bytes, the file has {size}"
+        try:
+            header = json.loads(f.read(header_len))
+        except (UnicodeDecodeError, json.JSONDecodeError):
+            return "unreadable header"
+    if not isinstance(header, dict):
+        return "unreadable header"
+    ends = [v["data_offsets"][1] for k, v in header.items() if k != "__metadata__" and isinstance(v, dict)]
+    expected = 8 + header_len + max(ends, default=0)
+    if size < expected:
+        return f"truncated: {size} bytes of the {expected} its header declares"
+    return None
+
+
+# Helpers ------------------------------------------------------------------------------------------
+
+
+def _is_repo_id(text: str) -> bool:
+    from huggingface_hub.errors import HFValidationError
+    from huggingface_hub.utils import validate_repo_id
+
+    if text.startswith((".", "~", "/")):
+        return False
+    try:
+        validate_repo_id(text)
+    except HFValidationError:
+        return False
+    return True
+
+
+def _finite(value) -> bool:
+    """False for a numeric statistic holding NaN or inf; True otherwise (also for non-numeric ones)."""
+    if isinstance(value, Tensor):
+        value = value.detach().cpu().numpy()
+    try:
+        return bool(np.isfinite(np.asarray(value, dtype=np.float64)).all())
+    except (TypeError, ValueError):
+        return True
+
+
+def _batch_values(batch: Mapping, key: str) -> list[int]:
+    value = batch.get(key)
+    if isinstance(value, Tensor):
+        return [int(v) for v in value.reshape(-1).tolist()]
+    return []
+
+
+def _locate_in_batch(batch: Mapping, key: str, bad: Tensor, config, fps: float | None) -> str:
+    """'episode E, frame F' of the first bad element: from frame_index, else from timestamp * fps."""
+    sample = int(bad.flatten(1).any(1).nonzero()[0]) if bad.dim() > 1 else int(bad.nonzero()[0])
+    episodes, frames = _batch_values(batch, "episode_index"), _batch_values(batch, "frame_index")
+    timestamps = batch.get("timestamp")
+    if not frames and fps and isinstance(timestamps, Tensor):
+        frames = [round(t * fps) for t in timestamps.reshape(-1).tolist()]
+    if sample >= len(episodes) or sample >= len(frames):
+        index = _batch_values(batch, "index")
+        return f"dataset index {index[sample]}" if sample < len(index) else f"sample {sample} of the batch"
+    frame = frames[sample]
+    # A windowed key is (B, T, *shape): offset t of the window is frame_index + delta_indices[t].
+    feature = config.input_features.get(key) or config.output_features.get(key)
+    deltas = config.action_delta_indices if key == ACTION else config.observation_delta_indices
+    if feature is not None and deltas and bad.dim() == len(feature.shape) + 2:
+        step = int(bad[sample].flatten(1).any(1).nonzero()[0])
+        frame += deltas[step]
+        pad = batch.get(f"{key}_is_pad")
+        if isinstance(pad, Tensor) and pad.dim() == 2 and bool(pad[sample, step]):
+            frame = f"{frame} (past the episode end: its last frame)"
+    return f"episode {episodes[sample]}, frame {frame}"
+
+
+def _locate_in_data_files(dataset_meta, key: str, limit: int = 3) -> str:
+    """' (episode E, frame F; ...)' from the dataset's parquet files; '' where they cannot be read."""
+    root = getattr(dataset_meta, "root", None)
+    if root is None or (dataset_meta.features.get(key) or {}).get("dtype") in ("image", "video"):
+        return ""
+    try:
+        import pyarrow.parquet as pq
+
+        hits, total = [], 0
+        for file in sorted(Path(root).glob("data/**/*.parquet")):
+            table = pq.read_table(file, columns=["episode_index", "frame_index", key])
+            column = table.column(key).combine_chunks()
+            values = np.asarray(column.flatten() if hasattr(column, "flatten") else column, dtype=np.float64)
+            rows = values.reshape(len(table), -1)
+            bad = np.flatnonzero(~np.isfinite(rows).all(axis=1))
+            total += bad.size
+            episodes, frames = table.column("episode_index").to_numpy(), table.column("frame_index").to_numpy()
+            hits += [f"episode {episodes[i]}, frame {frames[i]}" for i in bad[: limit - len(hits)]]
+    except Exception:  # noqa: BLE001 - the location is a courtesy; the statistics error stands without it
+        return ""
+    if not total:
+        return ""
+    more = f"; {total - len(hits)} more frames" if total > len(hits) else ""
+    return f" ({'; '.join(hits)}{more})"

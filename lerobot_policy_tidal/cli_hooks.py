@@ -1,0 +1,142 @@
+"""Small wrappers around lerobot and draccus, installed when the plugin is imported, so that bad input to
+`lerobot-train` / `lerobot-eval` ends in the plugin's own one-line message.
+
+Why wrappers: lerobot's CLIs parse with draccus and load checkpoints in lerobot code that the plugin cannot
+change; lerobot imports the plugin before it parses (plugin discovery). Each wrapper
+- calls the wrapped function unchanged for valid input and only adds a check or a clearer error;
+- is installed at most once (marked with `_tidal_hook`), and is skipped where lerobot no longer has the
+  wrapped name (the plugin then works as without it; tests/test_errors.py notices).
+
+docs/reliability.md lists the messages.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import typing
+
+from lerobot_policy_tidal.checks import check_checkpoint_path, check_input_features, hub_checkpoint_error
+
+OWN_PACKAGES = ("lerobot_policy_tidal", "gym_intercept")
+
+VIDEO_BACKEND_NOTE = (
+    "Video decoding uses pyav: torchcodec is installed but cannot load FFmpeg 4-8 shared libraries (on Debian 12: "
+    "apt-get install libavutil57 libavcodec59 libavformat59 libavdevice59 libavfilter8 libswscale6 libswresample4). "
+    "Pass --dataset.video_backend=pyav to choose pyav explicitly."
+)
+
+
+def install() -> None:
+    _surface_config_errors()
+    _check_checkpoints_before_loading()
+    _check_features_when_building_the_policy()
+    _shorten_torchcodec_warning()
+
+
+def _mark(fn):
+    fn._tidal_hook = True
+    return fn
+
+
+def _surface_config_errors() -> None:
+    """draccus turns a ValueError raised by a config's __post_init__ into "Couldn't instantiate class X using
+    the given arguments." and drops the message (draccus.parsers.decoding.decode_dataclass). For the plugin's
+    own configs (TidalConfig, InterceptEnvConfig) the wrapper re-raises it as a DecodingError carrying the
+    config's message, which lerobot's parser prints as `error: ...` before exiting with status 1."""
+    try:
+        from draccus.parsers import decoding
+        from draccus.utils import DecodingError, ParsingError
+    except ImportError:
+        return
+    original = getattr(decoding, "decode_dataclass", None)
+    if original is None or getattr(original, "_tidal_hook", False):
+        return
+
+    @_mark
+    @functools.wraps(original)
+    def decode_dataclass(cls, d, path=()):
+        try:
+            return original(cls, d, path)
+        except DecodingError:
+            raise
+        except ParsingError as e:
+            cause = e.__cause__
+            origin = typing.get_origin(cls) or cls
+            own = getattr(origin, "__module__", "").split(".")[0] in OWN_PACKAGES
+            if own and isinstance(cause, (ValueError, TypeError)):
+                raise DecodingError(tuple(path), str(cause)) from cause
+            raise
+
+    decoding.decode_dataclass = decode_dataclass
+    decoding.get_decoding_fn.cache_clear()  # cached partials hold the unwrapped function
+
+
+def _check_checkpoints_before_loading() -> None:
+    """`PreTrainedConfig.from_pretrained` is where `--policy.path` is first read (lerobot-eval: while parsing;
+    lerobot-train: in TrainPipelineConfig.validate). A local path that does not exist is otherwise reported as
+    an invalid Hub repo id, and a truncated model.safetensors as a header error naming no file."""
+    from lerobot.configs.policies import PreTrainedConfig
+
+    bound = PreTrainedConfig.__dict__.get("from_pretrained")
+    original = getattr(bound, "__func__", None)
+    if original is None or getattr(original, "_tidal_hook", False):
+        return
+
+    @_mark
+    @functools.wraps(original)
+    def from_pretrained(cls, pretrained_name_or_path, *args, **kwargs):
+        if check_checkpoint_path(pretrained_name_or_path):
+            return original(cls, pretrained_name_or_path, *args, **kwargs)
+        try:
+            return original(cls, pretrained_name_or_path, *args, **kwargs)
+        except OSError as e:  # the Hub download: not found, offline, no connection
+            raise hub_checkpoint_error(str(pretrained_name_or_path), e) from e
+
+    PreTrainedConfig.from_pretrained = classmethod(from_pretrained)
+
+
+def _check_features_when_building_the_policy() -> None:
+    """`make_policy` (lerobot.policies.factory) compares only camera names of the checkpoint with the env's or
+    dataset's features, right after building the policy. For a TIDAL config the wrapper first compares the
+    shapes recorded in `input_features` and requires every key the policy reads. lerobot skips this call when
+    `--rename_map` is given."""
+    from lerobot.policies import factory
+
+    original = getattr(factory, "validate_visual_features_consistency", None)
+    if original is None or getattr(original, "_tidal_hook", False):
+        return
+
+    @_mark
+    @functools.wraps(original)
+    def validate_visual_features_consistency(cfg, features):
+        from lerobot_policy_tidal.configuration_tidal import TidalConfig
+
+        if isinstance(cfg, TidalConfig):
+            check_input_features(cfg, features)
+        return original(cfg, features)
+
+    factory.validate_visual_features_consistency = validate_visual_features_consistency
+
+
+class _TorchcodecNote(logging.Filter):
+    """lerobot logs the whole torchcodec load traceback (about 200 lines, one per FFmpeg version tried) each
+    time it picks a default video backend on a machine without FFmpeg's shared libraries. The filter replaces
+    it with one line, once per process."""
+
+    shown = False
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if "'torchcodec' is installed but cannot be loaded" not in str(record.msg):
+            return True
+        if self.shown:
+            return False
+        self.shown = True
+        record.msg, record.args, record.exc_info = VIDEO_BACKEND_NOTE, (), None
+        return True
+
+
+def _shorten_torchcodec_warning() -> None:
+    logger = logging.getLogger("lerobot.utils.import_utils")
+    if not any(isinstance(f, _TorchcodecNote) for f in logger.filters):
+        logger.addFilter(_TorchcodecNote())
