@@ -17,6 +17,7 @@ from torch import Tensor, nn
 
 from lerobot_policy_tidal.backbone_base import ASSETS_DIR, BackboneCheckpoint
 from lerobot_policy_tidal.backbones import make_backbone
+from lerobot_policy_tidal.checks import DataChecks
 from lerobot_policy_tidal.configuration_tidal import TidalConfig
 from lerobot_policy_tidal.flow_matching import (
     euler_integrate,
@@ -45,6 +46,7 @@ class TidalPolicy(PreTrainedPolicy):
             )
         super().__init__(config)
         config.validate_features()
+        self._checks = DataChecks(config, dataset_stats, dataset_meta)  # NaN/inf in the dataset stops here
         self.config = config
         self.image_keys = config.visual_keys
         action_dim = config.action_feature.shape[0]
@@ -128,6 +130,7 @@ class TidalPolicy(PreTrainedPolicy):
         return euler_integrate(lambda x, tau: self.head(x, tau, state, intent), x0, flow_steps)  # (B, H, A)
 
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
+        self._checks.batch(batch)  # NaN/inf in the batch: an error naming feature, episode and frame
         cfg = self.config
         actions = batch[ACTION]  # (B, L, A)
         stage = sample_stages(actions.shape[0], cfg.training_stages, device=actions.device)
@@ -160,6 +163,7 @@ class TidalPolicy(PreTrainedPolicy):
         if reduction == "none":
             return flow_matching_loss(v, x0, x1, weights, per_sample=True), info
         loss = flow_matching_loss(v, x0, x1, weights)
+        self._checks.loss(loss, batch, self)  # a NaN loss stops training before the optimizer step
         info["loss"] = loss.item()
         return loss, info
 
