@@ -10,7 +10,7 @@ pytest.importorskip("transformers", reason="the `hf` extra (pip install '.[hf]')
 from lerobot.configs.types import FeatureType, PolicyFeature  # noqa: E402
 
 from lerobot_policy_tidal import TidalConfig, TidalPolicy  # noqa: E402
-from lerobot_policy_tidal.testing import save_tiny_model  # noqa: E402
+from helpers import save_tiny_model  # noqa: E402
 
 IMAGE = 48  # the tiny models' image_size; cameras deliver 32 px, so the adapter must resize
 PATCHES = (IMAGE // 8) ** 2  # 36 vision tokens per camera (patch 8)
@@ -167,7 +167,7 @@ def test_lerobot_train_one_step_push_and_load_from_the_hub_without_backbone_path
     import textwrap
 
     from conftest import BIN
-    from lerobot_policy_tidal.testing import MockHub
+    from helpers import MockHub
 
     backbone_dir = shutil.copytree(tiny["vlm"], tmp_path / "smolvlm_like")
     out, repo = tmp_path / "out", "alice/tidal-tiny-vlm"
@@ -221,7 +221,7 @@ def test_backbone_path_as_a_hub_repo_id(tiny, tmp_path):
     import sys
     import textwrap
 
-    from lerobot_policy_tidal.testing import MockHub
+    from helpers import MockHub
 
     script = textwrap.dedent(f"""
         from huggingface_hub import HfApi
@@ -249,7 +249,7 @@ def test_backbone_path_as_a_hub_repo_id(tiny, tmp_path):
 def _family(name: str):
     import transformers as tf
 
-    from lerobot_policy_tidal.testing.tiny_hf import _WORDS
+    from helpers.tiny_hf import _WORDS
 
     vision = dict(hidden_size=32, intermediate_size=64, num_hidden_layers=2, num_attention_heads=2, image_size=IMAGE,
                   patch_size=8)
@@ -279,7 +279,7 @@ def _family(name: str):
     ("paligemma", "vlm", PATCHES + TEXT_TOKENS),
 ])
 def test_other_model_families_encode_through_the_same_adapter(tmp_path, name, kind, tokens):
-    from lerobot_policy_tidal.testing.tiny_hf import _tokenizer
+    from helpers.tiny_hf import _tokenizer
 
     _family(name).save_pretrained(tmp_path / name)
     _tokenizer().save_pretrained(tmp_path / name)

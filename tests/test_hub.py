@@ -16,7 +16,7 @@ import pytest
 import torch
 
 from conftest import BIN
-from lerobot_policy_tidal.testing import MockHub
+from helpers import MockHub
 
 REPO_ID = "alice/tidal-intercept"
 DATASET_ID = "local/intercept_shaped"

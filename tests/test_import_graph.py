@@ -18,26 +18,30 @@ def _modules() -> dict[str, Path]:
     return modules
 
 
-def _imports(name: str, path: Path, modules: dict[str, Path]) -> set[str]:
-    """Our modules that `name` imports anywhere in its source, each resolved to the module it names."""
+def _imported_names(name: str, path: Path) -> set[str]:
+    """Every absolute dotted name that `name` imports anywhere in its source (`from m import x` gives m and m.x)."""
     package = name if path.name == "__init__.py" else name.rpartition(".")[0]
-    targets = set()
+    names = set()
     for node in ast.walk(ast.parse(path.read_text(), str(path))):
         if isinstance(node, ast.Import):
-            names = [alias.name for alias in node.names]
+            names.update(alias.name for alias in node.names)
         elif isinstance(node, ast.ImportFrom):
             base = node.module or ""
             if node.level:
                 anchor = package.rsplit(".", node.level - 1)[0] if node.level > 1 else package
                 base = f"{anchor}.{base}" if base else anchor
-            names = [f"{base}.{alias.name}" for alias in node.names] + [base]
-        else:
-            continue
-        for target in names:
-            while target and target not in modules:  # `from pkg.mod import obj` -> pkg.mod
-                target = target.rpartition(".")[0]
-            if target and target != name:
-                targets.add(target)
+            names.update({base, *(f"{base}.{alias.name}" for alias in node.names)})
+    return names
+
+
+def _imports(name: str, path: Path, modules: dict[str, Path]) -> set[str]:
+    """Our modules that `name` imports anywhere in its source, each resolved to the module it names."""
+    targets = set()
+    for target in _imported_names(name, path):
+        while target and target not in modules:  # `from pkg.mod import obj` -> pkg.mod
+            target = target.rpartition(".")[0]
+        if target and target != name:
+            targets.add(target)
     return targets
 
 
@@ -98,3 +102,13 @@ def test_the_env_package_imports_nothing_from_the_policy_package():
     offenders = {name: sorted(t for t in targets if t.startswith("lerobot_policy_tidal"))
                  for name, targets in graph.items() if name.startswith("gym_intercept")}
     assert {name: t for name, t in offenders.items() if t} == {}
+
+
+def test_the_policy_package_ships_and_imports_no_test_helpers():
+    assert not (PACKAGES["lerobot_policy_tidal"] / "testing").exists()
+    offenders = {}
+    for name, path in _modules().items():
+        found = sorted(n for n in _imported_names(name, path) if n.split(".")[0] in ("tests", "helpers", "conftest"))
+        if name.startswith("lerobot_policy_tidal") and found:
+            offenders[name] = found
+    assert offenders == {}

@@ -8,9 +8,7 @@ Times a transformers backbone (extra `hf`) and the default conv_transformer with
 from __future__ import annotations
 
 import argparse
-import os
 import statistics
-import tempfile
 import time
 
 import torch
@@ -71,9 +69,9 @@ def measure_macro_step_ms(
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description="Cost per macro step of a transformers intent backbone vs the default.")
-    source = parser.add_mutually_exclusive_group(required=True)
-    source.add_argument("--backbone-path", help="local dir or Hub repo id (e.g. a SigLIP or SmolVLM checkpoint)")
-    source.add_argument("--tiny", choices=["vision", "dual", "vlm", "smolvlm"], help="a random tiny model (tests' size)")
+    parser.add_argument("--backbone-path", required=True,
+                        help="local dir or Hub repo id (e.g. a SigLIP or SmolVLM checkpoint; the cost depends on the "
+                             "architecture, so a random model with the same config times the same)")
     parser.add_argument("--image-size", type=int, default=64)
     parser.add_argument("--cameras", type=int, default=1)
     parser.add_argument("--repeats", type=int, default=20)
@@ -82,15 +80,9 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
-    with tempfile.TemporaryDirectory() as tmp:
-        path = args.backbone_path
-        if args.tiny:
-            from lerobot_policy_tidal.testing.tiny_hf import save_tiny_model
-
-            path = str(save_tiny_model(os.path.join(tmp, "tiny"), args.tiny))
-        kw = dict(image_size=args.image_size, cameras=args.cameras, repeats=args.repeats, device=args.device)
-        rows = [("conv_transformer (default)", measure_macro_step_ms(None, **kw)),
-                (f"transformers: {args.tiny and f'tiny {args.tiny}' or path}", measure_macro_step_ms(path, **kw))]
+    kw = dict(image_size=args.image_size, cameras=args.cameras, repeats=args.repeats, device=args.device)
+    rows = [("conv_transformer (default)", measure_macro_step_ms(None, **kw)),
+            (f"transformers: {args.backbone_path}", measure_macro_step_ms(args.backbone_path, **kw))]
     print(f"device={args.device} threads={torch.get_num_threads()} image={args.image_size}px cameras={args.cameras} "
           f"repeats={args.repeats} (median ms)")
     print(f"{'backbone':44s} {'params(M)':>9s} {'tokens':>6s} {'macro ms':>9s} {'micro ms':>9s}")

@@ -2,7 +2,7 @@
 
 It serves the endpoints that `huggingface_hub` 1.33 uses for `create_repo`, `upload_folder` (regular uploads
 only: no LFS/Xet), `hf_hub_download`, `snapshot_download`, `repo_info`, `list_repo_files` and card validation.
-Point `HF_ENDPOINT` at `MockHub.url` and set `HF_TOKEN` to any string. Serve by hand: `python -m lerobot_policy_tidal.testing.mock_hub --root DIR`.
+Point `HF_ENDPOINT` at `MockHub.url` and set `HF_TOKEN` to any string. Serve by hand: `python tests/helpers/mock_hub.py --root DIR`.
 """
 
 from __future__ import annotations

@@ -63,3 +63,13 @@ def save_tiny_model(path: str | Path, kind: str = "vision", image_size: int = 48
     if kind != "vision":
         _tokenizer().save_pretrained(path)
     return path
+
+
+if __name__ == "__main__":
+    import argparse
+
+    parser = argparse.ArgumentParser(description="Write a random tiny transformers model dir (e.g. to time a backbone).")
+    parser.add_argument("kind", choices=TINY_KINDS)
+    parser.add_argument("out", help="directory to write (config, weights, image processor, tokenizer)")
+    args = parser.parse_args()
+    print(save_tiny_model(args.out, args.kind))
