@@ -37,7 +37,8 @@ def test_eval_runs_the_checkpoint_on_the_interception_env(tmp_path, motion_check
     out = tmp_path / "eval"
     run_cli("lerobot-eval", f"--policy.path={motion_checkpoint}", "--policy.device=cpu",
             "--env.type=intercept", "--env.task=easy", "--env.image_size=32", "--env.protocol=non_paused",
-            "--env.latency_profile=orin", "--eval.n_episodes=2", "--eval.batch_size=2", f"--output_dir={out}")
+            "--env.latency_profile=orin", "--env.call_pattern=tidal", "--eval.n_episodes=2", "--eval.batch_size=2",
+            f"--output_dir={out}")
     info = json.loads((out / "eval_info.json").read_text())
     assert info["overall"]["n_episodes"] == 2
     assert 0.0 <= info["overall"]["pc_success"] <= 100.0

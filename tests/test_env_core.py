@@ -158,7 +158,7 @@ def test_actions_are_checked_clipped_and_counted():
         (dict(latency_profile="jetson"), "Bad latency_profile"),
         (dict(latency_profile="full=93,macro=63"), "Bad latency_profile"),
         (dict(latency_profile="full=-1,macro=0,micro=0,queued=0"), ">= 0"),
-        (dict(schedule="sometimes"), "Unknown schedule"),
+        (dict(call_pattern="sometimes"), "Bad call_pattern"),
         (dict(protocol="non_paused", latency_source="replay"), "needs replay_log_path"),
         (dict(image_size=8), "image_size"),
     ],
@@ -171,7 +171,8 @@ def test_bad_arguments_fail_at_construction(kwargs, message):
 
 
 def test_env_config_features_cover_every_observation():
-    cfg = InterceptEnvConfig(task="hard", image_size=32, protocol="non_paused", latency_profile="heavy")
+    cfg = InterceptEnvConfig(task="hard", image_size=32, protocol="non_paused", latency_profile="heavy",
+                             call_pattern="full,queued*15")
     assert cfg.gym_id == "gym_intercept/Hard-v0" and cfg.package_name == "gym_intercept"
     assert set(cfg.features) <= set(cfg.features_map)
     assert cfg.features["action"].type.name == "ACTION" and cfg.features_map["action"] == "action"

@@ -6,9 +6,10 @@ import time
 import numpy as np
 import pytest
 
+import lerobot_policy_tidal  # noqa: F401  (registers the call patterns tidal, open_loop, replan)
 from gym_intercept.env import InterceptEnv
+from gym_intercept.latency import held_steps_for
 from gym_intercept.oracle import InterceptOracle
-from gym_intercept.protocol import held_steps_for
 
 PARK = np.array([0.40, 0.0, 0.25, -1.0])
 
@@ -20,7 +21,8 @@ def constant(ms: float) -> str:
 @pytest.mark.parametrize("ms,held", [(0, 0), (9, 0), (10, 1), (19, 1), (30, 2), (50, 3), (93, 5), (170, 9), (200, 10)])
 def test_declared_latency_holds_round_half_up_of_ms_over_20_each_call(ms, held):
     assert held_steps_for(ms) == held
-    env = InterceptEnv(task="easy", pixels=False, protocol="non_paused", latency_profile=constant(ms))
+    env = InterceptEnv(task="easy", pixels=False, protocol="non_paused", latency_profile=constant(ms),
+                       call_pattern="tidal")
     env.reset(seed=0)
     for call in range(1, 8):
         _, _, _, _, info = env.step(PARK)
@@ -37,7 +39,8 @@ def test_declared_latency_holds_round_half_up_of_ms_over_20_each_call(ms, held):
     ],
 )
 def test_declared_latency_follows_the_schedule(schedule, profile, expected):
-    env = InterceptEnv(task="easy", pixels=False, protocol="non_paused", latency_profile=profile, schedule=schedule)
+    env = InterceptEnv(task="easy", pixels=False, protocol="non_paused", latency_profile=profile,
+                       call_pattern=schedule)
     env.reset(seed=0)
     held = [env.step(PARK)[4]["held_steps"] for _ in expected]
     assert held == expected
@@ -71,11 +74,13 @@ def _assert_same(run_a, run_b):
 def test_paused_equals_non_paused_with_zero_latency_bit_for_bit():
     paused = _oracle_run(3, image_size=32)
     assert paused[1][-1]["is_success"]
-    _assert_same(paused, _oracle_run(3, image_size=32, protocol="non_paused", latency_profile="zero"))
+    _assert_same(paused, _oracle_run(3, image_size=32, protocol="non_paused", latency_profile="zero",
+                                     call_pattern="tidal"))
 
 
 def test_budget_counts_simulated_steps_and_holding_stops_at_the_end():
-    env = InterceptEnv(task="easy", pixels=False, protocol="non_paused", latency_profile=constant(93), episode_steps=62)
+    env = InterceptEnv(task="easy", pixels=False, protocol="non_paused", latency_profile=constant(93),
+                       call_pattern="tidal", episode_steps=62)
     env.reset(seed=0)
     for call in range(1, 11):  # 5 held + 1 per call: 60 steps after 10 calls
         _, _, terminated, truncated, info = env.step(PARK)
@@ -87,7 +92,7 @@ def test_budget_counts_simulated_steps_and_holding_stops_at_the_end():
 
 
 def test_success_ends_the_episode_under_latency():
-    _, infos = _oracle_run(0, pixels=False, protocol="non_paused", latency_profile="orin")
+    _, infos = _oracle_run(0, pixels=False, protocol="non_paused", latency_profile="orin", call_pattern="tidal")
     assert infos[-1]["is_success"] and infos[-1]["sim_steps"] < 400
     assert sum(i["held_steps"] for i in infos) + len(infos) - 1 == infos[-1]["sim_steps"]
 

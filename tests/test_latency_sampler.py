@@ -1,10 +1,19 @@
 import pytest
 import torch
 
-from lerobot_policy_tidal.latency_sampler import observation_offsets, pick_misaligned, sample_stages
+from lerobot_policy_tidal.latency_sampler import deployment_offsets, observation_offsets, pick_misaligned, sample_stages
 
 H, N, K = 16, 4, 4
 L = H + (K - 1) * N
+
+
+def paused(stages: int) -> tuple[list[int], list[int]]:
+    """Stage offsets with no time passing while the policy computes: kN and kN - N."""
+    return deployment_offsets([0], N, stages, H)
+
+
+def offsets_for(stages: int, with_motion: bool) -> list[int]:
+    return observation_offsets(*paused(stages), with_motion=with_motion)
 
 
 def frame_index_batch(batch_size: int, offsets: list[int], start: int = 0, episode_end: int | None = None):
@@ -26,21 +35,23 @@ def frame_index_batch(batch_size: int, offsets: list[int], start: int = 0, episo
     }
 
 
-def pick(batch, stage, offsets, motion=False):
-    return pick_misaligned(batch, stage=stage, offsets=offsets, chunk_size=H, n_action_steps=N,
+def pick(batch, stage, offsets, motion=False, stages=K):
+    state_offsets, partner_offsets = paused(stages)
+    return pick_misaligned(batch, stage=stage, offsets=offsets, chunk_size=H, state_offsets=state_offsets,
+                           partner_offsets=partner_offsets,
                            intent_keys=["observation.image"], state_keys=["observation.state"],
                            motion_keys=("observation.image",) if motion else ())
 
 
 def test_offsets():
-    assert observation_offsets(N, K, with_motion=False) == [0, 4, 8, 12]
-    assert observation_offsets(N, K, with_motion=True) == [-4, 0, 4, 8, 12]
-    assert observation_offsets(N, 1, with_motion=True) == [-4, 0]
+    assert offsets_for(K, with_motion=False) == [0, 4, 8, 12]
+    assert offsets_for(K, with_motion=True) == [-4, 0, 4, 8, 12]
+    assert offsets_for(1, with_motion=True) == [-4, 0]
 
 
 @pytest.mark.parametrize("motion", [False, True])
 def test_picks_image_at_0_state_at_kN_actions_kN_to_kN_plus_H(motion):
-    offsets = observation_offsets(N, K, with_motion=motion)
+    offsets = offsets_for(K, with_motion=motion)
     batch = frame_index_batch(64, offsets, start=100)
     stage = sample_stages(64, K, generator=torch.Generator().manual_seed(0))
     s = pick(batch, stage, offsets, motion)
@@ -53,7 +64,7 @@ def test_picks_image_at_0_state_at_kN_actions_kN_to_kN_plus_H(motion):
 
 
 def test_motion_frames_are_kN_minus_N_and_kN():
-    offsets = observation_offsets(N, K, with_motion=True)
+    offsets = offsets_for(K, with_motion=True)
     batch = frame_index_batch(K, offsets, start=50)
     s = pick(batch, torch.arange(K), offsets, motion=True)
     previous, current = s.motion["observation.image"]
@@ -62,7 +73,7 @@ def test_motion_frames_are_kN_minus_N_and_kN():
 
 
 def test_motion_pair_at_episode_start_is_identical_frames():
-    offsets = observation_offsets(N, K, with_motion=True)
+    offsets = offsets_for(K, with_motion=True)
     s = pick(frame_index_batch(1, offsets, start=0), torch.tensor([0]), offsets, motion=True)
     previous, current = s.motion["observation.image"]
     assert torch.equal(previous, current)  # frame -N is padded with frame 0: ΔI = 0, as at inference start
@@ -77,7 +88,7 @@ def test_all_stages_occur_uniformly():
 
 def test_padded_targets_get_zero_weight():
     # The episode ends 20 frames after the window start: targets beyond frame 20 are padding.
-    offsets = observation_offsets(N, K, with_motion=False)
+    offsets = offsets_for(K, with_motion=False)
     s = pick(frame_index_batch(4, offsets, start=0, episode_end=20), torch.tensor([0, 1, 2, 3]), offsets)
     for k in range(K):
         frames = torch.arange(k * N, k * N + H)
@@ -85,13 +96,13 @@ def test_padded_targets_get_zero_weight():
 
 
 def test_aligned_mode_is_stage_zero():
-    offsets = observation_offsets(N, 1, with_motion=False)
+    offsets = offsets_for(1, with_motion=False)
     assert offsets == [0]
     stage = sample_stages(8, 1)
     assert stage.tolist() == [0] * 8
     batch = frame_index_batch(8, offsets, start=7)
     batch = {k: v[:, 0] if k.startswith("observation") else v for k, v in batch.items()}  # lerobot: no window
-    s = pick(batch, stage, offsets)
+    s = pick(batch, stage, offsets, stages=1)
     assert s.intent["observation.image"].shape == (8, 3, 2, 2)
     assert torch.all(s.state["observation.state"] == 7)
     assert s.actions[0, :, 0].tolist() == list(range(7, 7 + H))
