@@ -1,0 +1,312 @@
+"""Bad input explains itself: every error below ends in one line that names the field, file or feature and the fix.
+
+The CLI cases run this venv's `lerobot-train` / `lerobot-eval` as subprocesses, two at a time (they fail while
+parsing or starting up); the other cases call the checks in-process. docs/reliability.md lists the messages.
+"""
+
+import logging
+import os
+import shutil
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+BIN = Path(sys.executable).parent
+ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", "MUJOCO_GL": "egl"}
+TINY = ["--policy.backbone_dim=32", "--policy.backbone_layers=1", "--policy.dim_model=32",
+        "--policy.n_head_layers=1", "--policy.dim_feedforward=64"]
+TRAIN = ["--steps=2", "--batch_size=2", "--num_workers=0", "--policy.device=cpu", "--policy.push_to_hub=false",
+         "--wandb.enable=false", *TINY]
+NAN_AT = (1, 7)  # (episode, frame) of the NaN in the NaN dataset's observation.state
+
+
+def cli(name: str, *args: str) -> tuple[int, str]:
+    # About 10 s of CPU each; the generous timeout is for a machine shared with other jobs.
+    proc = subprocess.run([str(BIN / name), *args], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                          timeout=900, env=ENV)
+    return proc.returncode, proc.stdout
+
+
+def last_line(output: str) -> str:
+    return [line for line in output.splitlines() if line.strip()][-1]
+
+
+def write_nan_dataset(root: Path, episodes: int = 2, frames: int = 16) -> Path:
+    """32 px image, 2-d state and action; observation.state (and so action) is NaN at NAN_AT."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    features = {
+        "observation.image": {"dtype": "image", "shape": (32, 32, 3), "names": ["height", "width", "channels"]},
+        "observation.state": {"dtype": "float32", "shape": (2,), "names": ["x", "y"]},
+        "action": {"dtype": "float32", "shape": (2,), "names": ["x", "y"]},
+    }
+    ds = LeRobotDataset.create("local/nan", fps=50, features=features, root=root, use_videos=False)
+    for episode in range(episodes):
+        for frame in range(frames):
+            state = np.array([frame / frames, episode], dtype=np.float32)
+            if (episode, frame) == NAN_AT:
+                state[0] = np.nan
+            ds.add_frame({"observation.image": np.full((32, 32, 3), 10 * frame, np.uint8),
+                          "observation.state": state, "action": state + 0.1, "task": "reach"})
+        ds.save_episode()
+    ds.finalize()
+    return root
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    """Every CLI case, started as soon as its inputs exist; {case: (returncode, output)} plus the paths used."""
+    tmp = tmp_path_factory.mktemp("errors")
+    pool = ThreadPoolExecutor(max_workers=2)
+    jobs = {
+        "train_policy_field": pool.submit(cli, "lerobot-train", "--policy.type=tidal", "--policy.n_action_steps=32",
+                                          "--dataset.repo_id=local/none", *TRAIN, f"--output_dir={tmp / 'o1'}"),
+        "eval_env_field": pool.submit(cli, "lerobot-eval", "--policy.type=tidal", "--env.type=intercept",
+                                      "--env.task=medium", f"--output_dir={tmp / 'o2'}"),
+        "eval_missing_path": pool.submit(cli, "lerobot-eval", f"--policy.path={tmp / 'no_such_run'}",
+                                         "--env.type=intercept", f"--output_dir={tmp / 'o3'}"),
+    }
+    nan_root = write_nan_dataset(tmp / "nan")
+    jobs["train_nan"] = pool.submit(cli, "lerobot-train", "--policy.type=tidal", "--dataset.repo_id=local/nan",
+                                    f"--dataset.root={nan_root}", *TRAIN, f"--output_dir={tmp / 'o4'}")
+    data = tmp / "easy"
+    collect = subprocess.run([sys.executable, "-m", "gym_intercept.collect", "--task", "easy", "--episodes", "2",
+                              "--root", str(data), "--image-size", "32", "--no-video"],
+                             capture_output=True, text=True, timeout=900, env=ENV)
+    assert collect.returncode == 0, collect.stderr[-3000:]
+    healthy = cli("lerobot-train", "--policy.type=tidal", "--dataset.repo_id=local/easy", f"--dataset.root={data}",
+                  *TRAIN, f"--output_dir={tmp / 'healthy'}")
+    assert healthy[0] == 0, healthy[1][-4000:]
+    checkpoint = tmp / "healthy" / "checkpoints" / "last" / "pretrained_model"
+    corrupt = tmp / "corrupt"
+    shutil.copytree(checkpoint, corrupt)
+    weights = corrupt / "model.safetensors"
+    os.truncate(weights, weights.stat().st_size // 2)
+    eval_args = ["--env.type=intercept", "--eval.n_episodes=1", "--eval.batch_size=1", "--policy.device=cpu"]
+    jobs["eval_corrupt"] = pool.submit(cli, "lerobot-eval", f"--policy.path={corrupt}", *eval_args,
+                                       f"--output_dir={tmp / 'o6'}")
+    jobs["eval_image_size"] = pool.submit(cli, "lerobot-eval", f"--policy.path={checkpoint}", "--env.image_size=64",
+                                          *eval_args, f"--output_dir={tmp / 'o7'}")
+    results = {case: job.result() for case, job in jobs.items()}
+    pool.shutdown()
+    results.update(healthy=healthy, paths={"checkpoint": checkpoint, "corrupt": corrupt, "nan": nan_root,
+                                           "missing": tmp / "no_such_run"})
+    return results
+
+
+# Through the real CLIs ------------------------------------------------------------------------------
+
+
+def test_healthy_training_prints_no_library_traceback(runs):
+    output = runs["healthy"][1]
+    assert "Traceback" not in output, output[max(0, output.find("Traceback") - 300):][:4000]
+    torchcodec = [line for line in output.splitlines() if "torchcodec" in line]
+    assert len(torchcodec) <= 1  # at most the one-line note naming the video backend
+    assert all("Video decoding uses pyav" in line for line in torchcodec)
+
+
+@pytest.mark.parametrize(
+    "case, message",
+    [
+        ("train_policy_field", "PreTrainedConfig: TidalConfig.n_action_steps (32) must not exceed chunk_size (16)"),
+        ("eval_env_field", "error: `env`: Unknown interception tier task='medium'; choose one of"),
+        ("eval_missing_path", "error: Checkpoint path {missing} does not exist (and is not a Hub repo id)"),
+        ("eval_corrupt", "error: Checkpoint file {corrupt}/model.safetensors is corrupt (truncated:"),
+        ("eval_image_size", "The policy was trained on observation.image of shape (3, 32, 32) (input_features in "
+                            "its config.json), but the env or dataset provides (3, 64, 64). Evaluate with the "
+                            "observations it was trained on (for gym_intercept: --env.image_size=32)"),
+        ("train_nan", "Dataset statistics of observation.state are not finite (NaN or inf in min, max, mean, std"),
+    ],
+)
+def test_cli_error_ends_in_its_cause_and_fix(runs, case, message):
+    returncode, output = runs[case]
+    assert returncode == 1
+    assert message.format(**runs["paths"]) in last_line(output), output[-3000:]
+    if case == "train_nan":
+        assert f"in observation.state (episode {NAN_AT[0]}, frame {NAN_AT[1]})" in last_line(output)
+        assert "step:" not in output  # refused before the first training step
+
+
+# The parsers in-process: every invalid field's own message is the last line -----------------------------
+
+
+@pytest.mark.parametrize(
+    "arg, message",
+    [
+        ("--policy.latency_stages=0", "TidalConfig.latency_stages must be >= 1, got 0."),
+        ("--policy.schedule=fast", "TidalConfig.schedule must be one of ['tidal', 'open_loop', 'replan'], got 'fast'"),
+        ("--policy.intent_refresh_steps=6", "TidalConfig.intent_refresh_steps (6) must be a positive multiple of "
+                                            "n_action_steps (4)"),
+        ("--policy.flow_beta_alpha=-1", "Beta parameters must be > 0, got (-1.0, 1.0)"),
+    ],
+)
+def test_train_parser_shows_the_config_message(monkeypatch, capsys, arg, message):
+    from lerobot.configs import parser
+    from lerobot.configs.train import TrainPipelineConfig
+
+    import lerobot_policy_tidal  # noqa: F401  (registers `tidal` and installs the parser hook, as lerobot-train does)
+
+    @parser.wrap()
+    def main(cfg: TrainPipelineConfig):
+        return cfg
+
+    monkeypatch.setattr(sys, "argv", ["lerobot-train", "--policy.type=tidal", arg, "--dataset.repo_id=local/x"])
+    with pytest.raises(SystemExit) as exit_:
+        main()
+    assert exit_.value.code == 1
+    assert message in last_line(capsys.readouterr().err)
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--env.protocol=nonpaused"], "error: `env`: Unknown protocol='nonpaused'; choose one of"),
+        (["--env.image_size=8"], "error: `env`: image_size=8 must be an int between 16 and 512"),
+        (["--policy.path={checkpoint}", "--policy.n_action_steps=32"],
+         "error: TidalConfig.n_action_steps (32) must not exceed chunk_size (16)"),
+    ],
+)
+def test_eval_parser_shows_the_config_message(runs, monkeypatch, capsys, args, message):
+    from lerobot.configs import parser
+    from lerobot.configs.eval import EvalPipelineConfig
+
+    import lerobot_policy_tidal  # noqa: F401  (registers `intercept` and installs the parser hook)
+
+    @parser.wrap()
+    def main(cfg: EvalPipelineConfig):
+        return cfg
+
+    args = [arg.format(**runs["paths"]) for arg in args]
+    monkeypatch.setattr(sys, "argv", ["lerobot-eval", "--env.type=intercept", *args])
+    with pytest.raises(SystemExit) as exit_:
+        main()
+    assert exit_.value.code == 1
+    assert message in last_line(capsys.readouterr().err)
+
+
+# Non-finite values in training ------------------------------------------------------------------------
+
+
+def _config_and_dataset(root: Path):
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+    from lerobot.utils.feature_utils import dataset_to_policy_features
+
+    from lerobot_policy_tidal import TidalConfig
+
+    cfg = TidalConfig(device="cpu", backbone_dim=32, backbone_layers=1, dim_model=32, n_head_layers=1,
+                      dim_feedforward=64)
+    meta = LeRobotDatasetMetadata("local/nan", root=root)
+    features = dataset_to_policy_features(meta.features)
+    cfg.output_features = {k: f for k, f in features.items() if k == "action"}
+    cfg.input_features = {k: f for k, f in features.items() if k != "action"}
+    return cfg, LeRobotDataset("local/nan", root=root, delta_timestamps=resolve_delta_timestamps(cfg, meta)), meta
+
+
+def test_nan_in_a_training_batch_names_feature_episode_and_frame(runs):
+    """Finite statistics, a NaN frame: the batch check finds it in a preprocessed batch, as lerobot-train feeds it."""
+    from torch.utils.data import default_collate
+
+    from lerobot_policy_tidal import TidalPolicy, make_tidal_pre_post_processors
+    from lerobot_policy_tidal.checks import NonFiniteDataError
+
+    cfg, dataset, meta = _config_and_dataset(runs["paths"]["nan"])
+    stats = {key: {name: np.nan_to_num(np.asarray(value, dtype=np.float32), nan=0.5) for name, value in st.items()}
+             for key, st in meta.stats.items()}
+    policy = TidalPolicy(cfg, dataset_stats=stats, dataset_meta=meta)
+    preprocessor, _ = make_tidal_pre_post_processors(cfg, stats)
+    episode, frame = NAN_AT
+    deltas = [d for d in cfg.observation_delta_indices or [] if 0 < d <= frame]
+    start = frame - (deltas[0] if deltas else 0)  # the NaN sits inside the observation window, not at its start
+    batch = preprocessor(default_collate([dataset[0], dataset[16 * episode + start]]))
+    with pytest.raises(NonFiniteDataError, match=rf"observation\.state holds NaN or inf at episode {episode}, "
+                                                 rf"frame {frame}\. Repair or drop those frames"):
+        policy.forward(batch)
+
+
+def test_nan_loss_stops_training_before_the_optimizer_step(runs):
+    from torch.utils.data import default_collate
+
+    from lerobot_policy_tidal import TidalPolicy
+    from lerobot_policy_tidal.checks import NonFiniteLossError
+
+    cfg, dataset, _ = _config_and_dataset(runs["paths"]["nan"])
+    policy = TidalPolicy(cfg)
+    batch = default_collate([dataset[0], dataset[1]])  # episode 0: finite
+    policy.forward(batch)
+    with torch.no_grad():
+        policy.head.action_out.weight.fill_(float("nan"))
+    with pytest.raises(NonFiniteLossError, match=r"TIDAL training loss is nan .*head\.action_out\.weight.*"
+                                                 r"Lower --policy\.optimizer_lr"):
+        policy.forward(batch)
+
+
+# Observations against the checkpoint, checkpoint files, video backend ------------------------------------
+
+
+def test_state_width_and_missing_key_are_named():
+    from lerobot.configs.types import FeatureType, PolicyFeature
+
+    from lerobot_policy_tidal import TidalConfig
+    from lerobot_policy_tidal.checks import ObservationMismatchError, check_input_features
+
+    cfg = TidalConfig(device="cpu", motion_source="privileged")
+    cfg.input_features = {"observation.image": PolicyFeature(FeatureType.VISUAL, (3, 32, 32)),
+                          "observation.state": PolicyFeature(FeatureType.STATE, (7,)),
+                          "observation.contact": PolicyFeature(FeatureType.STATE, (1,)),
+                          "observation.environment_state": PolicyFeature(FeatureType.ENV, (7,))}
+    provided = dict(cfg.input_features)
+    provided["observation.state"] = PolicyFeature(FeatureType.STATE, (5,))
+    with pytest.raises(ObservationMismatchError, match=r"observation\.state of shape \(7,\).*provides \(5,\)"):
+        check_input_features(cfg, provided)
+    del provided["observation.environment_state"]
+    with pytest.raises(ObservationMismatchError, match=r"trained with observation\.environment_state \(shape \(7,\)\)"
+                                                       r", which the env or dataset does not provide"):
+        check_input_features(cfg, provided)
+
+
+def test_checkpoint_paths_name_what_is_wrong(runs, tmp_path, monkeypatch):
+    from lerobot.configs.policies import PreTrainedConfig
+
+    from lerobot_policy_tidal.checks import CheckpointError, check_checkpoint_path
+
+    run = tmp_path / "run"
+    shutil.copytree(runs["paths"]["checkpoint"], run / "checkpoints" / "last" / "pretrained_model")
+    with pytest.raises(CheckpointError, match=r"has no config\.json: did you mean .*checkpoints/last/pretrained_model"):
+        check_checkpoint_path(run)
+    broken = run / "checkpoints" / "last" / "pretrained_model"
+    (broken / "config.json").write_text('{"type": "tidal", ')
+    with pytest.raises(CheckpointError, match=r"config\.json is corrupt \(not valid JSON"):
+        check_checkpoint_path(broken)
+    head = broken / "model.safetensors"
+    (broken / "config.json").write_text("{}")
+    os.truncate(head, 20)
+    with pytest.raises(CheckpointError, match=r"model\.safetensors is corrupt \(truncated: the header alone needs"):
+        check_checkpoint_path(broken)
+    assert check_checkpoint_path("user/some-model") is False  # a Hub repo id is left to the Hub download
+    monkeypatch.chdir(tmp_path)  # a relative path that is also a valid repo id, offline
+    with pytest.raises(CheckpointError, match=r"Checkpoint run/ckpt is neither a local directory \(there is none at "
+                                              r".*/run/ckpt\) nor loadable from the Hub"):
+        PreTrainedConfig.from_pretrained("run/ckpt")
+
+
+def test_torchcodec_load_failure_becomes_one_line():
+    import lerobot_policy_tidal  # noqa: F401  (installs the filter)
+    from lerobot_policy_tidal.cli_hooks import VIDEO_BACKEND_NOTE
+
+    records = []
+    handler = logging.Handler()
+    handler.emit = records.append
+    logger = logging.getLogger("lerobot.utils.import_utils")
+    logger.addHandler(handler)
+    try:
+        for _ in range(2):
+            logger.warning("Traceback ...\n" * 50 + "'torchcodec' is installed but cannot be loaded (see the error above).")
+    finally:
+        logger.removeHandler(handler)
+    assert len(records) <= 1 and all(r.getMessage() == VIDEO_BACKEND_NOTE for r in records)
