@@ -54,7 +54,7 @@ class TidalPolicy(PreTrainedPolicy):
         self.backbone = make_backbone(config, num_cameras=len(self.image_keys))
         self.intent_proj = nn.Linear(self.backbone.out_dim, config.dim_model)
         self.motion = self._make_motion_predictor(config)
-        self._micro_cam = MicroCamBuffer()
+        self._micro_cam = MicroCamBuffer(config.n_action_steps)
         self.register_buffer(
             "privileged_index", torch.tensor(config.privileged_motion_indices, dtype=torch.long), persistent=False
         )
@@ -185,8 +185,9 @@ class TidalPolicy(PreTrainedPolicy):
 
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
         """Algorithm 1: the scheduler decides between backbone, head and queue (both run without grad). (B, A)"""
-        if self.motion is not None and self._scheduler.counts.steps % self.config.n_action_steps == 0:
-            # Micro-cam: every N steps the buffer swaps in the current frame, whatever the schedule computes.
+        if self.motion is not None:
+            # Micro-cam: every call feeds the buffer, so a chunk computed in any call pairs its frame with the
+            # frame N calls earlier, whatever the schedule computes when.
             batch = {**batch, MOTION_PREV_FRAME: self._micro_cam.swap(batch[self.config.motion_camera_key])}
         return self._scheduler.step(batch)
 

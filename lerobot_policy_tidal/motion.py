@@ -8,6 +8,7 @@ Pretrain φ_motion with `python -m lerobot_policy_tidal.cli.pretrain_motion`.
 
 from __future__ import annotations
 
+from collections import deque
 from pathlib import Path
 
 import torch
@@ -62,22 +63,23 @@ def fuse_state(state: Tensor, motion: Tensor | None, contact: Tensor | None) -> 
 
 
 class MicroCamBuffer:
-    """Algorithm 1's micro-cam buffer B: holds the frame of the previous micro step (lag N).
+    """Algorithm 1's micro-cam buffer B: pairs the current frame with the frame `lag` calls earlier (lag N).
 
-    The first `swap` after `clear` returns the current frame itself (ΔI = 0), which is also what
-    training sees at an episode start, where lerobot pads frame -N with frame 0.
+    Fed on every control call, so whichever call a schedule computes a chunk in, its pair spans N calls, as
+    the training pair (p_k, o_k) does. Until `lag` calls have passed since `clear` the partner is the
+    episode's first frame (ΔI = 0 at the first call), which is also what training sees at an episode start,
+    where lerobot pads frame -N with frame 0.
     """
 
-    def __init__(self):
-        self.frame: Tensor | None = None
+    def __init__(self, lag: int = 1):
+        self._frames: deque[Tensor] = deque(maxlen=lag + 1)
 
     def clear(self) -> None:
-        self.frame = None
+        self._frames.clear()
 
     def swap(self, frame: Tensor) -> Tensor:
-        previous = frame if self.frame is None else self.frame
-        self.frame = frame
-        return previous
+        self._frames.append(frame)
+        return self._frames[0]
 
 
 def load_motion_weights(module: MotionPredictor, path: str | Path) -> None:
