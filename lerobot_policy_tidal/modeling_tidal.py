@@ -74,6 +74,8 @@ class TidalPolicy(PreTrainedPolicy):
             torch.no_grad()(self.generate_chunk),
             schedule=config.schedule,
             **config.plan_kwargs,
+            async_refresh=config.async_intent_refresh,
+            async_swap_calls=config.async_intent_swap_calls,
         )
 
     @staticmethod

@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from collections.abc import Mapping
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from enum import Enum
 from typing import Any, Callable
@@ -118,6 +119,15 @@ class InterleavedScheduler:
     `encode(obs) -> intent` is the macro loop (backbone); `generate(intent, obs, flow_steps) -> (B, H, A)`
     is the micro loop (action head from fresh noise on the latest observation). `step(obs)` returns one
     `(B, A)` action per call, the way `select_action` must.
+
+    `async_refresh` (schedule `tidal` only): at a macro boundary `encode` starts on that call's observation in
+    one background thread, and micro steps keep using the previous intent until the new one is adopted.
+    `async_swap_calls=None` adopts it at the first micro step at which it is ready; a number adopts it at
+    exactly that many calls after the launch, waiting for it there if needed (deterministic). Without
+    `async_swap_calls` no call waits on the backbone: a refresh that falls due while the previous one still
+    runs is skipped. The first intent of an episode is encoded synchronously (there is no previous one). The
+    observation mapping is copied at launch, but its tensors are shared: the caller must not modify them in
+    place afterwards.
     """
 
     def __init__(
@@ -131,18 +141,41 @@ class InterleavedScheduler:
         intent_refresh_steps: int,
         flow_steps: int,
         elapsed: Mapping[str, int] | None = None,
+        async_refresh: bool = False,
+        async_swap_calls: int | None = None,
     ):
         self.encode = encode
         self.generate = generate
         self.schedule = Schedule(schedule)
+        if async_refresh and self.schedule is not Schedule.TIDAL:
+            raise ValueError(f"async_refresh needs schedule='tidal', got {self.schedule.value!r}: open_loop and "
+                             "replan use a new intent on the call that computes it")
+        if async_swap_calls is not None and not (
+            async_refresh and 0 < async_swap_calls < intent_refresh_steps and async_swap_calls % n_action_steps == 0
+        ):
+            raise ValueError(f"async_swap_calls={async_swap_calls} needs async_refresh and must be a positive "
+                             f"multiple of n_action_steps ({n_action_steps}) below intent_refresh_steps "
+                             f"({intent_refresh_steps})")
+        self.async_refresh = async_refresh
+        self.async_swap_calls = async_swap_calls
         plan = dict(chunk_size=chunk_size, n_action_steps=n_action_steps, intent_refresh_steps=intent_refresh_steps,
                     flow_steps=flow_steps, elapsed=elapsed)
         # Plans repeat with this period; precomputing them keeps queued steps nearly free.
         self._plans = [plan_step(self.schedule, step, **plan) for step in range(call_period(self.schedule, **plan))]
+        self._executor: ThreadPoolExecutor | None = None
+        self._pending: Future | None = None
         self.reset()
 
     def reset(self) -> None:
+        """Start a new episode. Background work in flight is cancelled, or awaited and discarded if it has
+        started, and the worker thread is shut down (a later launch starts a new one)."""
+        self._drop_pending()
+        if self._executor is not None:
+            self._executor.shutdown(wait=True)
+            self._executor = None
         self.intent = None
+        self.intent_step = None  # control step whose observation `intent` was encoded from
+        self._pending_step = None  # control step whose observation the pending background encode reads
         self.queue: deque = deque()
         self.counts = CallCounts()
 
@@ -150,11 +183,21 @@ class InterleavedScheduler:
         return self._plans[step % len(self._plans)]
 
     def step(self, obs: Any) -> Any:
-        plan = self.plan(self.counts.steps)
-        if plan.refresh_intent or self.intent is None:
-            self.intent = self.encode(obs)
+        step = self.counts.steps
+        plan = self.plan(step)
+        if self.intent is None:
+            self._set_intent(self.encode(obs), step)
             self.counts.backbone_calls += 1
+        elif plan.refresh_intent:
+            if not self.async_refresh:
+                self._set_intent(self.encode(obs), step)
+                self.counts.backbone_calls += 1
+            elif self._pending is None:
+                self._launch(obs, step)
+                self.counts.backbone_calls += 1
         if plan.resample or not self.queue:
+            if self._pending is not None:
+                self._maybe_adopt(step)
             chunk = self.generate(self.intent, obs, plan.flow_steps)  # (B, H, A)
             self.counts.head_evals += plan.flow_steps
             self.counts.chunks += 1
@@ -162,3 +205,31 @@ class InterleavedScheduler:
             self.queue = deque(chunk[:, i] for i in range(plan.start, plan.start + plan.execute))
         self.counts.steps += 1
         return self.queue.popleft()
+
+    def _set_intent(self, intent: Any, step: int) -> None:
+        self.intent, self.intent_step = intent, step
+
+    def _launch(self, obs: Any, step: int) -> None:
+        if self._executor is None:
+            self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="tidal-intent")
+        snapshot = dict(obs) if isinstance(obs, Mapping) else obs
+        self._pending = self._executor.submit(self.encode, snapshot)
+        self._pending_step = step
+
+    def _maybe_adopt(self, step: int) -> None:
+        if self.async_swap_calls is None:
+            if not self._pending.done():
+                return
+        elif step - self._pending_step != self.async_swap_calls:
+            return
+        pending, self._pending = self._pending, None
+        self._set_intent(pending.result(), self._pending_step)  # re-raises an exception of the backbone
+
+    def _drop_pending(self) -> None:
+        pending, self._pending = self._pending, None
+        if pending is not None and not pending.cancel():
+            # Started: it runs to its end (a forward cannot be interrupted); its result and errors are discarded.
+            try:
+                pending.result()
+            except Exception:  # noqa: BLE001
+                pass
