@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# Create (or reuse) the project venv .venv with Python >= 3.12 and install the project into it.
-# Idempotent: a second run with an unchanged pyproject.toml only checks that the venv imports.
+# Create (or reuse) the project venv .venv with Python >= 3.12 and install both distributions into it, editable:
+# the env (envs/, gym_intercept) first, then the policy plugin that depends on it.
+# Idempotent: a second run with both pyproject.toml files unchanged only checks that the venv imports.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 VENV=${VENV:-.venv}
@@ -23,9 +24,9 @@ find_python() {
 }
 
 stamp="$VENV/.tidal-install-stamp"
-want="$(sha256sum pyproject.toml | cut -d' ' -f1)"
+want="$(cat envs/pyproject.toml pyproject.toml | sha256sum | cut -d' ' -f1)"
 if [ -x "$VENV/bin/python" ] && [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ] \
-   && "$VENV/bin/python" -c 'import lerobot_policy_tidal' 2>/dev/null; then
+   && "$VENV/bin/python" -c 'import gym_intercept, lerobot_policy_tidal' 2>/dev/null; then
   echo "setup: reusing $VENV ($("$VENV/bin/python" --version))"
   exit 0
 fi
@@ -36,6 +37,7 @@ if [ ! -x "$VENV/bin/python" ]; then
   "$PY" -m venv "$VENV"
 fi
 "$VENV/bin/python" -m pip install --quiet --upgrade pip
+"$VENV/bin/python" -m pip install --quiet -e ./envs
 "$VENV/bin/python" -m pip install --quiet -e '.[test,hf]'
 echo "$want" > "$stamp"
 echo "setup: done ($("$VENV/bin/python" -c 'import lerobot, torch, mujoco; print("lerobot", lerobot.__version__, "torch", torch.__version__, "mujoco", mujoco.__version__)'))"
