@@ -12,8 +12,10 @@ import draccus
 import pytest
 from lerobot.configs import PreTrainedConfig
 from lerobot.envs.configs import EnvConfig
+from lerobot.robots.config import RobotConfig
 
 from gym_intercept.lerobot_config import InterceptEnvConfig
+from gym_intercept.sim_robot import InterceptSim, InterceptSimConfig
 from lerobot_policy_tidal import TidalConfig, TidalPolicy, make_tidal_pre_post_processors
 from lerobot_policy_tidal import configuration_tidal, modeling_tidal, processor_tidal
 
@@ -33,7 +35,8 @@ def test_processor_factory_signature_holds_real_types():
 
 
 @pytest.mark.parametrize("module", [modeling_tidal, configuration_tidal, processor_tidal,
-                                    inspect.getmodule(InterceptEnvConfig)], ids=lambda m: m.__name__)
+                                    inspect.getmodule(InterceptEnvConfig), inspect.getmodule(InterceptSimConfig)],
+                         ids=lambda m: m.__name__)
 def test_introspected_modules_keep_annotations_evaluated(module):
     assert "annotations" not in vars(module), f"{module.__name__} has `from __future__ import annotations`"
 
@@ -47,7 +50,7 @@ def test_policy_methods_lerobot_calls_have_real_annotations():
     inspect.signature(TidalPolicy.predict_action_chunk).bind(None, {}, inference_delay=0, prev_chunk_left_over=None)
 
 
-@pytest.mark.parametrize("cls", [TidalConfig, InterceptEnvConfig], ids=lambda c: c.__name__)
+@pytest.mark.parametrize("cls", [TidalConfig, InterceptEnvConfig, InterceptSimConfig], ids=lambda c: c.__name__)
 def test_config_fields_have_real_types_that_resolve(cls):
     own = vars(cls)["__annotations__"]  # fields declared by this class (lerobot's base classes are not ours)
     fields = {f.name: f for f in dataclasses.fields(cls) if f.name in own}
@@ -74,6 +77,16 @@ def test_intercept_env_config_types_hold_what_draccus_decodes():
     assert hints["image_size"] is int and hints["render_size"] == int | None and hints["task"] == str | None
     env = draccus.decode(EnvConfig, {"type": "intercept", "task": "hard", "image_size": 32})
     assert type(env) is InterceptEnvConfig and env.features["pixels"].shape == (32, 32, 3)
+
+
+def test_sim_robot_init_and_config_types_are_real():
+    assert inspect.signature(InterceptSim.__init__).parameters["config"].annotation is InterceptSimConfig
+    assert InterceptSim.config_class is InterceptSimConfig
+    hints = typing.get_type_hints(InterceptSimConfig)
+    assert hints["episode_steps"] == int | None and hints["wait_for_first_command"] is bool
+    robot = draccus.decode(RobotConfig, {"type": "intercept_sim", "task": "hard", "image_size": 32,
+                                         "episode_steps": 50})
+    assert type(robot) is InterceptSimConfig and (robot.task, robot.image_size, robot.episode_steps) == ("hard", 32, 50)
 
 
 def test_cli_choices_parse_through_draccus_like_lerobot_train_and_eval():

@@ -4,8 +4,6 @@ protocol, for real), the arm holds its last command, and the cell resets itself 
 tier's time budget, appending each episode's outcome to a JSONL log.
 """
 
-from __future__ import annotations
-
 import json
 import logging
 import threading
