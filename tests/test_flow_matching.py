@@ -30,6 +30,23 @@ def test_path_endpoints_noise_at_zero():
     assert torch.equal(interpolate(x0, x1, torch.ones(3)), x1)
 
 
+def test_loss_target_points_from_noise_to_data():
+    # Asymmetric endpoints (x1 - x0 > 0 everywhere, no symmetry between them): a reversed target cannot score 0.
+    x0 = torch.arange(48, dtype=torch.float32).view(2, 8, 3) / 10 - 1.0  # noise side, tau = 0
+    x1 = torch.linspace(2.0, 5.0, 48).view(2, 8, 3) ** 2  # data side, tau = 1
+    w = torch.ones(2, 8)
+    assert flow_matching_loss(x1 - x0, x0, x1, w).item() == 0.0
+    assert torch.equal(flow_matching_loss(x1 - x0, x0, x1, w, per_sample=True), torch.zeros(2))
+    reversed_target = flow_matching_loss(x0 - x1, x0, x1, w).item()
+    assert reversed_target > 0
+    assert math.isclose(reversed_target, (2 * (x1 - x0)).pow(2).mean().item(), rel_tol=1e-6)
+    # The zero-loss velocity is the path's own: psi_tau moves by (x1 - x0) dtau, one Euler step lands on the data.
+    tau, dtau = torch.full((2,), 0.3), 1e-2
+    step = (interpolate(x0, x1, tau + dtau) - interpolate(x0, x1, tau)) / dtau
+    torch.testing.assert_close(step, x1 - x0, rtol=1e-3, atol=1e-3)
+    torch.testing.assert_close(euler_integrate(lambda x, t: x1 - x0, x0, 1), x1)
+
+
 def test_one_euler_step_is_x0_plus_v_at_source():
     x0 = torch.randn(2, 16, 4)
     seen = []

@@ -7,7 +7,7 @@ import torch
 from lerobot.datasets.factory import resolve_delta_timestamps
 from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
 from lerobot.utils.feature_utils import dataset_to_policy_features
-from lerobot.configs.types import FeatureType
+from lerobot.configs.types import FeatureType, PolicyFeature
 
 from lerobot_policy_tidal import TidalConfig, TidalPolicy, make_tidal_pre_post_processors
 
@@ -53,6 +53,60 @@ def test_training_lowers_the_loss(synthetic_dataset):
         losses.append(loss.item())
     first, last = sum(losses[:20]) / 20, sum(losses[-20:]) / 20
     assert last < 0.6 * first, (first, last)
+
+
+def test_one_euler_step_from_noise_lands_on_an_overfit_chunk():
+    """4 fixed (observation, chunk) pairs, 600 Adam steps of the flow loss: x0 + v(x0, 0) is the demonstrated chunk.
+
+    Untrained, the zero-initialised head returns x0 itself: error E(x0 - x1)^2 = 1 + E x1^2 (1.63 on these draws).
+    Trained, 0.006-0.008 over torch seeds 0-2; the bound is 0.03. A reversed flow target learns v = x0 - x1 and
+    samples 2 x0 - x1, error 4 (1 + E x1^2).
+    """
+    torch.manual_seed(0)
+    batch_size, horizon = 4, 8
+    cfg = TidalConfig(
+        device="cpu", chunk_size=horizon, n_action_steps=2, latency_stages=1, training_alignment="aligned",
+        dim_model=32, n_heads=2, n_head_layers=1, dim_feedforward=64, backbone_dim=32, backbone_layers=1,
+        backbone_heads=2,
+        input_features={"observation.image": PolicyFeature(FeatureType.VISUAL, (3, 32, 32)),
+                        "observation.state": PolicyFeature(FeatureType.STATE, (2,))},
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (2,))},
+    )
+    assert cfg.flow_steps == 1
+    policy = TidalPolicy(cfg)
+    g = torch.Generator().manual_seed(1)
+    state = torch.randn(batch_size, 2, generator=g)
+    t = torch.linspace(0, 1, horizon)
+    shape = torch.stack([torch.sin(3 * t), torch.cos(2 * t)], -1)  # (H, 2), a curved chunk
+    chunks = state[:, None] + shape[None] * torch.tensor([1.0, -1.0, 0.5, -0.5])[:, None, None]  # one per state
+    batch = {"observation.image": torch.rand(batch_size, 3, 32, 32, generator=g), "observation.state": state,
+             "action": chunks, "action_is_pad": torch.zeros(batch_size, horizon, dtype=torch.bool), "task": ["a"] * 4}
+
+    def one_step_error() -> float:
+        repeats = 16  # 16 noise draws per observation
+        obs = {k: v.repeat(repeats, *[1] * (v.dim() - 1)) for k, v in batch.items() if torch.is_tensor(v)}
+        torch.manual_seed(5)
+        sample = policy.eval().predict_action_chunk({**obs, "task": batch["task"] * repeats})
+        policy.train()
+        return (sample - obs["action"]).pow(2).mean().item()
+
+    untrained = one_step_error()
+    assert untrained > 1.0
+    optim = torch.optim.AdamW(policy.parameters(), lr=3e-3)
+    decay = torch.optim.lr_scheduler.CosineAnnealingLR(optim, T_max=600)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # a model this small gains nothing from more, and more thrash on a busy machine
+    try:
+        for _ in range(600):
+            loss, _ = policy.forward(batch)
+            optim.zero_grad()
+            loss.backward()
+            optim.step()
+            decay.step()
+    finally:
+        torch.set_num_threads(threads)
+    trained = one_step_error()
+    assert trained < 0.03, (untrained, trained)
 
 
 @pytest.mark.parametrize("schedule", ["tidal", "open_loop", "replan"])
