@@ -217,7 +217,8 @@ def render(results: dict, dest: Path) -> None:
           f"{results['machine']['lerobot']}, mujoco {results['machine']['mujoco']}.", "",
           f"Data: one mixed-tier dataset of {preset['episodes']} oracle episodes ({', '.join(preset['tiers'])}); "
           f"{preset['steps']} training steps of {preset['batch_size']}; training seeds {preset['seeds']} (a cell "
-          "with one seed's successes ran the first training seed only); {preset['eval_episodes']} {split} episodes per cell and seed, the same "
+          f"with one seed's successes ran the first training seed only); {preset['eval_episodes']} {split} episodes "
+          "per cell and seed, the same "
           "episode seeds in every cell. Learned motion cue: φ_motion's "
           f"**{preset['learned_motion']}** output. Each cell: mean over training seeds of the per-seed success rate, "
           "its 95 % two-level bootstrap interval (training seeds, then episodes within a seed), the episodes "

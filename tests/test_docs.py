@@ -13,12 +13,8 @@ REPO = Path(__file__).resolve().parents[1]
 README = REPO / "README.md"
 DOCS = REPO / "docs"
 
-# Link targets that other documents will provide. Each allowance is temporary: delete its line once the
-# file is committed, so that a broken link there fails again.
-ALLOWED_MISSING = (
-    "docs/results/quick/",  # published by `python -m reproduction --preset quick` (a run in progress)
-    "docs/reliability.md",  # being written
-)
+# Link targets that other documents will provide; empty when every link target is committed.
+ALLOWED_MISSING: tuple[str, ...] = ()
 
 
 def documents() -> list[Path]:
