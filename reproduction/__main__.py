@@ -7,6 +7,7 @@ import time
 from functools import partial
 from pathlib import Path
 
+import reproduction
 from reproduction import report, stages
 from reproduction.presets import PRESETS
 
@@ -14,7 +15,7 @@ STAGES = ("collect", "motion", "train", "eval", "latency", "report")
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m reproduction", description=__import__("reproduction").__doc__,
+    parser = argparse.ArgumentParser(prog="python -m reproduction", description=reproduction.__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--preset", choices=sorted(PRESETS), default="quick")
     parser.add_argument("--out", type=Path, default=None,

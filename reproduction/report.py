@@ -4,6 +4,7 @@ the figures from results.json alone, byte for byte.
 """
 
 import json
+import os
 import platform
 import subprocess
 from dataclasses import asdict
@@ -77,7 +78,7 @@ def collect_results(preset_name: str, preset: Preset, out: Path, device: str, sp
         "split": split,
         "preset_config": asdict(preset),
         "commit": _commit(),
-        "machine": {"cpu": _cpu(), "cores": __import__("os").cpu_count(), "device": device,
+        "machine": {"cpu": _cpu(), "cores": os.cpu_count(), "device": device,
                     "python": platform.python_version(), **_versions()},
         "stage_times": json.loads(times.read_text()) if times.exists() else [],
         "declared_profiles": {p: LATENCY_PROFILES[p] for p in preset.profiles},
@@ -296,7 +297,7 @@ def render(results: dict, dest: Path) -> None:
                    source="measured")
     replay = get(recipe="tidal", schedule="tidal", tier="easy", protocol="non_paused", profile=profile0,
                  source="replay")
-    md += ["", f"## Measured latency and its replay (TIDAL, easy, non-paused; first seed)", "",
+    md += ["", "## Measured latency and its replay (TIDAL, easy, non-paused; first seed)", "",
            "| latency source | success | held steps per call (mean) |", "|---|---|---|"]
     for label, cell in (("measured (wall clock of this machine)", measured), ("replay of the measured log", replay)):
         held = [h for s in (cell or {}).get("seeds", []) for ep in s.get("held_log", []) for h in ep["held"]]
