@@ -41,7 +41,11 @@ def test_eval_runs_the_checkpoint_on_the_interception_env(tmp_path, motion_check
             f"--output_dir={out}")
     info = json.loads((out / "eval_info.json").read_text())
     assert info["overall"]["n_episodes"] == 2
-    assert 0.0 <= info["overall"]["pc_success"] <= 100.0
+    # 20 training steps on 2 demonstrations solve no episode (measured: 0 of 2); a success here would be one the
+    # env granted without the cube in the closed drawer. Reward is 1 on the success step only.
+    metrics = info["per_task"][0]["metrics"]
+    assert metrics["successes"] == [False, False] and metrics["sum_rewards"] == [0.0, 0.0]
+    assert info["overall"]["pc_success"] == 0.0
     assert len(list((out / "videos").rglob("*.mp4"))) == 2
 
 

@@ -90,11 +90,14 @@ def test_lerobot_eval_runs_a_trained_policy_on_the_env(tmp_path, intercept_datas
             "--env.task=easy", "--env.image_size=32", "--env.episode_length=80", "--env.protocol=non_paused",
             "--env.latency_source=measured", f"--env.held_log_path={log}", "--eval.n_episodes=2",
             "--eval.batch_size=2", f"--output_dir={out}")
-    overall = json.loads((out / "eval_info.json").read_text())["overall"]
-    assert overall["n_episodes"] == 2 and 0.0 <= overall["pc_success"] <= 100.0
+    info = json.loads((out / "eval_info.json").read_text())
+    overall = info["overall"]
+    # Two training steps solve no episode (measured: 0 of 2); lerobot's count and the env's own log agree.
+    assert overall["n_episodes"] == 2 and overall["pc_success"] == 0.0
+    assert info["per_task"][0]["metrics"]["successes"] == [False, False]
     assert len(list((out / "videos").rglob("*.mp4"))) == 2
     records = [json.loads(line) for line in log.read_text().splitlines()]
     assert sorted(r["seed"] for r in records) == [1000, 1001]  # one record per episode, from two workers
     for record in records:
-        assert record["end"] in ("terminated", "truncated")
-        assert np.sum(record["held"]) + len(record["held"]) >= 80 or record["end"] == "terminated"
+        assert record["end"] == "truncated"  # the env terminates an episode on success only
+        assert np.sum(record["held"]) + len(record["held"]) >= 80  # truncated: the 80-step budget is used up

@@ -1,6 +1,5 @@
 """The scripted oracle solves every tier under paused physics (the collector's premise)."""
 
-import numpy as np
 import pytest
 
 import gym_intercept
@@ -9,11 +8,13 @@ from gym_intercept.oracle import InterceptOracle, run_episode
 
 
 @pytest.mark.parametrize("task", sorted(gym_intercept.TIERS))
-def test_oracle_succeeds_on_ten_seeds(task):
+def test_oracle_succeeds_on_the_first_twenty_seeds(task):
+    # Measured: 20 of 20 on every tier (and 40 of 40 on seeds 0-39), in at most 202 of the 300/400 steps.
     env = InterceptEnv(task=task, pixels=False)
     oracle = InterceptOracle(env)
-    results = [run_episode(env, oracle, seed) for seed in range(10)]
-    assert np.mean([r["success"] for r in results]) >= 0.9, results
+    results = [run_episode(env, oracle, seed) for seed in range(20)]
+    failed = [(seed, r) for seed, r in enumerate(results) if not r["success"]]
+    assert not failed, failed
     assert max(r["steps"] for r in results) < env.episode_steps
 
 
