@@ -9,6 +9,7 @@ pytest.importorskip("transformers", reason="the `hf` extra (pip install '.[hf]')
 
 from lerobot.configs.types import FeatureType, PolicyFeature  # noqa: E402
 
+from conftest import assert_same_state_dict, perturb_weights  # noqa: E402
 from lerobot_policy_tidal import TidalConfig, TidalPolicy  # noqa: E402
 from helpers import save_tiny_model  # noqa: E402
 
@@ -115,7 +116,9 @@ def test_checkpoint_is_self_contained_and_reloads_without_backbone_path(tiny, tm
         "TidalPolicy.from_pretrained must build the policy with config.backbone_checkpoint set (weights from the checkpoint)"
     )
     backbone_dir = shutil.copytree(tiny["vlm"], tmp_path / "backbone")
-    policy = make_policy(backbone_dir).eval()
+    # Perturbed: the zero-initialised action head of a fresh policy gives the same actions for any weights, and
+    # perturbed frozen backbone weights differ from backbone_path's, so they can only come from the checkpoint.
+    policy = perturb_weights(make_policy(backbone_dir), seed=0).eval()
     policy.save_pretrained(tmp_path / "ckpt")
     assets = {p.name for p in (tmp_path / "ckpt" / "backbone").iterdir()}
     assert {"config.json", "tokenizer.json", "tokenizer_config.json", "preprocessor_config.json"} <= assets
@@ -123,20 +126,26 @@ def test_checkpoint_is_self_contained_and_reloads_without_backbone_path(tiny, tm
     shutil.rmtree(backbone_dir)  # the training machine's model dir is gone
     loaded = TidalPolicy.from_pretrained(tmp_path / "ckpt")
     assert loaded.backbone.source == str(tmp_path / "ckpt" / "backbone")
+    assert_same_state_dict(policy, loaded)
     assert torch.equal(actions(policy), actions(loaded))
+    other = perturb_weights(TidalPolicy.from_pretrained(tmp_path / "ckpt"), seed=1)
+    assert (actions(other) - actions(loaded)).abs().max() > 0.05  # other weights, the same noise: other actions
 
 
 def test_checkpoint_without_backbone_assets_falls_back_to_backbone_path_config(tiny, tmp_path):
     import shutil
 
     backbone_dir = shutil.copytree(tiny["vlm"], tmp_path / "backbone")
-    policy = make_policy(backbone_dir).eval()
+    policy = perturb_weights(make_policy(backbone_dir), seed=0).eval()
     policy.save_pretrained(tmp_path / "ckpt")
     shutil.rmtree(tmp_path / "ckpt" / "backbone")  # e.g. a checkpoint written before backbone/ existed
     (backbone_dir / "model.safetensors").unlink()  # only config/tokenizer/processor are needed from there
     loaded = TidalPolicy.from_pretrained(tmp_path / "ckpt")
     assert loaded.backbone.source == str(backbone_dir)
+    assert_same_state_dict(policy, loaded)
     assert torch.equal(actions(policy), actions(loaded))
+    other = perturb_weights(TidalPolicy.from_pretrained(tmp_path / "ckpt"), seed=1)
+    assert (actions(other) - actions(loaded)).abs().max() > 0.05
 
 
 def test_bad_backbone_path_fails_at_construction_naming_the_path(tmp_path):
@@ -194,24 +203,38 @@ def test_lerobot_train_one_step_push_and_load_from_the_hub_without_backbone_path
         shutil.rmtree(backbone_dir)
         result = tmp_path / "actions.pt"
         script = textwrap.dedent(f"""
+            import sys
             import torch
+            from safetensors.torch import load_file
             from lerobot_policy_tidal import TidalPolicy
+
+            sys.path.insert(0, "{os.path.dirname(os.path.abspath(__file__))}")
+            from conftest import perturb_weights
+
             obs = {{"observation.image": torch.rand(1, 3, 32, 32), "observation.state": torch.zeros(1, 2),
                     "task": ["follow the point"]}}
-            runs = {{}}
-            for name, source in (("local", "{ckpt}"), ("hub", "{repo}")):
+            saved = load_file("{ckpt}/model.safetensors")
+            runs, same_weights = {{}}, {{}}
+            for name, source in (("local", "{ckpt}"), ("hub", "{repo}"), ("perturbed", "{repo}")):
                 policy = TidalPolicy.from_pretrained(source)
                 assert policy.backbone.kind == "vlm", policy.backbone.kind
+                state = policy.state_dict()
+                same_weights[name] = sorted(state) == sorted(saved) and all(torch.equal(state[k], saved[k])
+                                                                            for k in saved)
+                if name == "perturbed":  # one training step leaves the head near zero: other weights must act otherwise
+                    perturb_weights(policy, seed=0)
                 torch.manual_seed(3)
                 policy.reset()
                 runs[name] = torch.stack([policy.select_action(obs) for _ in range(8)])
-            torch.save(runs, "{result}")
+            torch.save((runs, same_weights), "{result}")
         """)
         load = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=300)
         assert load.returncode == 0, load.stderr[-8000:]
-    runs = torch.load(result)
+    runs, same_weights = torch.load(result)
+    assert same_weights == {"local": True, "hub": True, "perturbed": True}  # the backbone's included
     assert runs["hub"].shape == (8, 1, 2) and torch.isfinite(runs["hub"]).all()
     assert torch.equal(runs["local"], runs["hub"])
+    assert (runs["perturbed"] - runs["hub"]).abs().max() > 0.05
 
 
 def test_backbone_path_as_a_hub_repo_id(tiny, tmp_path):

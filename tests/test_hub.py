@@ -172,27 +172,39 @@ def test_load_from_the_hub_gives_bit_identical_actions_to_the_local_checkpoint(h
     _, checkpoint = pushed
     result = tmp_path / "actions.pt"
     script = textwrap.dedent(f"""
+        import sys
         import torch
+        from safetensors.torch import load_file
         import lerobot_policy_tidal  # registers `tidal`, as lerobot's plugin discovery would
         from lerobot.policies.factory import make_pre_post_processors
         from lerobot_policy_tidal import TidalPolicy
 
+        sys.path.insert(0, "{os.path.dirname(os.path.abspath(__file__))}")
+        from conftest import perturb_weights
+
         torch.manual_seed(0)
         raw = [{{"observation.image": torch.rand(3, 32, 32), "observation.state": torch.randn(7),
                  "task": "put the cube in the drawer"}} for _ in range(24)]
-        runs = {{}}
-        for name, source in (("local", "{checkpoint}"), ("hub", "{REPO_ID}")):
+        saved = load_file("{checkpoint}/model.safetensors")
+        runs, same_weights = {{}}, {{}}
+        for name, source in (("local", "{checkpoint}"), ("hub", "{REPO_ID}"), ("perturbed", "{REPO_ID}")):
             policy = TidalPolicy.from_pretrained(source)
+            state = policy.state_dict()
+            same_weights[name] = sorted(state) == sorted(saved) and all(torch.equal(state[k], saved[k]) for k in saved)
+            if name == "perturbed":  # 2 training steps leave the head near zero: other weights must act otherwise
+                perturb_weights(policy, seed=0)
             pre, post = make_pre_post_processors(policy.config, pretrained_path=source)
             policy.reset()
             torch.manual_seed(1)
             runs[name] = torch.stack([post(policy.select_action(pre(obs))) for obs in raw])
-        torch.save(runs, "{result}")
+        torch.save((runs, same_weights), "{result}")
     """)
     run([sys.executable, "-c", script], hub_env, timeout=300)
-    runs = torch.load(result)
+    runs, same_weights = torch.load(result)
+    assert same_weights == {"local": True, "hub": True, "perturbed": True}  # loaded: the pushed weights, exactly
     assert runs["hub"].shape == (24, 1, 4)
     assert torch.equal(runs["local"], runs["hub"])
+    assert (runs["perturbed"] - runs["hub"]).abs().max() > 0.05  # the same noise, other weights: other actions
     downloaded = {path.rsplit("/", 1)[-1] for method, path in hub.requests
                   if method == "GET" and path.startswith(f"/{REPO_ID}/resolve/")}
     assert {"config.json", "model.safetensors", "policy_preprocessor.json", "policy_postprocessor.json",

@@ -9,6 +9,7 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetad
 from lerobot.utils.feature_utils import dataset_to_policy_features
 from lerobot.configs.types import FeatureType, PolicyFeature
 
+from conftest import assert_same_state_dict, perturb_weights
 from lerobot_policy_tidal import TidalConfig, TidalPolicy, make_tidal_pre_post_processors
 
 
@@ -112,16 +113,20 @@ def test_one_euler_step_from_noise_lands_on_an_overfit_chunk():
 @pytest.mark.parametrize("schedule", ["tidal", "open_loop", "replan"])
 def test_checkpoint_round_trip_gives_identical_actions(tmp_path, synthetic_dataset, schedule):
     _, policy, dataset, pre, _ = make_policy_and_data(synthetic_dataset, schedule=schedule)
+    perturb_weights(policy, seed=0)  # fresh, the zero-initialised head gives the same actions for any weights
     policy.save_pretrained(tmp_path / "ckpt")
     loaded = TidalPolicy.from_pretrained(tmp_path / "ckpt")
+    assert_same_state_dict(policy, loaded)
+    other = perturb_weights(TidalPolicy.from_pretrained(tmp_path / "ckpt"), seed=1)
     policy.eval()
     obs = {"observation.image": torch.rand(2, 3, 32, 32), "observation.state": torch.randn(2, 2), "task": ["a", "b"]}
     runs = []
-    for p in (policy, loaded):
+    for p in (policy, loaded, other):
         torch.manual_seed(123)
         p.reset()
         runs.append(torch.stack([p.select_action(obs) for _ in range(20)]))
     assert torch.equal(runs[0], runs[1])
+    assert (runs[0] - runs[2]).abs().max() > 0.05  # the same noise, other weights: other actions
     assert loaded.call_counts.steps == 20
 
 
