@@ -181,9 +181,34 @@ class TidalPolicy(PreTrainedPolicy):
         return keys
 
     @torch.no_grad()
-    def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
-        """One full inference on single-step observations: backbone + `flow_steps` Euler steps. (B, H, A)"""
-        return self.generate_chunk(self.encode_intent(batch), batch, self.config.flow_steps)
+    def predict_action_chunk(self, batch: dict[str, Tensor], *, continue_schedule: bool = False, **kwargs) -> Tensor:
+        """The chunk for single-step observations. (B, H, A)
+
+        Default: one full inference (backbone + `flow_steps` Euler steps), no state kept.
+        `continue_schedule=True`, for callers that request one chunk per observation (LeRobot's async policy
+        server, see docs/async_inference.md): the call is the schedule's next micro cycle and counts as N =
+        n_action_steps control steps. The backbone runs, synchronously, only when no intent is cached (after
+        `reset()`) or a macro boundary is due (`tidal`: every intent_refresh_steps / N calls; `replan` and
+        `open_loop`: every call); then `flow_steps` head evaluations on this observation and the cached intent.
+        φ_motion's previous frame is the previous call's. `call_counts` counts these calls too, and the next
+        `select_action` samples a new chunk.
+        """
+        cfg = self.config
+        if not continue_schedule:
+            return self.generate_chunk(self.encode_intent(batch), batch, cfg.flow_steps)
+        sched = self._scheduler
+        if self.motion is not None:
+            batch = {**batch, MOTION_PREV_FRAME: self._micro_cam.swap(batch[cfg.motion_camera_key])}
+        step = sched.counts.steps
+        if sched.intent is None or cfg.schedule != "tidal" or step % cfg.refresh_steps == 0:
+            sched.intent, sched.intent_step = self.encode_intent(batch), step
+            sched.counts.backbone_calls += 1
+        chunk = self.generate_chunk(sched.intent, batch, cfg.flow_steps)
+        sched.counts.head_evals += cfg.flow_steps
+        sched.counts.chunks += 1
+        sched.counts.steps += cfg.n_action_steps
+        sched.queue.clear()
+        return chunk
 
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
         """Algorithm 1: the scheduler decides between backbone, head and queue (both run without grad). (B, A)"""
