@@ -17,7 +17,7 @@ import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
 
 from lerobot_policy_tidal import TidalConfig, TidalPolicy
-from test_sim_robot import BIN, _run
+from helpers.cli import train_tiny_checkpoint
 
 
 # Each process imports torch, lerobot and the plugin first: 35-60 s on a loaded 2-core machine, once over 240 s.
@@ -28,17 +28,8 @@ STOP_S = 30
 
 @pytest.fixture(scope="module")
 def tiny_checkpoint(tmp_path_factory) -> Path:
-    """test_sim_robot's tiny checkpoint (5 lerobot-train steps, motion_source=none, two oracle episodes at 32 px),
-    with timeouts for a heavily loaded machine, where collecting alone took over 240 s."""
-    root = tmp_path_factory.mktemp("policy_server")
-    _run(sys.executable, "-m", "gym_intercept.collect", "--task", "easy", "--episodes", "2",
-         "--root", root / "data", "--image-size", "32", "--no-video", timeout=900)
-    _run(BIN / "lerobot-train", "--policy.type=tidal", "--policy.backbone_dim=32", "--policy.backbone_layers=1",
-         "--policy.dim_model=32", "--policy.n_head_layers=1", "--policy.dim_feedforward=64",
-         "--policy.motion_source=none", "--dataset.repo_id=local/x", f"--dataset.root={root / 'data'}",
-         "--steps=5", "--batch_size=4", "--num_workers=0", "--policy.push_to_hub=false", "--wandb.enable=false",
-         "--policy.device=cpu", f"--output_dir={root / 'train'}", timeout=900)
-    return root / "train" / "checkpoints" / "last" / "pretrained_model"
+    """The deployable tiny checkpoint, with timeouts for a heavily loaded machine (collecting alone took over 240 s)."""
+    return train_tiny_checkpoint(tmp_path_factory.mktemp("policy_server"), collect_timeout=900, train_timeout=900)
 
 
 def _policy(schedule: str = "tidal") -> TidalPolicy:

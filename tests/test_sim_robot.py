@@ -4,9 +4,6 @@ resets, the episode log) and driven by a real `lerobot-rollout` with a checkpoin
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -15,8 +12,9 @@ import pytest
 
 from gym_intercept.sim_robot import ACTION_KEYS, ENV_STATE_KEYS, STATE_KEYS, InterceptSim, InterceptSimConfig
 from gym_intercept.tiers import TIERS
+from helpers.cli import BIN, train_tiny_checkpoint
+from helpers.cli import run as _run
 
-BIN = Path(sys.executable).parent
 DT = 0.02
 RECORD_FIELDS = {"episode", "seed", "tier", "success", "end", "duration_s", "sim_steps", "commands", "ticks_missed"}
 
@@ -141,27 +139,7 @@ def test_deployment_md_lists_every_robot_config_field_with_its_default():
 
 @pytest.fixture(scope="module")
 def tiny_checkpoint(tmp_path_factory) -> Path:
-    """A real 5-step `lerobot-train` of a tiny TIDAL on two collected oracle episodes at 32 px.
-
-    motion_source=none: lerobot-rollout passes a policy only `observation.state` and the camera frames,
-    so a checkpoint that reads the privileged cube state cannot be deployed with it.
-    """
-    root = tmp_path_factory.mktemp("sim_robot")
-    _run(sys.executable, "-m", "gym_intercept.collect", "--task", "easy", "--episodes", "2",
-         "--root", root / "data", "--image-size", "32", "--no-video", timeout=240)
-    _run(BIN / "lerobot-train", "--policy.type=tidal", "--policy.backbone_dim=32", "--policy.backbone_layers=1",
-         "--policy.dim_model=32", "--policy.n_head_layers=1", "--policy.dim_feedforward=64",
-         "--policy.motion_source=none", "--dataset.repo_id=local/x", f"--dataset.root={root / 'data'}",
-         "--steps=5", "--batch_size=4", "--num_workers=0", "--policy.push_to_hub=false", "--wandb.enable=false",
-         "--policy.device=cpu", f"--output_dir={root / 'train'}", timeout=300)
-    return root / "train" / "checkpoints" / "last" / "pretrained_model"
-
-
-def _run(*cmd, timeout: float) -> subprocess.CompletedProcess:
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", "MUJOCO_GL": "egl"}
-    proc = subprocess.run([str(c) for c in cmd], capture_output=True, text=True, timeout=timeout, env=env)
-    assert proc.returncode == 0, f"{cmd[0]} exited {proc.returncode}\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}"
-    return proc
+    return train_tiny_checkpoint(tmp_path_factory.mktemp("sim_robot"), collect_timeout=240, train_timeout=300)
 
 
 def test_lerobot_rollout_drives_the_robot(tiny_checkpoint, tmp_path):
