@@ -73,7 +73,7 @@ def collect_results(preset_name: str, preset: Preset, out: Path, device: str, sp
         cells.append({**asdict(cell), "name": cell.name, "seeds": seeds})
     motion_report = motion_weights(out).with_suffix(".json")
     times = out / "stage_times.json"
-    return {
+    return _relative_to_run({
         "preset": preset_name,
         "split": split,
         "preset_config": asdict(preset),
@@ -89,7 +89,18 @@ def collect_results(preset_name: str, preset: Preset, out: Path, device: str, sp
         "train_loss": {f"{r}-seed{s}": _last_loss(out / "logs" / f"train_{r}-seed{s}.log")
                        for r, s in train_jobs(preset)},
         "cells": cells,
-    }
+    }, out)
+
+
+def _relative_to_run(value, out: Path):
+    """`value` with the run directory written as `<out>`, so results.json names no path of the machine it ran on."""
+    if isinstance(value, str):
+        return value.replace(str(out), "<out>")
+    if isinstance(value, dict):
+        return {key: _relative_to_run(item, out) for key, item in value.items()}
+    if isinstance(value, list):
+        return [_relative_to_run(item, out) for item in value]
+    return value
 
 
 def _last_loss(log: Path) -> float | None:
