@@ -153,7 +153,11 @@ def test_lerobot_rollout_drives_the_robot(tiny_checkpoint, tmp_path):
         timeout=240,
     )
     records = [json.loads(line) for line in log.read_text().splitlines()]
-    assert [r["end"] for r in records[:2]] == ["budget", "budget"] and records[-1]["end"] == "interrupted", records
+    # The physics runs on the wall clock, so where the 3 s stop falls in an episode varies: every episode
+    # before the last ran out its 50-tick budget; the last did too or was cut short (`interrupted`).
+    *complete, last = records
+    assert len(complete) >= 2 and all(r["end"] == "budget" and r["sim_steps"] == 50 for r in complete), records
+    assert (last["end"], last["sim_steps"] == 50) in {("budget", True), ("interrupted", False)}, records
     assert sum(r["commands"] for r in records) > 0, records  # the policy's actions reached the robot
     output = proc.stdout + proc.stderr
     assert "intercept_sim episode 0 (easy, seed 0): budget after 50 ticks" in output
