@@ -20,6 +20,7 @@ FLOW_TIME_SAMPLINGS = ("beta", "uniform")
 BACKBONES = ("conv_transformer", "transformers")
 MOTION_SOURCES = ("none", "predicted", "privileged")
 MOTION_REPRESENTATIONS = ("embedding", "decoded")
+MOTION_INPUTS = ("difference", "difference_and_frame")
 
 
 @PreTrainedConfig.register_subclass("tidal")
@@ -62,7 +63,7 @@ class TidalConfig(PreTrainedConfig):
     horizon_tail_weight: float = 1.0  # loss weight w_i for i >= N
 
     # Intent backbone (images + task text -> intent tokens).
-    backbone: str = "conv_transformer"  # conv_transformer (trains from scratch) | transformers (issue #6)
+    backbone: str = "conv_transformer"  # conv_transformer (trains from scratch) | transformers (docs/backbones.md)
     backbone_dim: int = 128
     backbone_layers: int = 3
     backbone_heads: int = 4
@@ -88,6 +89,9 @@ class TidalConfig(PreTrainedConfig):
     # and velocity (its pretraining head), in the privileged cue's units and normalisation.
     motion_representation: str = "embedding"
     motion_image_size: int = 64  # T(I): frames are resized to this before differencing
+    # `predicted` only: φ_motion sees ΔI (difference, the paper) or ΔI and the current frame, which also places
+    # a target that does not move (ΔI = 0 there). Must match the pretrained weights.
+    motion_input: str = "difference"
     motion_camera: str | None = None  # camera for the frame differences; None means the first one
     motion_pretrained_path: str | None = None  # φ_motion weights from `python -m lerobot_policy_tidal.cli.pretrain_motion`
     motion_trainable: bool | None = None  # train φ_motion through the flow loss; None: only without pretrained weights
@@ -136,6 +140,7 @@ class TidalConfig(PreTrainedConfig):
         )
         _require_choice(self.motion_source, "motion_source", MOTION_SOURCES)
         _require_choice(self.motion_representation, "motion_representation", MOTION_REPRESENTATIONS)
+        _require_choice(self.motion_input, "motion_input", MOTION_INPUTS)
         _require(self.deployment_fps > 0, "deployment_fps", f"must be > 0, got {self.deployment_fps}")
         if self.deployment_latency is not None:
             try:

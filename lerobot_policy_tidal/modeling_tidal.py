@@ -82,7 +82,8 @@ class TidalPolicy(PreTrainedPolicy):
     def _make_motion_predictor(config: TidalConfig) -> MotionPredictor | None:
         if config.motion_source != "predicted":
             return None
-        motion = MotionPredictor(config.motion_dim, config.motion_image_size, len(config.privileged_motion_indices))
+        motion = MotionPredictor(config.motion_dim, config.motion_image_size, len(config.privileged_motion_indices),
+                                 with_frame=config.motion_input == "difference_and_frame")
         if config.motion_pretrained_path:
             load_motion_weights(motion, config.motion_pretrained_path)
         motion.requires_grad_(config.train_motion)

@@ -1,7 +1,8 @@
 """Differential motion predictor and contact-gated state fusion (paper §III-C, Eq. 5).
 
 φ_motion is a small CNN on ΔI_t = T(I_t) - T(I_{t-N}) (T: resize + normalise) giving m_t ∈ R^d,
-pretrained to predict the target's future position and velocity. The fused micro-loop state is
+pretrained to predict the target's future position and velocity. With `with_frame` it also sees T(I_t):
+a frame difference is 0 wherever nothing moves, so on its own it cannot place a target at rest. The fused micro-loop state is
 s~ = concat(s_prop, (1 - c) m). `MicroCamBuffer` is Algorithm 1's single-frame micro-cam buffer.
 Pretrain φ_motion with `python -m lerobot_policy_tidal.cli.pretrain_motion`.
 """
@@ -19,18 +20,21 @@ from torch import Tensor, nn
 class MotionPredictor(nn.Module):
     """φ_motion: (previous frame, current frame) in [0, 1], (B, C, H, W) each -> m (B, motion_dim).
 
-    `pretrain_head` maps m to the normalised target labels; it is only used by the pretraining loss.
+    Input ΔI (3 channels), or with `with_frame` ΔI and T(I_t) (6 channels). `pretrain_head` maps m to the
+    normalised target labels (the pretraining loss; the `decoded` motion representation feeds its output).
     """
 
-    def __init__(self, motion_dim: int = 64, image_size: int = 64, label_dim: int = 6):
+    def __init__(self, motion_dim: int = 64, image_size: int = 64, label_dim: int = 6, with_frame: bool = False):
         super().__init__()
         self.image_size = image_size
+        self.with_frame = with_frame
 
         def block(cin: int, cout: int) -> list[nn.Module]:
             return [nn.Conv2d(cin, cout, 3, stride=2, padding=1), nn.GroupNorm(4, cout), nn.SiLU()]
 
         # Flatten rather than pool: where the target is in the frame is half of what m must encode.
-        self.cnn = nn.Sequential(*block(3, 16), *block(16, 32), *block(32, 32), *block(32, 32), nn.Flatten())
+        self.cnn = nn.Sequential(*block(6 if with_frame else 3, 16), *block(16, 32), *block(32, 32), *block(32, 32),
+                                 nn.Flatten())
         self.proj = nn.Linear(32 * (image_size // 16) ** 2, motion_dim)
         self.pretrain_head = nn.Linear(motion_dim, label_dim)
 
@@ -41,8 +45,9 @@ class MotionPredictor(nn.Module):
         return frame * 2.0 - 1.0
 
     def forward(self, prev: Tensor, curr: Tensor) -> Tensor:
-        delta = self.transform(curr) - self.transform(prev)  # ΔI_t, exactly 0 for identical frames
-        return self.proj(self.cnn(delta))
+        now = self.transform(curr)
+        delta = now - self.transform(prev)  # ΔI_t, exactly 0 for identical frames
+        return self.proj(self.cnn(torch.cat([delta, now], dim=1) if self.with_frame else delta))
 
     def pretrain_loss(self, prev: Tensor, curr: Tensor, labels: Tensor) -> Tensor:
         return F.mse_loss(self.pretrain_head(self(prev, curr)), labels)
@@ -96,5 +101,6 @@ def load_motion_weights(module: MotionPredictor, path: str | Path) -> None:
         module.load_state_dict(state, strict=True)
     except RuntimeError as err:
         raise RuntimeError(
-            f"{path} does not match motion_dim/motion_image_size of this config: {err}"
+            f"{path} does not match motion_dim/motion_image_size/motion_input of this config (its .json report "
+            f"beside it names the settings it was pretrained with): {err}"
         ) from err

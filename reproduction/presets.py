@@ -14,7 +14,7 @@ class Recipe:
     """One trained model: the paper recipe it follows, its motion cue and its deployment-latency matching."""
 
     flags: tuple[str, ...]
-    motion: str = "none"  # none | learned (the preset's φ_motion variant) | embedding | decoded | privileged
+    motion: str = "none"  # none | learned (the preset's φ_motion variant) | embedding (the paper's) | privileged
     matched_latency: str | None = None  # latency profile the misaligned offsets are matched to
     all_seeds: bool = True  # False: the first training seed only (rows that no claim uses)
 
@@ -45,8 +45,10 @@ class Preset:
     seeds: tuple[int, ...]  # training seeds
     eval_episodes: int  # per cell and training seed
     learned_motion: str  # embedding | decoded: what `learned` recipes feed into the motion slot
+    motion_input: str  # difference | difference_and_frame: what φ_motion of `learned` recipes sees
     motion_steps: int  # φ_motion pretraining steps
     lifespan: tuple[int, ...]  # intent_refresh_steps of the Fig. 3 sweep
+    motion_batch: int = 128  # φ_motion pretraining batch (its frames are held in memory, so steps are cheap)
     profiles: tuple[str, ...] = ("orin", "heavy")  # declared latency profiles of the non-paused cells
     image_size: int = 64
     video: bool = True  # store frames as AV1 video; False: PNG frames, decoded ~20x faster by the data loader
@@ -58,6 +60,19 @@ class Preset:
     recipes: tuple[str, ...] = field(default=tuple(RECIPES))
     extras_first_seed: bool = False  # compensation (skip) and lifespan cells on the first training seed only
 
+    def motion_of(self, recipe: str) -> tuple[str, str] | None:
+        """(motion_representation, motion_input) of a recipe with φ_motion; None for privileged or no cue.
+
+        `embedding` is the paper's cue (ΔI in, the embedding out); `learned` is the preset's variant."""
+        motion = RECIPES[recipe].motion
+        if motion == "learned":
+            return self.learned_motion, self.motion_input
+        return ("embedding", "difference") if motion == "embedding" else None
+
+    def motion_inputs(self) -> list[str]:
+        """The φ_motion inputs the preset's recipes need, one pretraining each."""
+        return sorted({m[1] for m in map(self.motion_of, self.recipes) if m is not None})
+
     def seeds_of(self, recipe: str) -> tuple[int, ...]:
         return self.seeds if RECIPES[recipe].all_seeds else self.seeds[:1]
 
@@ -65,19 +80,21 @@ class Preset:
 PRESETS = {
     # CI: every stage, table and plot, at a size that says nothing about the method.
     "tiny": Preset(tiers=("static", "easy", "hard"), episodes=3, steps=10, batch_size=8, seeds=(0,),
-                   eval_episodes=1, learned_motion="decoded", motion_steps=5, lifespan=(16, 32), image_size=32,
-                   episode_length=40, eval_workers=2,
+                   eval_episodes=1, learned_motion="decoded", motion_input="difference_and_frame", motion_steps=5,
+                   motion_batch=16, lifespan=(16, 32), image_size=32, episode_length=40, eval_workers=2,
                    recipes=("tidal", "baseline_motion", "tidal_privileged", "tidal_matched_orin")),
     # CPU, 2 cores (docs/results/quick/tables.md has the measured wall time): 32 px frames, a 0.4 M parameter
     # model and 1,500 steps of 24 samples; lerobot's per-sample data loading bounds training here (~7 min a
-    # model), so quick trains the models its claims and the latency-matching rows need, and runs the
-    # compensation and lifespan cells on the first training seed.
+    # model), so quick trains the models its claims, the latency-matched rows at `orin` and the two cue rows
+    # need, and runs the compensation and lifespan cells on the first training seed.
     "quick": Preset(tiers=("static", "easy", "hard"), episodes=300, steps=1500, batch_size=24, seeds=(0, 1, 2),
-                    eval_episodes=34, learned_motion="decoded", motion_steps=1000, lifespan=(16, 32, 48),
-                    image_size=32, video=False, model=QUICK_MODEL, num_workers=2, eval_workers=2,
-                    recipes=("tidal", "baseline_motion", "tidal_matched_orin"), extras_first_seed=True),
+                    eval_episodes=34, learned_motion="decoded", motion_input="difference_and_frame",
+                    motion_steps=6000, lifespan=(16, 32, 48), image_size=32, video=False, model=QUICK_MODEL,
+                    num_workers=2, eval_workers=2,
+                    recipes=("tidal", "baseline_motion", "tidal_matched_orin", "tidal_privileged", "tidal_embedding"),
+                    extras_first_seed=True),
     # GPU machine: paper-sized data.
     "full": Preset(tiers=("static", "easy", "hard"), episodes=6000, steps=60_000, batch_size=64, seeds=(0, 1, 2),
-                   eval_episodes=100, learned_motion="decoded", motion_steps=20_000,
+                   eval_episodes=100, learned_motion="decoded", motion_input="difference_and_frame", motion_steps=20_000,
                    lifespan=(16, 20, 24, 28, 32, 36, 40, 44, 48), eval_batch=8),
 }

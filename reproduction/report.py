@@ -71,7 +71,7 @@ def collect_results(preset_name: str, preset: Preset, out: Path, device: str, sp
                 record["held_log"] = [json.loads(line) for line in log.read_text().splitlines()] if log.exists() else []
             seeds.append(record)
         cells.append({**asdict(cell), "name": cell.name, "seeds": seeds})
-    motion_report = motion_weights(out).with_suffix(".json")
+    motion_reports = {i: motion_weights(out, i).with_suffix(".json") for i in preset.motion_inputs()}
     times = out / "stage_times.json"
     return _relative_to_run({
         "preset": preset_name,
@@ -82,7 +82,7 @@ def collect_results(preset_name: str, preset: Preset, out: Path, device: str, sp
                     "python": platform.python_version(), **_versions()},
         "stage_times": json.loads(times.read_text()) if times.exists() else [],
         "declared_profiles": {p: LATENCY_PROFILES[p] for p in preset.profiles},
-        "motion_pretraining": json.loads(motion_report.read_text()) if motion_report.exists() else None,
+        "motion_pretraining": {i: json.loads(p.read_text()) for i, p in motion_reports.items() if p.exists()},
         "latency_table": (out / "latency.md").read_text() if (out / "latency.md").exists() else None,
         "train_argv": {f"{r}-seed{s}": train_argv(preset, out, r, s, device) for r, s in train_jobs(preset)
                        if checkpoint(out, r, s).exists()},
@@ -232,18 +232,23 @@ def render(results: dict, dest: Path) -> None:
           f"with one seed's successes ran the first training seed only); {preset['eval_episodes']} {split} episodes "
           "per cell and seed, the same "
           "episode seeds in every cell. Learned motion cue: φ_motion's "
-          f"**{preset['learned_motion']}** output. Each cell: mean over training seeds of the per-seed success rate, "
+          f"**{preset['learned_motion']}** output, from **{preset['motion_input'].replace('_', ' ')}**. Each cell: mean over training seeds of the per-seed success rate, "
           "its 95 % two-level bootstrap interval (training seeds, then episodes within a seed), the episodes "
           "behind it and each seed's successes.", ""]
     md += _table_one(results)
 
     motion = results["motion_pretraining"]
     if motion:
+        inputs = {"difference": "ΔI (the paper's input)", "difference_and_frame": "ΔI and the current frame"}
+        any_report = next(iter(motion.values()))
         md += ["## φ_motion pretraining (held-out episodes of the training data)", "",
-               "| predictor | held-out MSE (normalised labels) |", "|---|---|",
-               f"| φ_motion | {motion['motion_predictor']:.3f} |", f"| zero motion (label mean) | {motion['zero_motion']:.3f} |",
-               f"| constant velocity from the true state (privileged reference) | {motion['constant_velocity']:.3f} |",
-               "", f"{motion['val_frames']} frames of {motion['val_episodes']} held-out episodes; {motion['steps']} steps.", ""]
+               "| predictor | held-out MSE (normalised labels) |", "|---|---|"]
+        md += [f"| φ_motion, {inputs[i]} | {report['motion_predictor']:.3f} |" for i, report in motion.items()]
+        md += [f"| zero motion (label mean) | {any_report['zero_motion']:.3f} |",
+               f"| constant velocity from the true state (privileged reference) | {any_report['constant_velocity']:.3f} |",
+               "", f"Labels: the target's position and velocity {any_report['args']['horizon']} steps ahead. "
+               f"{any_report['val_frames']} frames of {any_report['val_episodes']} held-out episodes; "
+               f"{any_report['steps']} steps of {any_report['args']['batch_size']}.", ""]
 
     columns = [("static", "paused", None), ("easy", "paused", None), ("hard", "paused", None)]
     columns += [(tier, "non_paused", profile) for profile in preset["profiles"] for tier in MOVING_TIERS]

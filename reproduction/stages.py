@@ -61,18 +61,18 @@ def collect(preset: Preset, out: Path) -> None:
         out / "logs" / "collect.log")
 
 
-def motion_weights(out: Path) -> Path:
-    return out / "motion" / f"{DATASET}.safetensors"
+def motion_weights(out: Path, motion_input: str) -> Path:
+    return out / "motion" / f"{DATASET}-{motion_input}.safetensors"
 
 
 def pretrain_motion(preset: Preset, out: Path) -> None:
-    if not any(RECIPES[r].motion != "privileged" and RECIPES[r].motion != "none" for r in preset.recipes):
-        return
-    if not motion_weights(out).exists():
-        run([sys.executable, "-m", "lerobot_policy_tidal.cli.pretrain_motion", "--dataset-root", str(dataset_root(out)),
-             "--out", str(motion_weights(out)), "--steps", str(preset.motion_steps),
-             "--image-size", str(preset.image_size), "--num-workers", str(preset.num_workers)],
-            out / "logs" / "motion.log")
+    for motion_input in preset.motion_inputs():
+        if not motion_weights(out, motion_input).exists():
+            run([sys.executable, "-m", "lerobot_policy_tidal.cli.pretrain_motion",
+                 "--dataset-root", str(dataset_root(out)), "--out", str(motion_weights(out, motion_input)),
+                 "--input", motion_input, "--steps", str(preset.motion_steps), "--batch-size", str(preset.motion_batch),
+                 "--image-size", str(preset.image_size), "--num-workers", str(preset.num_workers)],
+                out / "logs" / f"motion-{motion_input}.log")
 
 
 def checkpoint(out: Path, recipe: str, seed: int) -> Path:
@@ -81,13 +81,14 @@ def checkpoint(out: Path, recipe: str, seed: int) -> Path:
 
 def train_argv(preset: Preset, out: Path, recipe: str, seed: int, device: str) -> list[str]:
     spec = RECIPES[recipe]
-    motion = preset.learned_motion if spec.motion == "learned" else spec.motion
     flags = []
-    if motion == "privileged":
+    if spec.motion == "privileged":
         flags.append("--policy.motion_source=privileged")
-    elif motion in ("embedding", "decoded"):
-        flags += ["--policy.motion_source=predicted", f"--policy.motion_representation={motion}",
-                  f"--policy.motion_pretrained_path={motion_weights(out)}",
+    elif (motion := preset.motion_of(recipe)) is not None:
+        representation, motion_input = motion
+        flags += ["--policy.motion_source=predicted", f"--policy.motion_representation={representation}",
+                  f"--policy.motion_input={motion_input}",
+                  f"--policy.motion_pretrained_path={motion_weights(out, motion_input)}",
                   f"--policy.motion_image_size={preset.image_size}"]
     if spec.matched_latency:
         flags += [f"--policy.deployment_latency={spec.matched_latency}", "--policy.latency_matched_training=true"]

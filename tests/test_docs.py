@@ -146,7 +146,7 @@ def test_reproduction_md_preset_table_matches_the_presets():
     assert set(table) == set(PRESETS)
     for name, preset in PRESETS.items():
         want = [preset.episodes, preset.image_size, "video" if preset.video else "PNG", preset.steps,
-                preset.batch_size, len(preset.seeds), preset.eval_episodes, f"`{preset.learned_motion}`"]
+                preset.batch_size, len(preset.seeds), preset.eval_episodes, f"`{preset.learned_motion}`, `{preset.motion_input}`"]
         got = [int(c) if c.isdigit() else c for c in table[name]]
         assert got == want, name
 

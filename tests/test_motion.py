@@ -59,6 +59,31 @@ def test_identical_frames_give_zero_difference_input():
     assert torch.count_nonzero(seen[1]) > 0
 
 
+def _still_target(x: int) -> torch.Tensor:
+    frame = torch.zeros(1, 3, IMG, IMG)
+    frame[:, 0, 10:14, x:x + 4] = 1.0  # a red square at rest
+    return frame
+
+
+def test_only_the_frame_input_places_a_target_at_rest():
+    torch.manual_seed(0)
+    left, right = _still_target(4), _still_target(20)
+    paper = MotionPredictor(motion_dim=64, image_size=IMG)
+    assert torch.equal(paper(left, left), paper(right, right))  # ΔI = 0 in both: nothing to tell them apart
+    with_frame = MotionPredictor(motion_dim=64, image_size=IMG, with_frame=True)
+    assert not torch.allclose(with_frame(left, left), with_frame(right, right))
+    assert with_frame.cnn[0].in_channels == 6 and paper.cnn[0].in_channels == 3
+
+
+def test_pretraining_pairs_are_clamped_to_their_episode():
+    from lerobot_policy_tidal.cli.pretrain_motion import _pair_indices
+
+    episode = torch.tensor([0, 0, 0, 0, 1, 1, 1])
+    previous, future = _pair_indices(episode, lag=2, horizon=1)
+    assert previous.tolist() == [0, 0, 0, 1, 4, 4, 4]
+    assert future.tolist() == [1, 2, 3, 3, 5, 6, 6]
+
+
 def test_micro_cam_buffer_swaps_and_clears():
     buf = MicroCamBuffer()
     a, b = torch.zeros(1), torch.ones(1)
@@ -139,6 +164,24 @@ def test_pretraining_beats_the_zero_motion_baseline_on_held_out_episodes(tmp_pat
     net = MotionPredictor(64, 32)
     net.load_state_dict(weights)  # the file is what TidalConfig.motion_pretrained_path loads
     assert (tmp_path / "motion.json").exists()
+
+
+def test_frame_input_weights_load_only_into_a_policy_that_declares_them(tmp_path, intercept_dataset):
+    from lerobot_policy_tidal.cli import pretrain_motion
+
+    out = tmp_path / "motion.safetensors"
+    pretrain_motion.main(["--dataset-root", str(intercept_dataset), "--out", str(out), "--steps", "5",
+                          "--batch-size", "8", "--image-size", "32", "--input", "difference_and_frame"])
+
+    def policy(motion_input):
+        return TidalPolicy(TidalConfig(
+            device="cpu", motion_source="predicted", motion_image_size=32, motion_pretrained_path=str(out),
+            motion_input=motion_input, input_features=features(),
+            output_features={"action": PolicyFeature(FeatureType.ACTION, (4,))}))
+
+    assert policy("difference_and_frame").motion.with_frame
+    with pytest.raises(RuntimeError, match="does not match motion_dim/motion_image_size/motion_input"):
+        policy("difference")
 
 
 def test_pretraining_refuses_a_training_split_smaller_than_one_batch(tmp_path):

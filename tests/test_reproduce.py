@@ -50,7 +50,9 @@ def test_every_cell_table_and_artifact_of_the_tiny_run(tiny_run):
             if cell["protocol"] == "non_paused":  # every non-paused cell keeps its held steps
                 assert s["held_log"] and all(len(ep["held"]) >= 1 for ep in s["held_log"])
     assert set(results["train_argv"]) == {f"{r}-seed0" for r in preset.recipes}
-    assert results["motion_pretraining"]["steps"] == preset.motion_steps
+    assert set(results["motion_pretraining"]) == {"difference_and_frame"}  # tiny trains no embedding recipe
+    assert results["motion_pretraining"]["difference_and_frame"]["steps"] == preset.motion_steps
+    assert "--policy.motion_input=difference_and_frame" in results["train_argv"]["tidal-seed0"]
     assert {"cpu", "cores", "torch", "lerobot", "mujoco"} <= set(results["machine"])
     assert {t["stage"] for t in results["stage_times"]} == {"collect", "motion", "train", "eval", "latency"}
     tables = (publish / "tables.md").read_text()

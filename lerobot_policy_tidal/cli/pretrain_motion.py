@@ -18,18 +18,38 @@ import torch.nn.functional as F  # noqa: N812
 from lerobot_policy_tidal.motion import MotionPredictor
 
 
-def _motion_dataset(root: Path, camera: str, lag: int, horizon: int, episodes: list[int] | None):
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+def _load_frames(root: Path, camera: str, episodes: list[int], num_workers: int) -> dict[str, torch.Tensor]:
+    """Every frame of `episodes` decoded once, as uint8 (N, C, H, W), with its env state and episode index.
 
-    meta = LeRobotDatasetMetadata("local/motion", root=root)
-    if "observation.environment_state" not in meta.features:
-        raise ValueError(
-            f"{root} has no `observation.environment_state`: motion pretraining needs the privileged target "
-            "position/velocity labels that `python -m gym_intercept.collect` records."
-        )
-    fps = meta.fps
-    delta = {camera: [-lag / fps, 0.0], "observation.environment_state": [0.0, horizon / fps]}
-    return meta, LeRobotDataset("local/motion", root=root, delta_timestamps=delta, episodes=episodes)
+    φ_motion's steps cost far less than LeRobotDataset's per-sample decoding (two frames and two labels per
+    sample, through delta_timestamps), so the frames are decoded once into memory and pairs are indexed there.
+    """
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from tqdm import tqdm
+
+    dataset = LeRobotDataset("local/motion", root=root, episodes=episodes)
+    frames, env, episode = [], [], []
+    loader = torch.utils.data.DataLoader(dataset, batch_size=256, num_workers=num_workers)
+    for batch in tqdm(loader, desc=f"decode {len(dataset)} frames"):
+        image = batch[camera]  # float in [0, 1] (PNG or video frames alike): k / 255 exactly
+        frames.append((image * 255).round().to(torch.uint8) if image.is_floating_point() else image)
+        env.append(batch["observation.environment_state"].float())
+        episode.append(batch["episode_index"])
+    return {"frames": torch.cat(frames), "env": torch.cat(env), "episode": torch.cat(episode)}
+
+
+def _pair_indices(episode: torch.Tensor, lag: int, horizon: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """For every frame t: the index of frame t - lag and of frame t + horizon, clamped to t's episode.
+
+    The clamp is lerobot's padding of delta timestamps beyond an episode (its first or last frame), which
+    is also what the policy's training pairs see at an episode start.
+    """
+    _, counts = torch.unique_consecutive(episode, return_counts=True)
+    ends = torch.cumsum(counts, 0)
+    first = torch.repeat_interleave(ends - counts, counts)
+    last = torch.repeat_interleave(ends - 1, counts)
+    t = torch.arange(episode.shape[0])
+    return torch.maximum(t - lag, first), torch.minimum(t + horizon, last)
 
 
 def pretrain(args: argparse.Namespace) -> dict:
@@ -42,63 +62,70 @@ def pretrain(args: argparse.Namespace) -> dict:
     torch.manual_seed(args.seed)
     root = Path(args.dataset_root)
     meta = LeRobotDatasetMetadata("local/motion", root=root)
+    if "observation.environment_state" not in meta.features:
+        raise ValueError(
+            f"{root} has no `observation.environment_state`: motion pretraining needs the privileged target "
+            "position/velocity labels that `python -m gym_intercept.collect` records."
+        )
     n_eps = meta.total_episodes
     n_val = max(1, round(n_eps * args.val_fraction))
     if n_eps < 2:
         raise ValueError(f"{root} has {n_eps} episode(s); pretraining needs >= 2 (one is held out).")
     train_eps, val_eps = list(range(n_eps - n_val)), list(range(n_eps - n_val, n_eps))
     camera = args.camera or next(k for k, f in meta.features.items() if f["dtype"] in ("image", "video"))
-    _, train_ds = _motion_dataset(root, camera, args.lag, args.horizon, train_eps)
-    _, val_ds = _motion_dataset(root, camera, args.lag, args.horizon, val_eps)
-    # Batches are full (drop_last), so a split smaller than one batch would yield no batch at all.
-    if len(train_ds) < args.batch_size:
+    train_frames = sum(meta.episodes["length"][e] for e in train_eps)
+    if train_frames < args.batch_size:
         raise ValueError(
-            f"{root}: the training split ({len(train_eps)} of {n_eps} episodes) has {len(train_ds)} frames, "
-            f"fewer than --batch-size={args.batch_size}. Pass --batch-size <= {len(train_ds)} or collect more episodes."
+            f"{root}: the training split ({len(train_eps)} of {n_eps} episodes) has {train_frames} frames, "
+            f"fewer than --batch-size={args.batch_size}. Pass --batch-size <= {train_frames} or collect more episodes."
+        )
+    height, width, channels = meta.features[camera]["shape"]
+    needed_gb = meta.total_frames * height * width * channels / 2**30
+    if needed_gb > args.max_memory_gb:
+        raise ValueError(
+            f"{root}: its {meta.total_frames} frames of {camera} take {needed_gb:.1f} GiB as uint8, more than "
+            f"--max-memory-gb={args.max_memory_gb}; raise it (the frames are held in memory) or pretrain on fewer episodes."
         )
 
     stats = meta.stats["observation.environment_state"]
     idx = torch.tensor(args.label_indices)
     mean = torch.as_tensor(stats["mean"], dtype=torch.float32)[idx]
     std = torch.as_tensor(stats["std"], dtype=torch.float32)[idx].clamp_min(1e-6)
+    splits = {name: _load_frames(root, camera, eps, args.num_workers) for name, eps in
+              (("train", train_eps), ("val", val_eps))}
+    for split in splits.values():
+        split["previous"], split["future"] = _pair_indices(split["episode"], args.lag, args.horizon)
 
-    def unpack(batch):
-        frames = batch[camera]
-        frames = frames.float() / 255.0 if frames.dtype == torch.uint8 else frames  # video frames are uint8
-        env = batch["observation.environment_state"]  # (B, 2, E): now, now + horizon
-        return frames[:, 0], frames[:, 1], env[:, 0, idx], env[:, 1, idx]
+    def pairs(split: dict, rows: torch.Tensor):
+        """(previous frame, current frame) in [0, 1], the current and the future labels of frames `rows`."""
+        frames, env = split["frames"], split["env"][:, idx]
+        return (frames[split["previous"][rows]].float() / 255, frames[rows].float() / 255, env[rows],
+                env[split["future"][rows]])
 
-    model = MotionPredictor(args.motion_dim, args.image_size, label_dim=len(args.label_indices))
+    model = MotionPredictor(args.motion_dim, args.image_size, label_dim=len(args.label_indices),
+                            with_frame=args.input == "difference_and_frame")
     optim = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=1e-4)
-    loader = torch.utils.data.DataLoader(
-        train_ds, batch_size=args.batch_size, shuffle=True, drop_last=True, num_workers=args.num_workers
-    )
-    step = 0
-    with tqdm(total=args.steps, desc="motion pretraining") as bar:
-        while step < args.steps:
-            start = step
-            for batch in loader:
-                prev, curr, _, future = unpack(batch)
-                loss = model.pretrain_loss(prev, curr, (future - mean) / std)
-                optim.zero_grad()
-                loss.backward()
-                optim.step()
-                step += 1
-                bar.update(1)
-                bar.set_postfix(loss=f"{loss.item():.3f}")
-                if step >= args.steps:
-                    break
-            if step == start:
-                raise RuntimeError(f"a pass over the training split yielded no batch of {args.batch_size} frames")
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optim, T_max=args.steps, eta_min=args.lr * 0.05)
+    train = splits["train"]
+    with tqdm(range(args.steps), desc="motion pretraining") as bar:
+        for _ in bar:
+            prev, curr, _, future = pairs(train, torch.randint(0, train["frames"].shape[0], (args.batch_size,)))
+            loss = model.pretrain_loss(prev, curr, (future - mean) / std)
+            optim.zero_grad()
+            loss.backward()
+            optim.step()
+            schedule.step()
+            bar.set_postfix(loss=f"{loss.item():.3f}", refresh=False)
 
     # Held-out errors, all in label units normalised by the dataset std.
     model.eval()
     dt = args.horizon / meta.fps
     errors = {"motion_predictor": 0.0, "zero_motion": 0.0, "constant_velocity": 0.0}
-    count = 0
+    val = splits["val"]
+    count = val["frames"].shape[0]
     with torch.no_grad():
-        for batch in torch.utils.data.DataLoader(val_ds, batch_size=256):
-            prev, curr, now, future = unpack(batch)
+        for rows in torch.arange(count).split(1024):
+            prev, curr, now, future = pairs(val, rows)
             target = (future - mean) / std
             pred = model.pretrain_head(model(prev, curr))
             # Zero motion: no motion information, so the best constant guess (the label mean, 0 here).
@@ -110,7 +137,6 @@ def pretrain(args: argparse.Namespace) -> dict:
             cv = (cv - mean) / std
             for name, p in (("motion_predictor", pred), ("zero_motion", zero), ("constant_velocity", cv)):
                 errors[name] += F.mse_loss(p, target, reduction="sum").item() / target.shape[1]
-            count += target.shape[0]
     report = {name: err / count for name, err in errors.items()}
     report.update(val_frames=count, train_episodes=len(train_eps), val_episodes=len(val_eps), steps=args.steps)
 
@@ -132,7 +158,11 @@ def main(argv: list[str] | None = None) -> dict:
                         help="environment_state entries to predict: positions first, then velocities")
     parser.add_argument("--motion-dim", type=int, default=64)
     parser.add_argument("--image-size", type=int, default=64)
+    parser.add_argument("--input", choices=("difference", "difference_and_frame"), default="difference",
+                        help="what φ_motion sees: TidalConfig.motion_input of the policies that load the weights")
     parser.add_argument("--steps", type=int, default=2000)
+    parser.add_argument("--max-memory-gb", type=float, default=16.0,
+                        help="the dataset's frames are held in memory as uint8; refuse a dataset larger than this")
     parser.add_argument("--batch-size", type=int, default=64,
                         help="frames per step; an error if the training split has fewer frames than this")
     parser.add_argument("--lr", type=float, default=1e-3)
