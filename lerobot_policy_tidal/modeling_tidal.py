@@ -54,7 +54,8 @@ class TidalPolicy(PreTrainedPolicy):
         self.backbone = make_backbone(config, num_cameras=len(self.image_keys))
         self.intent_proj = nn.Linear(self.backbone.out_dim, config.dim_model)
         self.motion = self._make_motion_predictor(config)
-        self._micro_cam = MicroCamBuffer(config.n_action_steps)
+        self._micro_cam = MicroCamBuffer(config.n_action_steps)  # select_action: one call per control step
+        self._request_cam = MicroCamBuffer(1)  # predict_action_chunk(continue_schedule=True): N steps per call
         self.register_buffer(
             "privileged_index", torch.tensor(config.privileged_motion_indices, dtype=torch.long), persistent=False
         )
@@ -69,9 +70,10 @@ class TidalPolicy(PreTrainedPolicy):
             ),
             persistent=False,
         )
+        # Bound methods, so that copy.deepcopy(policy) gets a scheduler that runs the copy's weights.
         self._scheduler = InterleavedScheduler(
-            torch.no_grad()(self.encode_intent),
-            torch.no_grad()(self.generate_chunk),
+            self._infer_intent,
+            self._infer_chunk,
             schedule=config.schedule,
             **config.plan_kwargs,
             async_refresh=config.async_intent_refresh,
@@ -123,6 +125,14 @@ class TidalPolicy(PreTrainedPolicy):
         images = [obs[key] for key in self.image_keys]
         tasks = _task_strings(obs.get("task"), images[0].shape[0])
         return self.intent_proj(self.backbone(images, tasks))  # (B, S, D)
+
+    @torch.no_grad()
+    def _infer_intent(self, obs: dict) -> Tensor:
+        return self.encode_intent(obs)
+
+    @torch.no_grad()
+    def _infer_chunk(self, intent: Tensor, obs: dict, flow_steps: int) -> Tensor:
+        return self.generate_chunk(intent, obs, flow_steps)
 
     # Micro loop: fresh noise, `flow_steps` head evaluations on the latest state; the full chunk.
     def generate_chunk(self, intent: Tensor, obs: dict, flow_steps: int) -> Tensor:
@@ -198,8 +208,8 @@ class TidalPolicy(PreTrainedPolicy):
         if not continue_schedule:
             return self.generate_chunk(self.encode_intent(batch), batch, cfg.flow_steps)
         sched = self._scheduler
-        if self.motion is not None:
-            batch = {**batch, MOTION_PREV_FRAME: self._micro_cam.swap(batch[cfg.motion_camera_key])}
+        if self.motion is not None:  # one call is N control steps: the previous request's frame is N steps old
+            batch = {**batch, MOTION_PREV_FRAME: self._request_cam.swap(batch[cfg.motion_camera_key])}
         step = sched.counts.steps
         if sched.intent is None or cfg.schedule != "tidal" or step % cfg.refresh_steps == 0:
             sched.intent, sched.intent_step = self.encode_intent(batch), step
@@ -222,6 +232,7 @@ class TidalPolicy(PreTrainedPolicy):
     def reset(self) -> None:
         self._scheduler.reset()
         self._micro_cam.clear()
+        self._request_cam.clear()
 
     def _save_pretrained(self, save_directory, state_dict=None) -> None:
         # φ_motion's weights are part of model.safetensors: the saved config must not point at the

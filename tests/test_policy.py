@@ -130,6 +130,22 @@ def test_checkpoint_round_trip_gives_identical_actions(tmp_path, synthetic_datas
     assert loaded.call_counts.steps == 20
 
 
+def test_a_deep_copy_acts_with_its_own_weights(synthetic_dataset):
+    import copy
+
+    _, policy, *_ = make_policy_and_data(synthetic_dataset)
+    perturb_weights(policy, seed=0)
+    clone = perturb_weights(copy.deepcopy(policy), seed=1)
+    obs = {"observation.image": torch.rand(2, 3, 32, 32), "observation.state": torch.randn(2, 2), "task": ["a", "b"]}
+    runs = []
+    for p in (policy.eval(), clone.eval()):
+        torch.manual_seed(123)
+        p.reset()
+        runs.append(torch.stack([p.select_action(obs) for _ in range(8)]))
+    assert (runs[0] - runs[1]).abs().max() > 0.05  # the copy's scheduler runs the copy, not the original
+    assert clone.call_counts.steps == 8 and policy.call_counts.steps == 8
+
+
 def test_loading_mismatched_shapes_fails_loudly(tmp_path, synthetic_dataset):
     cfg, policy, *_ = make_policy_and_data(synthetic_dataset)
     policy.save_pretrained(tmp_path / "ckpt")

@@ -77,6 +77,23 @@ def test_a_chunk_request_is_the_next_micro_cycle_on_the_cached_intent():
     assert (policy.call_counts.backbone_calls, policy.call_counts.chunks) == (0, 0)
 
 
+def test_a_chunk_request_pairs_its_frame_with_the_previous_requests():
+    cfg = _policy().config
+    cfg.motion_source, cfg.contact_key = "predicted", None
+    policy = TidalPolicy(cfg).eval()
+    pairs = []
+    policy.motion.register_forward_pre_hook(
+        lambda mod, args: pairs.append(tuple(round(frame[0, 0, 0, 0].item(), 3) for frame in args)))
+    for k in range(4):  # each request stands for N = 4 control steps: its partner is the request before it
+        policy.predict_action_chunk({**_obs(k), "observation.image": torch.full((1, 3, 32, 32), k / 10)},
+                                    continue_schedule=True)
+    assert pairs == [(0.0, 0.0), (0.0, 0.1), (0.1, 0.2), (0.2, 0.3)]
+    policy.reset()
+    policy.predict_action_chunk({**_obs(9), "observation.image": torch.full((1, 3, 32, 32), 0.9)},
+                                continue_schedule=True)
+    assert pairs[-1] == (0.9, 0.9)  # reset: ΔI = 0 on the first request again
+
+
 @pytest.mark.parametrize("schedule", ["replan", "open_loop"])
 def test_baseline_schedules_refresh_the_intent_on_every_request(schedule):
     policy = _policy(schedule)
