@@ -24,6 +24,8 @@ from lerobot.configs.types import FeatureType
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 from torch import Tensor
 
+from lerobot_policy_tidal.repo_ids import is_hub_repo_id
+
 CONFIG_NAME = "config.json"
 WEIGHTS_NAME = "model.safetensors"
 
@@ -183,7 +185,7 @@ def check_checkpoint_path(path: str | os.PathLike) -> bool:
     text = str(path)
     local = Path(text).expanduser()
     if not local.exists():
-        if _is_repo_id(text):
+        if is_hub_repo_id(text):
             return False
         raise CheckpointError(
             f"Checkpoint path {text} does not exist (and is not a Hub repo id): pass the pretrained_model "
@@ -254,19 +256,6 @@ def safetensors_problem(path: Path) -> str | None:
 
 
 # Helpers ------------------------------------------------------------------------------------------
-
-
-def _is_repo_id(text: str) -> bool:
-    from huggingface_hub.errors import HFValidationError
-    from huggingface_hub.utils import validate_repo_id
-
-    if text.startswith((".", "~", "/")):
-        return False
-    try:
-        validate_repo_id(text)
-    except HFValidationError:
-        return False
-    return True
 
 
 def _finite(value) -> bool:

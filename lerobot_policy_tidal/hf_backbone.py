@@ -16,6 +16,7 @@ import torch.nn.functional as F  # noqa: N812
 from torch import Tensor, nn
 
 from lerobot_policy_tidal.backbone_base import ASSETS_DIR, BackboneCheckpoint, IntentBackbone
+from lerobot_policy_tidal.repo_ids import is_hub_repo_id
 
 logger = logging.getLogger(__name__)
 
@@ -119,8 +120,7 @@ class TransformersBackbone(IntentBackbone):
         assets = _checkpoint_assets(checkpoint) if checkpoint is not None else None
         # Where config/tokenizer/processor files are read: the checkpoint's own copy when it has one.
         self.source = assets or self.path
-        looks_local = os.path.isabs(self.path) or self.path.startswith((".", "~")) or self.path.count("/") > 1
-        if assets is None and looks_local and not os.path.isdir(self.path):
+        if assets is None and not os.path.isdir(self.path) and not is_hub_repo_id(self.path):
             raise ValueError(
                 f"TidalConfig.backbone_path={self.path!r} is not an existing directory. Save the model there with "
                 "`save_pretrained` (config.json + weights), or pass a Hub repo id such as 'org/name'."

@@ -6,11 +6,11 @@ intent backbone and the dataset. It is validated against the configured Hub (`HF
 
 from __future__ import annotations
 
-import os
-
 from huggingface_hub import ModelCard, ModelCardData, constants
 from huggingface_hub.errors import HfHubHTTPError
 from huggingface_hub.utils import get_session, hf_raise_for_status
+
+from lerobot_policy_tidal.repo_ids import is_hub_repo_id
 
 TIDAL_CARD_TEMPLATE = """\
 ---
@@ -87,17 +87,12 @@ The pre/post-processors (normalization statistics) are in `policy_preprocessor*.
 """
 
 
-def _is_hub_repo_id(path: str) -> bool:
-    # A backbone given as a local directory says nothing to readers of the card; a repo id is a base model.
-    return not os.path.isabs(path) and not path.startswith((".", "~")) and path.count("/") == 1
-
-
 def _backbone_text(config) -> str:
     if config.backbone == "transformers":
         mode = "fine-tuned with the policy" if config.backbone_trainable else "frozen (only the projection trains)"
         where = (
             f"[`{config.backbone_path}`](https://huggingface.co/{config.backbone_path})"
-            if _is_hub_repo_id(config.backbone_path)
+            if is_hub_repo_id(config.backbone_path)
             else f"`{config.backbone_path}` (a local directory at training time)"
         )
         return (
@@ -157,7 +152,7 @@ def make_model_card(
         tags=sorted(set(tags or []) | {"robotics", "lerobot", "tidal"}),
         model_name="tidal",
         datasets=dataset_repo_id,
-        base_model=config.backbone_path if hf_backbone and _is_hub_repo_id(config.backbone_path) else None,
+        base_model=config.backbone_path if hf_backbone and is_hub_repo_id(config.backbone_path) else None,
     )
     features = [
         (name, feature.type.value, tuple(feature.shape))

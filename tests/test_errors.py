@@ -310,3 +310,14 @@ def test_torchcodec_load_failure_becomes_one_line():
     finally:
         logger.removeHandler(handler)
     assert len(records) <= 1 and all(r.getMessage() == VIDEO_BACKEND_NOTE for r in records)
+
+
+@pytest.mark.parametrize("text, repo_id", [
+    ("org/name", True), ("gpt2", True), ("./org/name", False), ("/abs/dir", False), ("~/ckpt", False),
+    ("a/b/c", False), ("tests", False),  # an existing relative directory is a path, even if it reads as an id
+])
+def test_one_rule_tells_a_hub_repo_id_from_a_local_path(text, repo_id, monkeypatch):
+    from lerobot_policy_tidal.repo_ids import is_hub_repo_id
+
+    monkeypatch.chdir(Path(__file__).resolve().parents[1])
+    assert is_hub_repo_id(text) is repo_id
