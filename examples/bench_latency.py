@@ -19,20 +19,10 @@ from gym_intercept.latency import CONTROL_PERIOD_MS
 from lerobot.configs.types import FeatureType, PolicyFeature
 
 from lerobot_policy_tidal import TidalConfig, TidalPolicy
+from lerobot_policy_tidal.cli.time_backbone import median_ms
 from lerobot_policy_tidal.scheduler import plan_step
 
 STEPS = 64  # control steps per select_action run: a whole number of every schedule's cycle at the defaults
-
-
-def median_ms(fn, repeats: int) -> float:
-    for _ in range(5):
-        fn()
-    samples = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        samples.append((time.perf_counter() - t0) * 1e3)
-    return statistics.median(samples)
 
 
 def make_policy(schedule: str, image_size: int, state_dim: int, action_dim: int) -> TidalPolicy:

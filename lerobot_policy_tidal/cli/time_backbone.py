@@ -18,6 +18,22 @@ from lerobot_policy_tidal.configuration_tidal import TidalConfig
 from lerobot_policy_tidal.modeling_tidal import TidalPolicy
 
 
+def median_ms(fn, repeats: int, *, warmup: int = 3, device: str = "cpu") -> float:
+    """Median wall time of `fn()` in ms over `repeats` calls, after `warmup` calls (allocator, lazy inits)."""
+    for _ in range(warmup):
+        fn()
+    samples = []
+    for _ in range(repeats):
+        if device.startswith("cuda"):
+            torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        fn()
+        if device.startswith("cuda"):
+            torch.cuda.synchronize()
+        samples.append((time.perf_counter() - t0) * 1e3)
+    return statistics.median(samples)
+
+
 def measure_macro_step_ms(
     backbone_path: str | None,
     *,
@@ -45,24 +61,10 @@ def measure_macro_step_ms(
     obs["observation.state"] = torch.randn(1, state_dim, device=device)
     obs["task"] = [task]
 
-    def median_ms(fn) -> float:
-        for _ in range(3):  # warm-up: allocator, lazy inits
-            fn()
-        samples = []
-        for _ in range(repeats):
-            if device.startswith("cuda"):
-                torch.cuda.synchronize()
-            t0 = time.perf_counter()
-            fn()
-            if device.startswith("cuda"):
-                torch.cuda.synchronize()
-            samples.append((time.perf_counter() - t0) * 1e3)
-        return statistics.median(samples)
-
     with torch.no_grad():
         intent = policy.encode_intent(obs)
-        macro = median_ms(lambda: policy.encode_intent(obs))
-        micro = median_ms(lambda: policy.generate_chunk(intent, obs, 1))
+        macro = median_ms(lambda: policy.encode_intent(obs), repeats, device=device)
+        micro = median_ms(lambda: policy.generate_chunk(intent, obs, 1), repeats, device=device)
     return {"macro_ms": macro, "micro_ms": micro, "intent_tokens": float(intent.shape[1]),
             "backbone_params_m": sum(p.numel() for p in policy.backbone.parameters()) / 1e6}
 
