@@ -94,7 +94,7 @@ def runs(tmp_path_factory):
                                           *eval_args, f"--output_dir={tmp / 'o7'}")
     results = {case: job.result() for case, job in jobs.items()}
     pool.shutdown()
-    results.update(healthy=healthy, paths={"checkpoint": checkpoint, "corrupt": corrupt, "nan": nan_root,
+    results.update(healthy=healthy, collect=(collect.returncode, collect.stdout + collect.stderr), paths={"checkpoint": checkpoint, "corrupt": corrupt, "nan": nan_root,
                                            "missing": tmp / "no_such_run"})
     return results
 
@@ -102,8 +102,9 @@ def runs(tmp_path_factory):
 # Through the real CLIs ------------------------------------------------------------------------------
 
 
-def test_healthy_training_prints_no_library_traceback(runs):
-    output = runs["healthy"][1]
+@pytest.mark.parametrize("case", ["healthy", "collect"])
+def test_healthy_runs_print_no_library_traceback(runs, case):
+    output = runs[case][1]
     assert "Traceback" not in output, output[max(0, output.find("Traceback") - 300):][:4000]
     torchcodec = [line for line in output.splitlines() if "torchcodec" in line]
     assert len(torchcodec) <= 1  # at most the one-line note naming the video backend

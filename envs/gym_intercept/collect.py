@@ -36,6 +36,11 @@ STATE_FILE = "state.json"
 REWRITTEN_IN_PLACE = ("meta/info.json", "meta/stats.json", "meta/tasks.parquet")
 
 
+# The collector only writes (videos are encoded with PyAV whatever this says). Naming the read-back backend
+# skips lerobot's torchcodec probe, which logs a ~200-line traceback where FFmpeg's shared libraries are missing.
+READ_BACKEND = "pyav"
+
+
 def attempt_seed(base_seed: int, attempt: int) -> int:
     return int(np.random.SeedSequence([base_seed, attempt]).generate_state(1)[0])
 
@@ -159,7 +164,7 @@ def collect(
     if state is None:
         dataset = LeRobotDataset.create(
             repo_id, fps=50, features=dataset_features(image_size, video), root=root, robot_type="panda",
-            use_videos=video,
+            use_videos=video, video_backend=READ_BACKEND,
         )
         state = checkpoints.save(
             dict(settings=settings, episodes=0, next_attempt=0, attempts=[]), snapshot=True
@@ -169,7 +174,7 @@ def collect(
         if state["episodes"] >= episodes:
             print(f"{root} already holds {state['episodes']} episodes; nothing to do.")
             return root
-        dataset = LeRobotDataset.resume(repo_id, root=root)
+        dataset = LeRobotDataset.resume(repo_id, root=root, video_backend=READ_BACKEND)
 
     envs = [gym.make(tier.gym_id, image_size=image_size) for tier in tiers]
     oracles = [InterceptOracle(env) for env in envs]
@@ -214,7 +219,7 @@ def collect(
                     dict(settings=settings, episodes=saved, next_attempt=attempt, attempts=attempts), snapshot=True
                 )
                 if saved < episodes:
-                    dataset = LeRobotDataset.resume(repo_id, root=root)
+                    dataset = LeRobotDataset.resume(repo_id, root=root, video_backend=READ_BACKEND)
     finally:
         progress.close()
         for env in envs:
