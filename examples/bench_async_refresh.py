@@ -127,8 +127,8 @@ def main() -> None:
             backbone.append((time.perf_counter() - t0) * 1e3)
             backbone_cpu.append((time.thread_time() - c0) * 1e3)
     backbone_ms = statistics.median(backbone)
-    episode(sync, 2 * cfg.refresh_steps, args.camera, period_s)  # warm-up of both paths
-    episode(asyn, 2 * cfg.refresh_steps, args.camera, period_s)
+    episode(sync, 2 * cfg.resolved_refresh_steps, args.camera, period_s)  # warm-up of both paths
+    episode(asyn, 2 * cfg.resolved_refresh_steps, args.camera, period_s)
 
     runs, calls = {}, {}
     load_before = os.getloadavg()[0]
@@ -139,7 +139,7 @@ def main() -> None:
           f"({(args.image_size // args.patch) ** 2 + 1} tokens), camera {args.camera} px; backbone forward median "
           f"{backbone_ms:.1f} ms wall ({backbone_ms / args.period_ms:.1f} control periods), "
           f"{statistics.median(backbone_cpu):.1f} ms CPU; H={cfg.chunk_size} "
-          f"N={cfg.n_action_steps}, refresh every {cfg.refresh_steps} ticks; {args.ticks} ticks at "
+          f"N={cfg.n_action_steps}, refresh every {cfg.resolved_refresh_steps} ticks; {args.ticks} ticks at "
           f"{args.period_ms:g} ms; torch threads {args.threads}; {os.cpu_count()} CPUs, 1-min load average "
           f"{load_before:.1f} -> {os.getloadavg()[0]:.1f}\n")
     print("Per-tick compute of select_action (ms): wall time, and CPU time of the calling thread, which other "

@@ -87,7 +87,7 @@ def main() -> None:
         intent = policy.encode_intent(obs)
         backbone = median_ms(lambda: policy.encode_intent(obs), args.repeats)
         micro = median_ms(lambda: policy.generate_chunk(intent, obs, 1), args.repeats)
-        full_steps = TidalConfig(device="cpu", schedule="open_loop").flow_steps
+        full_steps = TidalConfig(device="cpu", schedule="open_loop").resolved_flow_steps
         full = median_ms(lambda: policy.generate_chunk(policy.encode_intent(obs), obs, full_steps), args.repeats)
 
     n_params = sum(p.numel() for p in policy.parameters())

@@ -154,7 +154,7 @@ class TidalConfig(PreTrainedConfig):
                 "needs deployment_latency (a profile such as orin, or the measured ms of each call kind "
                 "'full=..,macro=..,micro=..,queued=..'); without one no time passes while the policy computes",
             )
-        refresh = self.refresh_steps
+        refresh = self.resolved_refresh_steps
         _require(
             refresh >= self.n_action_steps and refresh % self.n_action_steps == 0,
             "intent_refresh_steps",
@@ -240,7 +240,7 @@ class TidalConfig(PreTrainedConfig):
 
     def _plan_kwargs(self, elapsed) -> dict:
         return dict(chunk_size=self.chunk_size, n_action_steps=self.n_action_steps,
-                    intent_refresh_steps=self.refresh_steps, flow_steps=self.flow_steps, elapsed=elapsed)
+                    intent_refresh_steps=self.resolved_refresh_steps, flow_steps=self.resolved_flow_steps, elapsed=elapsed)
 
     @property
     def plan_kwargs(self) -> dict:
@@ -263,7 +263,7 @@ class TidalConfig(PreTrainedConfig):
         if self.latency_matched_training:
             kinds = call_kinds(self.schedule, **self.plan_kwargs)
             held = held_pattern(kinds, parse_latency_profile(self.deployment_latency), 1000.0 / self.deployment_fps)
-        return deployment_offsets(held, self.n_action_steps, self.training_stages, self.refresh_steps)
+        return deployment_offsets(held, self.n_action_steps, self.sampled_stages, self.resolved_refresh_steps)
 
     @property
     def window_size(self) -> int:
@@ -271,15 +271,18 @@ class TidalConfig(PreTrainedConfig):
         return self.chunk_size + max(self.stage_offsets[0])
 
     @property
-    def training_stages(self) -> int:
+    def sampled_stages(self) -> int:
+        """Stages the training sampler draws from: latency_stages if misaligned, else 1 (stage 0 only)."""
         return self.latency_stages if self.training_alignment == "misaligned" else 1
 
     @property
-    def refresh_steps(self) -> int:
+    def resolved_refresh_steps(self) -> int:
+        """intent_refresh_steps, or chunk_size where it is None."""
         return self.chunk_size if self.intent_refresh_steps is None else self.intent_refresh_steps
 
     @property
-    def flow_steps(self) -> int:
+    def resolved_flow_steps(self) -> int:
+        """num_flow_steps, or the schedule's default where it is None (tidal 1, the baselines 4)."""
         if self.num_flow_steps is not None:
             return self.num_flow_steps
         return 1 if Schedule(self.schedule) is Schedule.TIDAL else 4
@@ -367,7 +370,8 @@ class TidalConfig(PreTrainedConfig):
         return self.motion_camera or self.visual_keys[0]
 
     @property
-    def train_motion(self) -> bool:
+    def resolved_motion_trainable(self) -> bool:
+        """motion_trainable, or where it is None: True without pretrained φ_motion weights, else False."""
         if self.motion_trainable is not None:
             return self.motion_trainable
         return not self.motion_pretrained_path

@@ -88,7 +88,7 @@ class TidalPolicy(PreTrainedPolicy):
                                  with_frame=config.motion_input == "difference_and_frame")
         if config.motion_pretrained_path:
             load_motion_weights(motion, config.motion_pretrained_path)
-        motion.requires_grad_(config.train_motion)
+        motion.requires_grad_(config.resolved_motion_trainable)
         return motion
 
     # State fusion (Eq. 5): s~ = concat(s_prop, (1 - c) m), m from φ_motion or the privileged target state.
@@ -146,7 +146,7 @@ class TidalPolicy(PreTrainedPolicy):
         self._checks.batch(batch)  # NaN/inf in the batch: an error naming feature, episode and frame
         cfg = self.config
         actions = batch[ACTION]  # (B, L, A)
-        stage = sample_stages(actions.shape[0], cfg.training_stages, device=actions.device)
+        stage = sample_stages(actions.shape[0], cfg.sampled_stages, device=actions.device)
         sample = pick_misaligned(
             batch,
             stage=stage,
@@ -206,16 +206,16 @@ class TidalPolicy(PreTrainedPolicy):
         """
         cfg = self.config
         if not continue_schedule:
-            return self.generate_chunk(self.encode_intent(batch), batch, cfg.flow_steps)
+            return self.generate_chunk(self.encode_intent(batch), batch, cfg.resolved_flow_steps)
         sched = self._scheduler
         if self.motion is not None:  # one call is N control steps: the previous request's frame is N steps old
             batch = {**batch, MOTION_PREV_FRAME: self._request_cam.swap(batch[cfg.motion_camera_key])}
         step = sched.counts.steps
-        if sched.intent is None or cfg.schedule != "tidal" or step % cfg.refresh_steps == 0:
+        if sched.intent is None or cfg.schedule != "tidal" or step % cfg.resolved_refresh_steps == 0:
             sched.intent, sched.intent_step = self.encode_intent(batch), step
             sched.counts.backbone_calls += 1
-        chunk = self.generate_chunk(sched.intent, batch, cfg.flow_steps)
-        sched.counts.head_evals += cfg.flow_steps
+        chunk = self.generate_chunk(sched.intent, batch, cfg.resolved_flow_steps)
+        sched.counts.head_evals += cfg.resolved_flow_steps
         sched.counts.chunks += 1
         sched.counts.steps += cfg.n_action_steps
         sched.queue.clear()
@@ -240,7 +240,7 @@ class TidalPolicy(PreTrainedPolicy):
         # and states explicitly whether φ_motion stays frozen.
         cfg = self.config
         saved = cfg.motion_pretrained_path, cfg.motion_trainable
-        cfg.motion_pretrained_path, cfg.motion_trainable = None, cfg.train_motion
+        cfg.motion_pretrained_path, cfg.motion_trainable = None, cfg.resolved_motion_trainable
         try:
             super()._save_pretrained(save_directory, state_dict)
         finally:

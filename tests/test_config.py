@@ -15,18 +15,18 @@ def test_window_derived_from_h_n_k():
 
 def test_aligned_mode_uses_one_stage():
     cfg = TidalConfig(device="cpu", training_alignment="aligned")
-    assert cfg.training_stages == 1 and cfg.window_size == 16 and cfg.observation_offsets == [0]
+    assert cfg.sampled_stages == 1 and cfg.window_size == 16 and cfg.observation_offsets == [0]
     assert cfg.observation_delta_indices is None  # a one-frame window is requested as no window
     assert TidalConfig(device="cpu", training_alignment="aligned", motion_source="predicted").observation_delta_indices == [-4, 0]
 
 
 def test_schedule_dependent_defaults():
-    assert TidalConfig(device="cpu").flow_steps == 1
-    assert TidalConfig(device="cpu", schedule="replan").flow_steps == 4
-    assert TidalConfig(device="cpu", schedule="open_loop").flow_steps == 4
-    assert TidalConfig(device="cpu", schedule="open_loop", num_flow_steps=2).flow_steps == 2
-    assert TidalConfig(device="cpu").refresh_steps == 16
-    assert TidalConfig(device="cpu", intent_refresh_steps=48).refresh_steps == 48
+    assert TidalConfig(device="cpu").resolved_flow_steps == 1
+    assert TidalConfig(device="cpu", schedule="replan").resolved_flow_steps == 4
+    assert TidalConfig(device="cpu", schedule="open_loop").resolved_flow_steps == 4
+    assert TidalConfig(device="cpu", schedule="open_loop", num_flow_steps=2).resolved_flow_steps == 2
+    assert TidalConfig(device="cpu").resolved_refresh_steps == 16
+    assert TidalConfig(device="cpu", intent_refresh_steps=48).resolved_refresh_steps == 48
 
 
 @pytest.mark.parametrize(

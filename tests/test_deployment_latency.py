@@ -50,7 +50,7 @@ def tiny_policy(**kwargs) -> TidalPolicy:
 
 def traced(S: list[int], cfg: TidalConfig, start: int) -> tuple[list[int], list[int]]:
     """(S[start + kN] - S[start], S[start + kN - N] - S[start]) for every stage k."""
-    N, K = cfg.n_action_steps, cfg.training_stages
+    N, K = cfg.n_action_steps, cfg.sampled_stages
     return ([S[start + k * N] - S[start] for k in range(K)], [S[start + k * N - N] - S[start] for k in range(K)])
 
 
@@ -84,7 +84,7 @@ def test_stage_offsets_are_the_frames_a_non_paused_run_observes(episodes, profil
     cfg = matched(profile)
     assert cfg.call_pattern == TIDAL_PATTERN
     S, _ = episodes[profile]
-    R = cfg.refresh_steps
+    R = cfg.resolved_refresh_steps
     assert cfg.stage_offsets == traced(S, cfg, R) == PINNED[profile]
     assert traced(S, cfg, 2 * R) == PINNED[profile]  # the timeline is periodic from the second cycle on
     states, partners = PINNED[profile]
@@ -96,7 +96,7 @@ def test_paused_offsets_are_kN_and_kN_minus_N(episodes):
     cfg = matched(None)
     S, _ = episodes[None]
     assert S == list(range(CALLS))
-    assert cfg.stage_offsets == traced(S, cfg, cfg.refresh_steps) == ([0, 4, 8, 12], [-4, 0, 4, 8])
+    assert cfg.stage_offsets == traced(S, cfg, cfg.resolved_refresh_steps) == ([0, 4, 8, 12], [-4, 0, 4, 8])
     assert cfg.window_size == 28 and cfg.observation_offsets == [-4, 0, 4, 8, 12]
 
 
@@ -128,7 +128,7 @@ def test_micro_cam_pair_at_deployment_is_the_training_pair(episodes, monkeypatch
     kwargs = {} if profile is None else dict(deployment_latency=profile, latency_matched_training=True)
     policy = tiny_policy(motion_source="predicted", **kwargs)
     cfg = policy.config
-    N, R, K = cfg.n_action_steps, cfg.refresh_steps, cfg.training_stages
+    N, R, K = cfg.n_action_steps, cfg.resolved_refresh_steps, cfg.sampled_stages
     states, partners = cfg.stage_offsets
     S, agent_pos = episodes[profile]
 

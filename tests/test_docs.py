@@ -117,7 +117,7 @@ def test_readme_timeline_is_what_the_scheduler_plans():
         cfg = TidalConfig(device="cpu", schedule=schedule)
         planned = [plan_step(schedule, step, **cfg.plan_kwargs).kind.value for step in range(len(drawn))]
         assert drawn == planned, schedule
-    assert f"({TidalConfig(device='cpu', schedule='open_loop').flow_steps} Euler steps)" in block
+    assert f"({TidalConfig(device='cpu', schedule='open_loop').resolved_flow_steps} Euler steps)" in block
 
 
 def test_env_md_held_steps_example_follows_the_orin_profile():

@@ -73,7 +73,7 @@ def test_one_euler_step_from_noise_lands_on_an_overfit_chunk():
                         "observation.state": PolicyFeature(FeatureType.STATE, (2,))},
         output_features={"action": PolicyFeature(FeatureType.ACTION, (2,))},
     )
-    assert cfg.flow_steps == 1
+    assert cfg.resolved_flow_steps == 1
     policy = TidalPolicy(cfg)
     g = torch.Generator().manual_seed(1)
     state = torch.randn(batch_size, 2, generator=g)
