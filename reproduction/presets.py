@@ -85,12 +85,13 @@ PRESETS = {
                    recipes=("tidal", "baseline_motion", "tidal_privileged", "tidal_matched_orin")),
     # CPU, 2 cores (docs/results/quick/tables.md has the measured wall time): 32 px frames, a 0.4 M parameter
     # model and 1,500 steps of 24 samples; lerobot's per-sample data loading bounds training here (~7 min a
-    # model), so quick trains the models its claims, the latency-matched rows at `orin` and the two cue rows
-    # need, and runs the compensation and lifespan cells on the first training seed.
+    # model), so quick trains the models its claims, the latency-matched rows and the two cue rows need,
+    # declares one latency profile (`orin`; ~45 s per cell and seed) and runs the compensation and lifespan
+    # cells on the first training seed.
     "quick": Preset(tiers=("static", "easy", "hard"), episodes=300, steps=1500, batch_size=24, seeds=(0, 1, 2),
                     eval_episodes=34, learned_motion="decoded", motion_input="difference_and_frame",
-                    motion_steps=6000, lifespan=(16, 32, 48), image_size=32, video=False, model=QUICK_MODEL,
-                    num_workers=2, eval_workers=2,
+                    motion_steps=6000, lifespan=(16, 32, 48), profiles=("orin",), image_size=32, video=False,
+                    model=QUICK_MODEL, num_workers=2, eval_workers=2,
                     recipes=("tidal", "baseline_motion", "tidal_matched_orin", "tidal_privileged", "tidal_embedding"),
                     extras_first_seed=True),
     # GPU machine: paper-sized data.
