@@ -230,11 +230,11 @@ def render(results: dict, dest: Path) -> None:
           f"Data: one mixed-tier dataset of {preset['episodes']} oracle episodes ({', '.join(preset['tiers'])}); "
           f"{preset['steps']} training steps of {preset['batch_size']}; training seeds {preset['seeds']} (a cell "
           f"with one seed's successes ran the first training seed only); {preset['eval_episodes']} {split} episodes "
-          "per cell and seed, the same "
-          "episode seeds in every cell. Learned motion cue: φ_motion's "
-          f"**{preset['learned_motion']}** output, from **{preset['motion_input'].replace('_', ' ')}**. Each cell: mean over training seeds of the per-seed success rate, "
-          "its 95 % two-level bootstrap interval (training seeds, then episodes within a seed), the episodes "
-          "behind it and each seed's successes.", ""]
+          "per cell and seed, the same episode seeds in every cell. Learned motion cue: φ_motion's "
+          f"**{preset['learned_motion']}** output, from **{preset['motion_input'].replace('_', ' ')}**. "
+          "Each cell: mean over training seeds of the per-seed success rate, its 95 % two-level bootstrap "
+          "interval (training seeds, then episodes within a seed), the episodes behind it and each seed's "
+          "successes.", ""]
     md += _table_one(results)
 
     motion = results["motion_pretraining"]
