@@ -2,8 +2,9 @@
 
 φ_motion is a small CNN on ΔI_t = T(I_t) - T(I_{t-N}) (T: resize + normalise) giving m_t ∈ R^d,
 pretrained to predict the target's future position and velocity. With `with_frame` it also sees T(I_t):
-a frame difference is 0 wherever nothing moves, so on its own it cannot place a target at rest. The fused micro-loop state is
-s~ = concat(s_prop, (1 - c) m). `MicroCamBuffer` is Algorithm 1's single-frame micro-cam buffer.
+a frame difference is 0 wherever nothing moves, so on its own it cannot place a target at rest.
+The fused micro-loop state is s~ = concat(s_prop, (1 - c) m). `MicroCamBuffer` is Algorithm 1's
+single-frame micro-cam buffer.
 Pretrain φ_motion with `python -m lerobot_policy_tidal.cli.pretrain_motion`.
 """
 
