@@ -73,7 +73,8 @@ def pretrain(args: argparse.Namespace) -> dict:
         raise ValueError(f"{root} has {n_eps} episode(s); pretraining needs >= 2 (one is held out).")
     train_eps, val_eps = list(range(n_eps - n_val)), list(range(n_eps - n_val, n_eps))
     camera = args.camera or next(k for k, f in meta.features.items() if f["dtype"] in ("image", "video"))
-    train_frames = sum(meta.episodes["length"][e] for e in train_eps)
+    lengths = meta.episodes["length"]  # one column read, not one per episode
+    train_frames = sum(lengths[e] for e in train_eps)
     if train_frames < args.batch_size:
         raise ValueError(
             f"{root}: the training split ({len(train_eps)} of {n_eps} episodes) has {train_frames} frames, "
@@ -95,10 +96,11 @@ def pretrain(args: argparse.Namespace) -> dict:
               (("train", train_eps), ("val", val_eps))}
     for split in splits.values():
         split["previous"], split["future"] = _pair_indices(split["episode"], args.lag, args.horizon)
+        split["labels"] = split.pop("env")[:, idx]  # once, not per step
 
     def pairs(split: dict, rows: torch.Tensor):
         """(previous frame, current frame) in [0, 1], the current and the future labels of frames `rows`."""
-        frames, env = split["frames"], split["env"][:, idx]
+        frames, env = split["frames"], split["labels"]
         return (frames[split["previous"][rows]].float() / 255, frames[rows].float() / 255, env[rows],
                 env[split["future"][rows]])
 
