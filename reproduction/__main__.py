@@ -58,7 +58,8 @@ def main(argv: list[str] | None = None) -> None:
             began = time.time()
             run[stage](preset, out)
             log = json.loads(times.read_text()) if times.exists() else []
-            log.append({"stage": stage, "seconds": round(time.time() - began, 1), "ended": time.strftime("%FT%T")})
+            log.append({"stage": stage, "seconds": round(time.time() - began, 1), "ended": time.strftime("%FT%T"),
+                        "commit": report.commit()})
             times.write_text(json.dumps(log, indent=1))
     if "report" in chosen:
         report.publish(report.collect_results(args.preset, preset, out, device, args.split), out, publish)

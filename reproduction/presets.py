@@ -22,7 +22,7 @@ class Recipe:
 RECIPES = {
     "tidal": Recipe(TIDAL, "learned"),
     "baseline_motion": Recipe(BASELINE, "learned"),
-    "tidal_privileged": Recipe(TIDAL, "privileged", all_seeds=False),
+    "tidal_privileged": Recipe(TIDAL, "privileged"),
     "tidal_embedding": Recipe(TIDAL, "embedding", all_seeds=False),
     "tidal_matched_orin": Recipe(TIDAL, "learned", matched_latency="orin", all_seeds=False),
     "tidal_matched_heavy": Recipe(TIDAL, "learned", matched_latency="heavy", all_seeds=False),
@@ -85,14 +85,14 @@ PRESETS = {
                    recipes=("tidal", "baseline_motion", "tidal_privileged", "tidal_matched_orin")),
     # CPU, 2 cores (docs/results/quick/tables.md has the measured wall time): 32 px frames, a 0.4 M parameter
     # model and 1,500 steps of 24 samples; lerobot's per-sample data loading bounds training here (~7 min a
-    # model), so quick trains the models its claims, the latency-matched rows and the two cue rows need,
-    # declares one latency profile (`orin`; ~45 s per cell and seed) and runs the compensation and lifespan
-    # cells on the first training seed.
+    # model, docs/reproduction.md), so the compensation and lifespan cells run on the first training seed,
+    # and the rows no claim uses train one seed.
     "quick": Preset(tiers=("static", "easy", "hard"), episodes=300, steps=1500, batch_size=24, seeds=(0, 1, 2),
                     eval_episodes=34, learned_motion="decoded", motion_input="difference_and_frame",
-                    motion_steps=6000, lifespan=(16, 32, 48), profiles=("orin",), image_size=32, video=False,
+                    motion_steps=6000, lifespan=(16, 32, 48), image_size=32, video=False,
                     model=QUICK_MODEL, num_workers=2, eval_workers=2,
-                    recipes=("tidal", "baseline_motion", "tidal_matched_orin", "tidal_privileged", "tidal_embedding"),
+                    recipes=("tidal", "baseline_motion", "tidal_privileged", "tidal_matched_orin",
+                             "tidal_matched_heavy", "tidal_embedding", "tidal_nomotion", "baseline"),
                     extras_first_seed=True),
     # GPU machine: paper-sized data.
     "full": Preset(tiers=("static", "easy", "hard"), episodes=6000, steps=60_000, batch_size=64, seeds=(0, 1, 2),

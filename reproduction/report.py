@@ -28,7 +28,7 @@ def _versions() -> dict:
     return {name: version(name) for name in ("torch", "lerobot", "mujoco", "gymnasium", "numpy")}
 
 
-def _commit() -> str:
+def commit() -> str:
     repo = Path(__file__).resolve().parents[1]
     try:
         head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=repo, capture_output=True, text=True, check=True)
@@ -77,7 +77,7 @@ def collect_results(preset_name: str, preset: Preset, out: Path, device: str, sp
         "preset": preset_name,
         "split": split,
         "preset_config": asdict(preset),
-        "commit": _commit(),
+        "commit": commit(),
         "machine": {"cpu": _cpu(), "cores": os.cpu_count(), "device": device,
                     "python": platform.python_version(), **_versions()},
         "stage_times": json.loads(times.read_text()) if times.exists() else [],
@@ -332,6 +332,14 @@ def render(results: dict, dest: Path) -> None:
             totals[entry["stage"]] = totals.get(entry["stage"], 0.0) + entry["seconds"]
         md += [f"| {stage} | {seconds / 60:.1f} |" for stage, seconds in totals.items()]
         md.append(f"| total | {sum(totals.values()) / 60:.1f} |")
+        # A resumed run lists each invocation's stages; say which code ran them.
+        commits: dict[str, list[str]] = {}
+        for entry in times:
+            stages_of = commits.setdefault(entry.get("commit", "")[:7] or "not recorded", [])
+            if entry["stage"] not in stages_of and entry["seconds"] > 0:
+                stages_of.append(entry["stage"])
+        md += ["", f"Sum of {len(times)} stage runs (a resumed stage skips what exists). Commits: "
+               + "; ".join(f"{c} ({', '.join(s)})" for c, s in commits.items() if s) + "."]
     md += ["", "![lifespan](lifespan.png) ![latency](latency.png)", ""]
     (dest / "tables.md").write_text("\n".join(md) + "\n")
 
