@@ -11,6 +11,11 @@ MAIN_ROWS = (("Open-loop baseline", "baseline_motion", "open_loop"),
              ("TIDAL", "tidal", "tidal"))
 CUE_ROWS = (("TIDAL, φ_motion embedding (the paper's cue)", "tidal_embedding"),
             ("TIDAL, privileged cue (upper bound)", "tidal_privileged"))
+# The models a robot can run through lerobot-rollout (no contact gate), which the deployment measurement uses:
+# (row, recipe, schedule, the same recipe with the gate).
+DEPLOYABLE_ROWS = (("Open-loop baseline", "baseline_motion_nocontact", "open_loop", "baseline_motion"),
+                   ("Compute-heavy replan", "baseline_motion_nocontact", "replan", "baseline_motion"),
+                   ("TIDAL", "tidal_nocontact", "tidal", "tidal"))
 MOVING_TIERS = ("easy", "hard")
 
 
@@ -76,6 +81,9 @@ def _all_cells(preset: Preset) -> list[Cell]:
     for row, recipe in CUE_ROWS:
         cells += [Cell("cue", row, recipe, "tidal", tier) for tier in MOVING_TIERS]
         cells += [Cell("cue", row, recipe, "tidal", tier, "non_paused", preset.profiles[0]) for tier in MOVING_TIERS]
+    for row, recipe, schedule, _ in DEPLOYABLE_ROWS:
+        cells += [Cell("deployable", row, recipe, schedule, "easy"),
+                  Cell("deployable", row, recipe, schedule, "easy", "non_paused", preset.profiles[0])]
     cells.append(Cell("ablation", "Baseline", "baseline", "open_loop", "easy"))
     cells.append(Cell("ablation", "w/o motion", "tidal_nomotion", "tidal", "easy"))
     for refresh in preset.lifespan:

@@ -7,6 +7,9 @@ from dataclasses import dataclass, field
 TIDAL = ("--policy.schedule=tidal",)
 BASELINE = ("--policy.schedule=open_loop", "--policy.training_alignment=aligned",
             "--policy.flow_time_sampling=uniform", "--policy.horizon_prefix_weight=1.0")
+# lerobot-rollout hands a policy the robot's `*.pos` / `*.vel` state and its cameras only, so a model that a
+# robot runs through it must not read the gripper contact (docs/deployment.md).
+NO_CONTACT = ("--policy.contact_key=null",)
 
 
 @dataclass(frozen=True)
@@ -28,6 +31,8 @@ RECIPES = {
     "tidal_matched_heavy": Recipe(TIDAL, "learned", matched_latency="heavy", all_seeds=False),
     "tidal_nomotion": Recipe(TIDAL, "none", all_seeds=False),
     "baseline": Recipe(BASELINE, "none", all_seeds=False),
+    "tidal_nocontact": Recipe(TIDAL + NO_CONTACT, "learned", all_seeds=False),
+    "baseline_motion_nocontact": Recipe(BASELINE + NO_CONTACT, "learned", all_seeds=False),
 }
 
 # 0.4 M parameters and lr 1e-3 for the short CPU schedule (docs/reproduction.md says how it was chosen).
@@ -92,7 +97,8 @@ PRESETS = {
                     motion_steps=6000, lifespan=(16, 32, 48), image_size=32, video=False,
                     model=QUICK_MODEL, num_workers=2, eval_workers=2,
                     recipes=("tidal", "baseline_motion", "tidal_privileged", "tidal_matched_orin",
-                             "tidal_matched_heavy", "tidal_embedding", "tidal_nomotion", "baseline"),
+                             "tidal_matched_heavy", "tidal_embedding", "tidal_nomotion", "baseline",
+                             "tidal_nocontact", "baseline_motion_nocontact"),
                     extras_first_seed=True),
     # GPU machine: paper-sized data.
     "full": Preset(tiers=("static", "easy", "hard"), episodes=6000, steps=60_000, batch_size=64, seeds=(0, 1, 2),

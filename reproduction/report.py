@@ -11,7 +11,7 @@ from dataclasses import asdict
 from pathlib import Path
 
 from reproduction import stats
-from reproduction.cells import CUE_ROWS, MAIN_ROWS, MOVING_TIERS, Cell, cells_for
+from reproduction.cells import CUE_ROWS, DEPLOYABLE_ROWS, MAIN_ROWS, MOVING_TIERS, Cell, cells_for
 from reproduction.presets import Preset
 from reproduction.seeds import episode_seeds, seed_base
 from reproduction.stages import checkpoint, eval_argv, eval_dir, eval_root, held_log_file, motion_weights, train_argv, train_jobs
@@ -292,9 +292,16 @@ def render(results: dict, dest: Path) -> None:
     ):
         md.append(f"| {row} | {micro} | {motion_in} | {fmt(cell)} |")
 
+    md += ["", "## Without the contact gate: the models deployed through lerobot-rollout (easy; first seed)", "",
+           f"| method | paused | non-paused ({preset['profiles'][0]}) | with the contact gate, paused |", "|---|---|---|---|"]
+    first = lambda cell: None if cell is None else {**cell, "seeds": cell["seeds"][:1]}  # noqa: E731
+    for row, recipe, schedule, gated in DEPLOYABLE_ROWS:
+        md.append(f"| {row} | {fmt(get(recipe=recipe, schedule=schedule, tier='easy'))} | "
+                  f"{fmt(get(recipe=recipe, schedule=schedule, tier='easy', protocol='non_paused', profile=preset['profiles'][0]))} | "
+                  f"{fmt(first(get(recipe=gated, schedule=schedule, tier='easy')))} |")
+
     md += ["", "## One-step generator accuracy (paused; success with 1 vs 4 Euler steps; first seed)", "",
            "| model | tier | 1 step | 4 steps |", "|---|---|---|---|"]
-    first = lambda cell: None if cell is None else {**cell, "seeds": cell["seeds"][:1]}  # noqa: E731
     for tier in preset["tiers"]:
         md.append(f"| TIDAL | {tier} | {fmt(first(get(recipe='tidal', schedule='tidal', tier=tier)))} | "
                   f"{fmt(get(recipe='tidal', schedule='tidal', tier=tier, flow_steps=4))} |")
