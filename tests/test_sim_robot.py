@@ -99,7 +99,7 @@ def test_an_oracle_at_50_hz_succeeds_and_the_cell_resets(tmp_path):
     from gym_intercept.oracle import InterceptOracle
 
     oracle = InterceptOracle(InterceptEnv(task="static", pixels=False, render_mode=None))
-    robot = _robot(tmp_path, task="static")
+    robot = _robot(tmp_path, task="static", log_command_times=True)
     robot.connect()
     try:
         deadline = time.monotonic() + 12
@@ -115,7 +115,12 @@ def test_an_oracle_at_50_hz_succeeds_and_the_cell_resets(tmp_path):
             time.sleep(max(0.0, DT - (time.monotonic() - tick)))
         (record,) = _records(robot)
         assert record["success"] and record["end"] == "success", record
-        assert record["commands"] > 0
+        times = record.pop("command_times_s")
+        assert set(record) == RECORD_FIELDS and record["commands"] == len(times) > 0
+        # Arrivals since the reset, one per command sent every 20 ms (the first starts the episode).
+        gaps = np.diff(times)
+        assert abs(times[0]) < 0.01 and times[-1] <= record["duration_s"] and (gaps >= 0).all(), times[:5]
+        assert 0.018 <= float(np.median(gaps)) < 0.05, float(np.median(gaps))
         assert robot.get_observation()["drawer_opening"] == pytest.approx(0.15, abs=0.01)  # a fresh episode
     finally:
         robot.disconnect()

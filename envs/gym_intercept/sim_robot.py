@@ -43,6 +43,8 @@ class InterceptSimConfig(RobotConfig):
     episode_steps: int | None = None  # time budget in 20 ms ticks; None = the tier's (300/400/400)
     seed: int = 0  # episode k (0-based since connect) starts from seed + k
     episode_log_path: str | None = None  # append one JSON line per episode here
+    # Add each command's arrival (s since the episode's reset) to its episode's record as `command_times_s`.
+    log_command_times: bool = False
     # Hold the first episode at its reset state until the first command: lerobot-rollout connects the
     # robot before it builds and warms up the policy.
     wait_for_first_command: bool = True
@@ -65,6 +67,7 @@ class InterceptSim(Robot):
     "duration_s" (wall clock from the reset to the end of the last tick), "sim_steps", "commands"
     (send_action calls), "ticks_missed" (20 ms slots in which the thread was too late to step, so the
     world fell behind the wall clock)}: sim_steps + ticks_missed slots take duration_s, give or take two.
+    With `log_command_times`, also "command_times_s": each command's arrival, in s since the reset.
     """
 
     config_class = InterceptSimConfig
@@ -81,6 +84,7 @@ class InterceptSim(Robot):
         self._error: BaseException | None = None
         self._command: np.ndarray | None = None  # None: hold still at home, gripper open
         self._commands = 0  # send_action calls in the current episode
+        self._command_times: list[float] = []  # perf_counter of each, with log_command_times
         self._latest: dict[str, np.ndarray] | None = None  # the env observation of the latest tick
         self._action_low = self._action_high = None
 
@@ -167,6 +171,8 @@ class InterceptSim(Robot):
         with self._lock:
             self._command = command
             self._commands += 1
+            if self.config.log_command_times:
+                self._command_times.append(time.perf_counter())
         return dict(zip(ACTION_KEYS, command.tolist()))
 
     def _check_running(self) -> None:
@@ -229,11 +235,15 @@ class InterceptSim(Robot):
             self._latest = obs
             self._command = None  # the cell puts the arm back home; it holds there until a command arrives
             self._commands = 0
+            self._command_times = []
         return {"episode": index, "seed": seed, "start": time.perf_counter(), "sim_steps": 0, "ticks_missed": 0}
 
     def _outcome(self, episode: dict, *, success: bool, end: str) -> dict:
         with self._lock:
-            commands = self._commands
+            commands, times = self._commands, self._command_times
+        extra = {}
+        if self.config.log_command_times:
+            extra["command_times_s"] = [round(t - episode["start"], 4) for t in times]
         return {
             "episode": episode["episode"],
             "seed": episode["seed"],
@@ -244,6 +254,7 @@ class InterceptSim(Robot):
             "sim_steps": int(episode["sim_steps"]),
             "commands": commands,
             "ticks_missed": episode["ticks_missed"],
+            **extra,
         }
 
     def _log(self, record: dict) -> None:
