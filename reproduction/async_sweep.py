@@ -1,7 +1,7 @@
 """LeRobot's async `robot_client` driving `intercept_sim` through `lerobot_policy_tidal.cli.policy_server`, for a
 few chunk-aggregation settings of the client; prints the table of docs/async_inference.md.
 
-    python examples/async_inference_sweep.py --checkpoint DIR [--seconds 10] [--repeats 2] [--out outputs/async_sweep]
+    python -m reproduction.async_sweep --checkpoint DIR [--seconds 10] [--repeats 2] [--out outputs/async_sweep]
 
 One server serves the settings one after another, `--repeats` rounds (a new client gets a freshly loaded
 policy). Each client is
@@ -16,12 +16,12 @@ import json
 import os
 import re
 import signal
-import socket
 import statistics
 import subprocess
 import sys
-import time
 from pathlib import Path
+
+from reproduction.processes import free_port, stop, wait_for
 
 TASK = "Intercept the moving red cube, put it in the drawer and close the drawer."
 RENAME = '{"observation.images.workspace": "observation.image"}'
@@ -41,30 +41,6 @@ CLIENT = (
     "register_third_party_plugins()\n"
     "rc.async_client()\n"
 )
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_for(predicate, timeout: float, proc: subprocess.Popen, what: str) -> None:
-    deadline = time.monotonic() + timeout
-    while not predicate():
-        if proc.poll() is not None or time.monotonic() > deadline:
-            raise RuntimeError(f"{what}: not reached (process exited: {proc.poll()})")
-        time.sleep(0.5)
-
-
-def stop(proc: subprocess.Popen, sig: int, timeout: float = 30) -> None:
-    if proc.poll() is None:
-        proc.send_signal(sig)
-        try:
-            proc.wait(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
 
 
 def run_setting(setting, *, checkpoint: Path, port: int, out: Path, seconds: float, env: dict, round_: int) -> Path:
