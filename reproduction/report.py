@@ -39,7 +39,7 @@ def commit() -> str:
     return head.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
 
 
-def _cpu() -> str:
+def cpu() -> str:
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
             if line.startswith("model name"):
@@ -78,7 +78,7 @@ def collect_results(preset_name: str, preset: Preset, out: Path, device: str, sp
         "split": split,
         "preset_config": asdict(preset),
         "commit": commit(),
-        "machine": {"cpu": _cpu(), "cores": os.cpu_count(), "device": device,
+        "machine": {"cpu": cpu(), "cores": os.cpu_count(), "device": device,
                     "python": platform.python_version(), **_versions()},
         "stage_times": json.loads(times.read_text()) if times.exists() else [],
         "declared_profiles": {p: LATENCY_PROFILES[p] for p in preset.profiles},
@@ -293,11 +293,13 @@ def render(results: dict, dest: Path) -> None:
         md.append(f"| {row} | {micro} | {motion_in} | {fmt(cell)} |")
 
     md += ["", "## Without the contact gate: the models deployed through lerobot-rollout (easy; first seed)", "",
-           f"| method | paused | non-paused ({preset['profiles'][0]}) | with the contact gate, paused |", "|---|---|---|---|"]
+           f"| method | paused | non-paused ({preset['profiles'][0]}) | with the contact gate, paused |",
+           "|---|---|---|---|"]
     first = lambda cell: None if cell is None else {**cell, "seeds": cell["seeds"][:1]}  # noqa: E731
     for row, recipe, schedule, gated in DEPLOYABLE_ROWS:
-        md.append(f"| {row} | {fmt(get(recipe=recipe, schedule=schedule, tier='easy'))} | "
-                  f"{fmt(get(recipe=recipe, schedule=schedule, tier='easy', protocol='non_paused', profile=preset['profiles'][0]))} | "
+        non_paused = get(recipe=recipe, schedule=schedule, tier="easy", protocol="non_paused",
+                         profile=preset["profiles"][0])
+        md.append(f"| {row} | {fmt(get(recipe=recipe, schedule=schedule, tier='easy'))} | {fmt(non_paused)} | "
                   f"{fmt(first(get(recipe=gated, schedule=schedule, tier='easy')))} |")
 
     md += ["", "## One-step generator accuracy (paused; success with 1 vs 4 Euler steps; first seed)", "",
