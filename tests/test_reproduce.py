@@ -55,9 +55,10 @@ def test_every_cell_table_and_artifact_of_the_tiny_run(tiny_run):
     assert "--policy.motion_input=difference_and_frame" in results["train_argv"]["tidal-seed0"]
     assert {"cpu", "cores", "torch", "lerobot", "mujoco"} <= set(results["machine"])
     assert {t["stage"] for t in results["stage_times"]} == {"collect", "motion", "train", "eval", "latency"}
+    assert all(t["commit"] for t in results["stage_times"])  # each stage run names the code that ran it
     tables = (publish / "tables.md").read_text()
     for heading in ("Table I", "Table II", "The paper's claims", "Table III", "One-step generator", "Fig. 3",
-                    "Measured latency and its replay", "φ_motion pretraining"):
+                    "Measured latency and its replay", "φ_motion pretraining", "Without the contact gate"):
         assert heading in tables
     assert "| orin | open_loop | 93 | 320 | 413 | 2.4 Hz |" in tables  # the paper's Table I baseline row
     assert "Replayed held steps identical to the measured log: **yes**" in tables
