@@ -80,11 +80,11 @@ def derived_checkpoint(run: Path, cell: Cell, out: Path) -> Path:
     return target
 
 
-def robot_args(cell_dir: Path, image_size: int, episode_steps: int | None) -> list[str]:
+def robot_args(run_dir: Path, image_size: int, episode_steps: int | None, seed: int) -> list[str]:
     budget = [] if episode_steps is None else [f"--robot.episode_steps={episode_steps}"]
     return ["--robot.type=intercept_sim", f"--robot.task={TIER}", f"--robot.image_size={image_size}", *budget,
-            f"--robot.seed={test_seed_base(0)}", f"--robot.episode_log_path={cell_dir / 'episodes.jsonl'}",
-            "--robot.log_command_times=true", f"--robot.calibration_dir={cell_dir / 'calibration'}",
+            f"--robot.seed={seed}", f"--robot.episode_log_path={run_dir / 'episodes.jsonl'}",
+            "--robot.log_command_times=true", f"--robot.calibration_dir={run_dir / 'calibration'}",
             f"--task={TIERS[TIER].description}"]
 
 
@@ -95,9 +95,19 @@ def actions_per_request(config: dict, schedule: str) -> int:
 
 
 def run_cell(cell: Cell, ckpt: Path, cell_dir: Path, args: argparse.Namespace, env: dict, port: int) -> list[str]:
-    """Runs the cell's deployment CLI until the robot has logged `args.episodes` episodes; returns its argv."""
+    """One deployment process per episode (seed test_seed_base(0) + k), stopped once the robot has logged
+    that episode: neither lerobot-rollout's default strategy nor the async client resets the policy when the
+    cell resets itself, and a policy that runs on into the next episode fails it. Returns the first argv."""
+    argvs = [run_episode(cell, ckpt, cell_dir / f"episode{k}", args, env, port, test_seed_base(0) + k)
+             for k in range(args.episodes)]
+    return argvs[0]
+
+
+def run_episode(cell: Cell, ckpt: Path, run_dir: Path, args: argparse.Namespace, env: dict, port: int,
+                seed: int) -> list[str]:
+    run_dir.mkdir(parents=True)
     config = json.loads((ckpt / "config.json").read_text())
-    robot = robot_args(cell_dir, config["input_features"]["observation.image"]["shape"][-1], args.episode_steps)
+    robot = robot_args(run_dir, config["input_features"]["observation.image"]["shape"][-1], args.episode_steps, seed)
     if cell.path == "async server":
         argv = [sys.executable, "-m", "lerobot.async_inference.robot_client", *robot,
                 f"--server_address=127.0.0.1:{port}", "--policy_type=tidal",
@@ -107,14 +117,13 @@ def run_cell(cell: Cell, ckpt: Path, cell_dir: Path, args: argparse.Namespace, e
     else:
         argv = [str(BIN / "lerobot-rollout"), *robot, f"--policy.path={ckpt}", "--inference.type=sync", "--fps=50",
                 "--duration=0", f"--rename_map={RENAME}", "--return_to_initial_position=false"]
-    log = cell_dir / "process.log"
-    episodes_path = cell_dir / "episodes.jsonl"
-    print(f"{cell.method}, {cell.path}: {' '.join(argv[1:])}", flush=True)
+    log = run_dir / "process.log"
+    episodes_path = run_dir / "episodes.jsonl"
+    print(f"{cell.method}, {cell.path}, seed {seed}: {' '.join(argv[1:])}", flush=True)
     with open(log, "w") as f:
-        proc = subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT, cwd=cell_dir, env=env)
+        proc = subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT, cwd=run_dir, env=env)
         try:
-            wait_for(lambda: len(complete(episodes_path)) >= args.episodes, 300 + args.episodes * 30, proc,
-                     f"{args.episodes} episodes of {cell.name} (log {log})")
+            wait_for(lambda: len(complete(episodes_path)) >= 1, 300, proc, f"episode {seed} of {cell.name} (log {log})")
         finally:
             stop(proc, signal.SIGINT, timeout=10)  # LeRobot's robot_client may ignore it; it is then killed
     return [Path(argv[0]).name if argv[0] != sys.executable else "python", *argv[1:]]
@@ -228,8 +237,9 @@ def main(argv: list[str] | None = None) -> None:
                 command = run_cell(cell, ckpt, cell_dir, args, env, server_port)
                 config = json.loads((ckpt / "config.json").read_text())
                 executed = config["chunk_size"] if cell.schedule == "open_loop" else config["n_action_steps"]
-                logged = [json.loads(line) for line in (cell_dir / "episodes.jsonl").read_text().splitlines()]
-                records = complete(cell_dir / "episodes.jsonl")[: args.episodes]
+                logs = [cell_dir / f"episode{k}" / "episodes.jsonl" for k in range(args.episodes)]
+                logged = [json.loads(line) for log in logs for line in log.read_text().splitlines()]
+                records = [complete(log)[0] for log in logs]
                 server_text = server_log.read_text()[offset:] if cell.path == "async server" else None
                 summary = summarise(cell, records, logged, server_text, executed)
                 summaries.append({**summary, "command": command, "records": records})
