@@ -68,7 +68,7 @@ def percentile(values: list[float], q: float) -> float:
 
 def episode(policy: TidalPolicy, ticks: int, camera: int, period_s: float):
     """Per tick (call kind, wall ms, caller-thread CPU ms, intent age at a micro step or None); backbone calls."""
-    sched = policy._scheduler
+    sched = policy._loop
     g = torch.Generator().manual_seed(1)
     frames = [{"observation.image": torch.rand(1, 3, camera, camera, generator=g),
                "observation.state": torch.randn(1, 7, generator=g)} for _ in range(ticks)]

@@ -20,7 +20,7 @@ from lerobot.configs.types import FeatureType, PolicyFeature
 
 from lerobot_policy_tidal import TidalConfig, TidalPolicy
 from lerobot_policy_tidal.cli.time_backbone import median_ms
-from lerobot_policy_tidal.scheduler import plan_step
+from lerobot_policy_tidal.inference_schedule import plan_step
 
 STEPS = 64  # control steps per select_action run: a whole number of every schedule's cycle at the defaults
 
@@ -28,7 +28,7 @@ STEPS = 64  # control steps per select_action run: a whole number of every sched
 def make_policy(schedule: str, image_size: int, state_dim: int, action_dim: int) -> TidalPolicy:
     cfg = TidalConfig(
         device="cpu",
-        schedule=schedule,
+        inference_schedule=schedule,
         input_features={
             "observation.image": PolicyFeature(FeatureType.VISUAL, (3, image_size, image_size)),
             "observation.state": PolicyFeature(FeatureType.STATE, (state_dim,)),
@@ -42,7 +42,7 @@ def make_policy(schedule: str, image_size: int, state_dim: int, action_dim: int)
 def timed_select_action(policy: TidalPolicy, obs: dict, steps: int) -> tuple[float, float]:
     """(total ms, ms inside backbone/head forwards) over `steps` select_action calls."""
     inside = [0.0]
-    sched = policy._scheduler
+    sched = policy._loop
     encode, generate = sched.encode, sched.generate
 
     def timed(fn):
@@ -87,7 +87,7 @@ def main() -> None:
         intent = policy.encode_intent(obs)
         backbone = median_ms(lambda: policy.encode_intent(obs), args.repeats)
         micro = median_ms(lambda: policy.generate_chunk(intent, obs, 1), args.repeats)
-        full_steps = TidalConfig(device="cpu", schedule="open_loop").resolved_flow_steps
+        full_steps = TidalConfig(device="cpu", inference_schedule="open_loop").resolved_flow_steps
         full = median_ms(lambda: policy.generate_chunk(policy.encode_intent(obs), obs, full_steps), args.repeats)
 
     n_params = sum(p.numel() for p in policy.parameters())

@@ -23,7 +23,7 @@ from gym_intercept.tiers import TIERS
 
 BIN = Path(sys.executable).parent
 REPO = Path(__file__).resolve().parents[1]
-# (label, --policy.schedule, --env.protocol): the rows of the demo's table.
+# (label, --policy.inference_schedule, --env.protocol): the rows of the demo's table.
 ROWS = (("TIDAL", "tidal", "paused"), ("TIDAL", "tidal", "non_paused"), ("open-loop", "open_loop", "non_paused"))
 
 
@@ -65,7 +65,7 @@ def main() -> None:
         info = eval_dir / "eval_info.json"
         if not info.exists():
             run([str(BIN / "lerobot-eval"), f"--policy.path={ckpt}", "--policy.device=cpu",
-                 f"--policy.schedule={schedule}", "--env.type=intercept", f"--env.task={args.task}",
+                 f"--policy.inference_schedule={schedule}", "--env.type=intercept", f"--env.task={args.task}",
                  "--env.image_size=32", f"--env.protocol={protocol}", "--env.latency_source=declared",
                  "--env.latency_profile=orin", f"--env.call_pattern={schedule}",
                  f"--eval.n_episodes={args.eval_episodes}", "--eval.batch_size=1", f"--output_dir={eval_dir}"])

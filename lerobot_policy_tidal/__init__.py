@@ -12,10 +12,10 @@ from lerobot_policy_tidal import cli_hooks
 from lerobot_policy_tidal.configuration_tidal import TidalConfig
 from lerobot_policy_tidal.modeling_tidal import TidalPolicy
 from lerobot_policy_tidal.processor_tidal import make_tidal_pre_post_processors
-from lerobot_policy_tidal.scheduler import SCHEDULES
+from lerobot_policy_tidal.inference_schedule import SCHEDULES
 
 for _schedule in SCHEDULES:
-    register_call_pattern(_schedule, TidalConfig(schedule=_schedule, device="cpu").call_pattern)
+    register_call_pattern(_schedule, TidalConfig(inference_schedule=_schedule, device="cpu").call_pattern)
 
 cli_hooks.install()  # the config's and checks' own messages reach lerobot-train/-eval users (cli_hooks.py)
 

@@ -2,7 +2,7 @@
 
 TIDAL is backbone-agnostic: the policy only needs `IntentBackbone.forward(images, tasks) -> (B, S, D)`.
 The default `ConvTransformerBackbone` trains from scratch on a CPU (nothing is downloaded) and is
-deliberately heavier than one action-head evaluation, which is the cost the scheduler skips.
+deliberately heavier than one action-head evaluation, which is the cost the inference loop skips.
 """
 
 from __future__ import annotations

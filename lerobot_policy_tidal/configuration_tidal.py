@@ -13,7 +13,7 @@ from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 from gym_intercept.latency import held_pattern, held_steps_for, parse_latency_profile
 
 from lerobot_policy_tidal.latency_sampler import deployment_offsets, observation_offsets
-from lerobot_policy_tidal.scheduler import SCHEDULES, Schedule, call_kinds, call_pattern
+from lerobot_policy_tidal.inference_schedule import SCHEDULES, InferenceSchedule, call_kinds, call_pattern
 
 ALIGNMENTS = ("misaligned", "aligned")
 FLOW_TIME_SAMPLINGS = ("beta", "uniform")
@@ -37,7 +37,7 @@ class TidalConfig(PreTrainedConfig):
     chunk_size: int = 16  # H: actions predicted per chunk
     n_action_steps: int = 4  # N: actions executed before the next micro update
     latency_stages: int = 4  # K: micro updates under one cached intent (training stages k = 0..K-1)
-    schedule: str = "tidal"  # tidal | open_loop | replan
+    inference_schedule: str = "tidal"  # tidal | open_loop | replan: when the backbone and the head run
     intent_refresh_steps: int | None = None  # control steps per macro cycle; None means chunk_size
     num_flow_steps: int | None = None  # Euler steps per chunk; None: 1 for tidal, 4 for the baselines
     # tidal only: the backbone runs in a background thread from each macro boundary while micro steps use the
@@ -129,7 +129,7 @@ class TidalConfig(PreTrainedConfig):
             "a micro step executes a prefix of the chunk",
         )
         _require(self.latency_stages >= 1, "latency_stages", f"must be >= 1, got {self.latency_stages}")
-        _require_choice(self.schedule, "schedule", SCHEDULES)
+        _require_choice(self.inference_schedule, "inference_schedule", SCHEDULES)
         _require_choice(self.training_alignment, "training_alignment", ALIGNMENTS)
         _require_choice(self.flow_time_sampling, "flow_time_sampling", FLOW_TIME_SAMPLINGS)
         _require_choice(self.backbone, "backbone", BACKBONES)
@@ -164,10 +164,11 @@ class TidalConfig(PreTrainedConfig):
         if self.num_flow_steps is not None:
             _require(self.num_flow_steps >= 1, "num_flow_steps", f"must be >= 1, got {self.num_flow_steps}")
         _require(
-            not self.async_intent_refresh or Schedule(self.schedule) is Schedule.TIDAL,
+            not self.async_intent_refresh or InferenceSchedule(self.inference_schedule) is InferenceSchedule.TIDAL,
             "async_intent_refresh",
-            f"is only meaningful for schedule='tidal' (got schedule={self.schedule!r}: open_loop and replan use an "
-            "intent on the call that computes it); set async_intent_refresh=false or schedule='tidal'",
+            f"is only meaningful for inference_schedule='tidal' (got inference_schedule={self.inference_schedule!r}: "
+            "open_loop and replan use an intent on the call that computes it); set async_intent_refresh=false or "
+            "inference_schedule='tidal'",
         )
         _require(
             not (self.async_intent_refresh and self.skip_elapsed_actions),
@@ -212,7 +213,7 @@ class TidalConfig(PreTrainedConfig):
             f"must be a positive multiple of 16 (four stride-2 convolutions), got {self.motion_image_size}",
         )
         if self.skip_elapsed_actions:
-            kinds = set(call_kinds(self.schedule, **self._plan_kwargs(elapsed=None)))
+            kinds = set(call_kinds(self.inference_schedule, **self._plan_kwargs(elapsed=None)))
             for kind in sorted(kinds - {"queued"}):
                 d = self.elapsed_steps[kind]
                 _require(
@@ -244,13 +245,13 @@ class TidalConfig(PreTrainedConfig):
 
     @property
     def plan_kwargs(self) -> dict:
-        """The scheduler's settings, with the skipped actions of `skip_elapsed_actions`."""
+        """The inference loop's settings, with the skipped actions of `skip_elapsed_actions`."""
         return self._plan_kwargs(self.elapsed_steps if self.skip_elapsed_actions else None)
 
     @property
     def call_pattern(self) -> str:
         """What this policy computes in each call, as gym_intercept's `--env.call_pattern`."""
-        return call_pattern(self.schedule, **self.plan_kwargs)
+        return call_pattern(self.inference_schedule, **self.plan_kwargs)
 
     @property
     def stage_offsets(self) -> tuple[list[int], list[int]]:
@@ -261,7 +262,7 @@ class TidalConfig(PreTrainedConfig):
         """
         held = [0]
         if self.latency_matched_training:
-            kinds = call_kinds(self.schedule, **self.plan_kwargs)
+            kinds = call_kinds(self.inference_schedule, **self.plan_kwargs)
             held = held_pattern(kinds, parse_latency_profile(self.deployment_latency), 1000.0 / self.deployment_fps)
         return deployment_offsets(held, self.n_action_steps, self.sampled_stages, self.resolved_refresh_steps)
 
@@ -285,7 +286,7 @@ class TidalConfig(PreTrainedConfig):
         """num_flow_steps, or the schedule's default where it is None (tidal 1, the baselines 4)."""
         if self.num_flow_steps is not None:
             return self.num_flow_steps
-        return 1 if Schedule(self.schedule) is Schedule.TIDAL else 4
+        return 1 if InferenceSchedule(self.inference_schedule) is InferenceSchedule.TIDAL else 4
 
     # lerobot's dataset windows: one list for every `observation.*` key, one for `action`.
     @property

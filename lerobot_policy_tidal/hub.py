@@ -29,7 +29,7 @@ with {{ flow_steps }} flow-matching Euler step(s) under that cached intent, and 
 | Setting | Value |
 | --- | --- |
 | Policy type | `tidal` |
-| Schedule | `{{ schedule }}` |
+| Inference schedule | `{{ schedule }}` |
 | H: actions per chunk (`chunk_size`) | {{ H }} |
 | N: actions executed per micro step (`n_action_steps`) | {{ N }} |
 | K: micro steps under one intent in training (`latency_stages`) | {{ K }} |
@@ -162,7 +162,7 @@ def make_model_card(
         card_data,
         template_str=TIDAL_CARD_TEMPLATE,
         repo_id=getattr(config, "repo_id", None),
-        schedule=config.schedule,
+        schedule=config.inference_schedule,
         H=config.chunk_size,
         N=config.n_action_steps,
         K=config.latency_stages,

@@ -1,6 +1,6 @@
 """TIDAL policy for LeRobot: Algorithm 1 at inference, Eq. 3-4 in training (paper §III).
 
-`TidalPolicy` calls the rooms of the paper: `scheduler` (macro/micro loops), `latency_sampler`
+`TidalPolicy` calls the rooms of the paper: `inference_schedule` (macro/micro loops), `latency_sampler`
 (misaligned samples), `flow_matching` (loss and Euler integration), `backbones` (intent).
 The action head `FlowActionHead` is a small DiT over the H action tokens.
 """
@@ -28,7 +28,7 @@ from lerobot_policy_tidal.flow_matching import (
 )
 from lerobot_policy_tidal.latency_sampler import pick_misaligned, sample_stages
 from lerobot_policy_tidal.motion import MicroCamBuffer, MotionPredictor, fuse_state, load_motion_weights
-from lerobot_policy_tidal.scheduler import CallCounts, InterleavedScheduler
+from lerobot_policy_tidal.inference_schedule import CallCounts, InferenceLoop
 
 # Batch key of the micro-cam frame N steps back, paired with the current frame for ΔI.
 MOTION_PREV_FRAME = "motion.previous_frame"
@@ -70,11 +70,11 @@ class TidalPolicy(PreTrainedPolicy):
             ),
             persistent=False,
         )
-        # Bound methods, so that copy.deepcopy(policy) gets a scheduler that runs the copy's weights.
-        self._scheduler = InterleavedScheduler(
+        # Bound methods, so that copy.deepcopy(policy) gets an inference loop that runs the copy's weights.
+        self._loop = InferenceLoop(
             self._infer_intent,
             self._infer_chunk,
-            schedule=config.schedule,
+            schedule=config.inference_schedule,
             **config.plan_kwargs,
             async_refresh=config.async_intent_refresh,
             async_swap_calls=config.async_intent_swap_calls,
@@ -120,7 +120,7 @@ class TidalPolicy(PreTrainedPolicy):
             contact = (obs[cfg.contact_key] > 0.5).to(motion.dtype).reshape(-1, 1)
         return fuse_state(obs[OBS_STATE], motion, contact)  # (B, D_s + D_m)
 
-    # Macro loop: backbone once per cycle, intent cached by the scheduler.
+    # Macro loop: backbone once per cycle, intent cached by the inference loop.
     def encode_intent(self, obs: dict) -> Tensor:
         images = [obs[key] for key in self.image_keys]
         tasks = _task_strings(obs.get("task"), images[0].shape[0])
@@ -207,11 +207,11 @@ class TidalPolicy(PreTrainedPolicy):
         cfg = self.config
         if not continue_schedule:
             return self.generate_chunk(self.encode_intent(batch), batch, cfg.resolved_flow_steps)
-        sched = self._scheduler
+        sched = self._loop
         if self.motion is not None:  # one call is N control steps: the previous request's frame is N steps old
             batch = {**batch, MOTION_PREV_FRAME: self._request_cam.swap(batch[cfg.motion_camera_key])}
         step = sched.counts.steps
-        if sched.intent is None or cfg.schedule != "tidal" or step % cfg.resolved_refresh_steps == 0:
+        if sched.intent is None or cfg.inference_schedule != "tidal" or step % cfg.resolved_refresh_steps == 0:
             sched.intent, sched.intent_step = self.encode_intent(batch), step
             sched.counts.backbone_calls += 1
         chunk = self.generate_chunk(sched.intent, batch, cfg.resolved_flow_steps)
@@ -222,15 +222,15 @@ class TidalPolicy(PreTrainedPolicy):
         return chunk
 
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
-        """Algorithm 1: the scheduler decides between backbone, head and queue (both run without grad). (B, A)"""
+        """Algorithm 1: the inference loop decides between backbone, head and queue (both run without grad). (B, A)"""
         if self.motion is not None:
             # Micro-cam: every call feeds the buffer, so a chunk computed in any call pairs its frame with the
             # frame N calls earlier, whatever the schedule computes when.
             batch = {**batch, MOTION_PREV_FRAME: self._micro_cam.swap(batch[self.config.motion_camera_key])}
-        return self._scheduler.step(batch)
+        return self._loop.step(batch)
 
     def reset(self) -> None:
-        self._scheduler.reset()
+        self._loop.reset()
         self._micro_cam.clear()
         self._request_cam.clear()
 
@@ -273,7 +273,7 @@ class TidalPolicy(PreTrainedPolicy):
     @property
     def call_counts(self) -> CallCounts:
         """Backbone calls and head evaluations since the last `reset()` (one eval episode batch)."""
-        return self._scheduler.counts
+        return self._loop.counts
 
     def get_optim_params(self):
         return self.parameters()

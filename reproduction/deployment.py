@@ -75,7 +75,7 @@ def derived_checkpoint(run: Path, cell: Cell, out: Path) -> Path:
     shutil.rmtree(target, ignore_errors=True)
     shutil.copytree(source, target)
     config = json.loads((target / "config.json").read_text())
-    config.update(schedule=cell.schedule, async_intent_refresh=cell.path == "sync + async refresh")
+    config.update(inference_schedule=cell.schedule, async_intent_refresh=cell.path == "sync + async refresh")
     (target / "config.json").write_text(json.dumps(config, indent=4))
     return target
 

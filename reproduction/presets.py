@@ -4,8 +4,8 @@ from dataclasses import dataclass, field
 
 # The paper's TIDAL recipe: misaligned samples, Beta(5, 1) flow time, w = 2 on the prefix (TidalConfig's
 # defaults), and its GR00T-style baseline: aligned samples, uniform flow time, flat weights, open-loop.
-TIDAL = ("--policy.schedule=tidal",)
-BASELINE = ("--policy.schedule=open_loop", "--policy.training_alignment=aligned",
+TIDAL = ("--policy.inference_schedule=tidal",)
+BASELINE = ("--policy.inference_schedule=open_loop", "--policy.training_alignment=aligned",
             "--policy.flow_time_sampling=uniform", "--policy.horizon_prefix_weight=1.0")
 # lerobot-rollout hands a policy the robot's `*.pos` / `*.vel` state and its cameras only, so a model that a
 # robot runs through it must not read the gripper contact (docs/deployment.md).

@@ -129,7 +129,7 @@ def call_pattern(cell: Cell) -> str:
     """What the evaluated policy computes per call, from the policy's own definition of its schedule."""
     from lerobot_policy_tidal import TidalConfig
 
-    cfg = TidalConfig(device="cpu", schedule=cell.schedule, intent_refresh_steps=cell.refresh,
+    cfg = TidalConfig(device="cpu", inference_schedule=cell.schedule, intent_refresh_steps=cell.refresh,
                       num_flow_steps=cell.flow_steps, deployment_latency=cell.profile if cell.skip else None,
                       skip_elapsed_actions=cell.skip)
     return cfg.call_pattern
@@ -138,7 +138,7 @@ def call_pattern(cell: Cell) -> str:
 def eval_argv(preset: Preset, out: Path, cell: Cell, seed: int, device: str, split: str = "test") -> list[str]:
     argv = [
         f"--policy.path={checkpoint(out, cell.recipe, seed)}", f"--policy.device={device}",
-        f"--policy.schedule={cell.schedule}", f"--policy.intent_refresh_steps={cell.refresh}",
+        f"--policy.inference_schedule={cell.schedule}", f"--policy.intent_refresh_steps={cell.refresh}",
         "--env.type=intercept", f"--env.task={cell.tier}", f"--env.image_size={preset.image_size}",
         f"--env.protocol={cell.protocol}", f"--env.latency_source={cell.source}",
         f"--env.latency_profile={cell.profile}", f"--env.call_pattern={call_pattern(cell)}",

@@ -11,7 +11,7 @@ import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
 
 from lerobot_policy_tidal import TidalConfig, TidalPolicy
-from lerobot_policy_tidal.scheduler import InterleavedScheduler
+from lerobot_policy_tidal.inference_schedule import InferenceLoop
 
 H, N, R = 16, 4, 16
 WORKER = "tidal-intent"
@@ -52,12 +52,12 @@ class Fakes:
         return dict(self.generates)
 
 
-def scheduler(fakes: Fakes, **kwargs) -> InterleavedScheduler:
-    return InterleavedScheduler(fakes.encode, fakes.generate, schedule="tidal", chunk_size=H, n_action_steps=N,
+def inference_loop(fakes: Fakes, **kwargs) -> InferenceLoop:
+    return InferenceLoop(fakes.encode, fakes.generate, schedule="tidal", chunk_size=H, n_action_steps=N,
                                 intent_refresh_steps=R, flow_steps=1, **kwargs)
 
 
-def run(sched: InterleavedScheduler, frames) -> list[int]:
+def run(sched: InferenceLoop, frames) -> list[int]:
     """The intent frame of the action executed at each frame (chunks carry their intent's frame)."""
     return [int(sched.step({"frame": t})) for t in frames]
 
@@ -76,7 +76,7 @@ def worker_threads() -> list[threading.Thread]:
     return [t for t in threading.enumerate() if t.name.startswith(WORKER) and t not in _EARLIER]
 
 
-def wait_for_pending(sched: InterleavedScheduler) -> None:
+def wait_for_pending(sched: InferenceLoop) -> None:
     concurrent.futures.wait([sched._pending], timeout=10)
 
 
@@ -85,7 +85,7 @@ def wait_for_pending(sched: InterleavedScheduler) -> None:
 
 def test_launch_at_16_swap_at_20_micro_steps_16_to_19_use_frame_0():
     fakes = Fakes()
-    sched = scheduler(fakes, async_refresh=True, async_swap_calls=4)
+    sched = inference_loop(fakes, async_refresh=True, async_swap_calls=4)
     executed = run(sched, range(16))
     fakes.gate.clear()  # the backbone launched at call 16 blocks until released
     executed += run(sched, range(16, 20))  # micro steps go on without it
@@ -107,7 +107,7 @@ def test_launch_at_16_swap_at_20_micro_steps_16_to_19_use_frame_0():
 @pytest.mark.parametrize("swap", [4, 8, 12])
 def test_swap_happens_exactly_swap_calls_after_the_launch_even_when_ready_earlier(swap):
     fakes = Fakes()
-    sched = scheduler(fakes, async_refresh=True, async_swap_calls=swap)
+    sched = inference_loop(fakes, async_refresh=True, async_swap_calls=swap)
     run(sched, range(17))
     wait_for_pending(sched)  # ready long before the swap call
     run(sched, range(17, 48))
@@ -121,7 +121,7 @@ def test_swap_happens_exactly_swap_calls_after_the_launch_even_when_ready_earlie
 
 def test_without_swap_calls_the_intent_is_used_from_the_first_micro_step_after_it_is_ready():
     fakes = Fakes()
-    sched = scheduler(fakes, async_refresh=True)
+    sched = inference_loop(fakes, async_refresh=True)
     run(sched, range(16))
     fakes.gate.clear()
     run(sched, range(16, 25))  # not ready at 16, 20 and 24
@@ -134,7 +134,7 @@ def test_without_swap_calls_the_intent_is_used_from_the_first_micro_step_after_i
 
 def test_a_refresh_due_while_the_previous_one_runs_is_skipped_without_waiting():
     fakes = Fakes()
-    sched = scheduler(fakes, async_refresh=True)
+    sched = inference_loop(fakes, async_refresh=True)
     run(sched, range(16))
     fakes.gate.clear()
     run(sched, range(16, 40))  # the backbone of frame 16 is still running at the boundary 32
@@ -153,7 +153,7 @@ def test_an_error_of_the_background_backbone_reaches_the_caller_at_the_swap():
             raise RuntimeError("backbone failed")
         return {"frame": 0}
 
-    sched = InterleavedScheduler(encode, Fakes().generate, schedule="tidal", chunk_size=H, n_action_steps=N,
+    sched = InferenceLoop(encode, Fakes().generate, schedule="tidal", chunk_size=H, n_action_steps=N,
                                  intent_refresh_steps=R, flow_steps=1, async_refresh=True, async_swap_calls=4)
     run(sched, range(20))
     with pytest.raises(RuntimeError, match="backbone failed"):
@@ -166,7 +166,7 @@ def test_an_error_of_the_background_backbone_reaches_the_caller_at_the_swap():
 
 def test_off_by_default_encodes_every_refresh_on_the_callers_thread():
     fakes = Fakes()
-    sched = scheduler(fakes)
+    sched = inference_loop(fakes)
     assert not sched.async_refresh
     run(sched, range(48))
     assert fakes.encodes == [(t, threading.current_thread().name) for t in (0, 16, 32)]
@@ -179,7 +179,7 @@ def test_off_by_default_encodes_every_refresh_on_the_callers_thread():
 
 def test_reset_mid_flight_awaits_the_backbone_and_discards_its_intent():
     fakes = Fakes()
-    sched = scheduler(fakes, async_refresh=True)
+    sched = inference_loop(fakes, async_refresh=True)
     run(sched, range(16))
     fakes.gate.clear()
     run(sched, range(16, 19))  # frame 16's backbone is running
@@ -200,7 +200,7 @@ def test_reset_mid_flight_awaits_the_backbone_and_discards_its_intent():
 
 def test_reset_discards_a_finished_intent_that_was_not_adopted_yet():
     fakes = Fakes()
-    sched = scheduler(fakes, async_refresh=True, async_swap_calls=8)
+    sched = inference_loop(fakes, async_refresh=True, async_swap_calls=8)
     run(sched, range(17))
     wait_for_pending(sched)
     sched.reset()
@@ -212,10 +212,11 @@ def test_reset_discards_a_finished_intent_that_was_not_adopted_yet():
 
 
 @pytest.mark.parametrize(("kwargs", "message"), [
-    (dict(async_intent_refresh=True, schedule="replan"),
-     r"TidalConfig\.async_intent_refresh is only meaningful for schedule='tidal' \(got schedule='replan'.*"
-     r"set async_intent_refresh=false or schedule='tidal'"),
-    (dict(async_intent_refresh=True, schedule="open_loop"), r"only meaningful for schedule='tidal'"),
+    (dict(async_intent_refresh=True, inference_schedule="replan"),
+     r"TidalConfig\.async_intent_refresh is only meaningful for inference_schedule='tidal' \(got "
+     r"inference_schedule='replan'.*set async_intent_refresh=false or inference_schedule='tidal'"),
+    (dict(async_intent_refresh=True, inference_schedule="open_loop"),
+     r"only meaningful for inference_schedule='tidal'"),
     (dict(async_intent_swap_calls=4), r"TidalConfig\.async_intent_swap_calls needs async_intent_refresh=true"),
     (dict(async_intent_refresh=True, async_intent_swap_calls=6),
      r"TidalConfig\.async_intent_swap_calls \(6\) must be a positive multiple of n_action_steps \(4\) below "
@@ -242,7 +243,7 @@ def test_config_accepts_the_options_for_tidal():
                                     dict(schedule="tidal", async_refresh=True, async_swap_calls=2)])
 def test_scheduler_refuses_what_the_config_refuses(kwargs):
     with pytest.raises(ValueError):
-        InterleavedScheduler(None, None, chunk_size=H, n_action_steps=N, intent_refresh_steps=R, flow_steps=1,
+        InferenceLoop(None, None, chunk_size=H, n_action_steps=N, intent_refresh_steps=R, flow_steps=1,
                              **kwargs)
 
 

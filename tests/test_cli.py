@@ -25,7 +25,7 @@ def test_train_writes_a_tidal_checkpoint(motion_checkpoint):
     assert {"config.json", "model.safetensors", "policy_preprocessor.json", "policy_postprocessor.json"} <= files
     config = json.loads((motion_checkpoint / "config.json").read_text())
     assert config["type"] == "tidal" and config["motion_source"] == "predicted"
-    assert config["schedule"] == "tidal" and config["chunk_size"] == 16 and config["n_action_steps"] == 4
+    assert config["inference_schedule"] == "tidal" and config["chunk_size"] == 16 and config["n_action_steps"] == 4
     pre = json.loads((motion_checkpoint / "policy_preprocessor.json").read_text())
     names = [s.get("registry_name") for s in pre["steps"]]
     assert names == ["rename_observations_processor", "to_batch_processor", "device_processor", "normalizer_processor"]

@@ -22,9 +22,9 @@ def test_aligned_mode_uses_one_stage():
 
 def test_schedule_dependent_defaults():
     assert TidalConfig(device="cpu").resolved_flow_steps == 1
-    assert TidalConfig(device="cpu", schedule="replan").resolved_flow_steps == 4
-    assert TidalConfig(device="cpu", schedule="open_loop").resolved_flow_steps == 4
-    assert TidalConfig(device="cpu", schedule="open_loop", num_flow_steps=2).resolved_flow_steps == 2
+    assert TidalConfig(device="cpu", inference_schedule="replan").resolved_flow_steps == 4
+    assert TidalConfig(device="cpu", inference_schedule="open_loop").resolved_flow_steps == 4
+    assert TidalConfig(device="cpu", inference_schedule="open_loop", num_flow_steps=2).resolved_flow_steps == 2
     assert TidalConfig(device="cpu").resolved_refresh_steps == 16
     assert TidalConfig(device="cpu", intent_refresh_steps=48).resolved_refresh_steps == 48
 
@@ -36,7 +36,8 @@ def test_schedule_dependent_defaults():
         ({"n_action_steps": 0}, "TidalConfig.n_action_steps must be >= 1, got 0"),
         ({"latency_stages": 0}, "TidalConfig.latency_stages must be >= 1, got 0"),
         ({"chunk_size": 0}, "TidalConfig.chunk_size must be >= 1"),
-        ({"schedule": "fast"}, "TidalConfig.schedule must be one of ['tidal', 'open_loop', 'replan'], got 'fast'"),
+        ({"inference_schedule": "fast"},
+         "TidalConfig.inference_schedule must be one of ['tidal', 'open_loop', 'replan'], got 'fast'"),
         ({"intent_refresh_steps": 18}, "TidalConfig.intent_refresh_steps (18) must be a positive multiple of n_action_steps (4)"),
         ({"intent_refresh_steps": 0}, "TidalConfig.intent_refresh_steps (0) must be a positive multiple"),
         ({"training_alignment": "late"}, "TidalConfig.training_alignment must be one of ['misaligned', 'aligned']"),

@@ -179,7 +179,7 @@ def _executed(policy: TidalPolicy, calls: int) -> tuple[list[int], list[int]]:
         made.append(policy.call_counts.steps)
         return torch.arange(H, dtype=torch.float32).view(1, H, 1).expand(1, H, 4)
 
-    policy._scheduler.generate = generate
+    policy._loop.generate = generate
     policy.reset()
     obs = {"observation.image": torch.rand(1, 3, 32, 32, generator=torch.Generator().manual_seed(0)),
            "observation.state": torch.zeros(1, 7)}
@@ -199,13 +199,13 @@ def test_tidal_skips_3_actions_on_the_macro_call_and_1_on_micro_calls():
 
 
 def test_replan_skips_5_actions():
-    actions, made = _executed(tiny_policy(schedule="replan", deployment_latency="orin", skip_elapsed_actions=True), 24)
+    actions, made = _executed(tiny_policy(inference_schedule="replan", deployment_latency="orin", skip_elapsed_actions=True), 24)
     assert made == list(range(0, 24, 4))
     assert actions == [5, 6, 7, 8] * 6
 
 
 def test_open_loop_executes_5_to_15_and_replans_every_11_calls():
-    policy = tiny_policy(schedule="open_loop", deployment_latency="orin", skip_elapsed_actions=True)
+    policy = tiny_policy(inference_schedule="open_loop", deployment_latency="orin", skip_elapsed_actions=True)
     actions, made = _executed(policy, 33)
     assert made == [0, 11, 22]
     assert actions == list(range(5, 16)) * 3
@@ -235,7 +235,7 @@ def test_zero_latency_options_change_nothing(schedule):
     runs = []
     for kwargs in ({}, dict(deployment_latency="zero", skip_elapsed_actions=True, latency_matched_training=True)):
         torch.manual_seed(0)
-        policy = tiny_policy(schedule=schedule, motion_source="predicted", **kwargs)
+        policy = tiny_policy(inference_schedule=schedule, motion_source="predicted", **kwargs)
         torch.manual_seed(1)
         policy.reset()
         runs.append((torch.stack([policy.select_action(obs) for _ in range(24)]), policy.config))

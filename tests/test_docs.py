@@ -1,5 +1,5 @@
 """The documents agree with the code: README.md and docs/ tables against the dataclasses and presets they
-describe, the README's timeline against the scheduler, and every relative link resolves."""
+describe, the README's timeline against the inference schedule, and every relative link resolves."""
 
 import ast
 import re
@@ -103,7 +103,7 @@ def test_env_md_lists_the_env_config_fields_with_their_defaults():
 
 def test_readme_timeline_is_what_the_scheduler_plans():
     from lerobot_policy_tidal import TidalConfig
-    from lerobot_policy_tidal.scheduler import SCHEDULES, plan_step
+    from lerobot_policy_tidal.inference_schedule import SCHEDULES, plan_step
 
     default = TidalConfig(device="cpu")
     text = README.read_text()
@@ -114,10 +114,10 @@ def test_readme_timeline_is_what_the_scheduler_plans():
     assert set(rows) == set(SCHEDULES)
     for schedule, cells in rows.items():
         drawn = [symbols[c] for c in cells if c != "|"]
-        cfg = TidalConfig(device="cpu", schedule=schedule)
+        cfg = TidalConfig(device="cpu", inference_schedule=schedule)
         planned = [plan_step(schedule, step, **cfg.plan_kwargs).kind.value for step in range(len(drawn))]
         assert drawn == planned, schedule
-    assert f"({TidalConfig(device='cpu', schedule='open_loop').resolved_flow_steps} Euler steps)" in block
+    assert f"({TidalConfig(device='cpu', inference_schedule='open_loop').resolved_flow_steps} Euler steps)" in block
 
 
 def test_env_md_held_steps_example_follows_the_orin_profile():

@@ -140,7 +140,7 @@ def test_cli_error_ends_in_its_cause_and_fix(runs, case, message):
     "arg, message",
     [
         ("--policy.latency_stages=0", "TidalConfig.latency_stages must be >= 1, got 0."),
-        ("--policy.schedule=fast", "TidalConfig.schedule must be one of ['tidal', 'open_loop', 'replan'], got 'fast'"),
+        ("--policy.inference_schedule=fast", "TidalConfig.inference_schedule must be one of ['tidal', 'open_loop', 'replan'], got 'fast'"),
         ("--policy.intent_refresh_steps=6", "TidalConfig.intent_refresh_steps (6) must be a positive multiple of "
                                             "n_action_steps (4)"),
         ("--policy.flow_beta_alpha=-1", "Beta parameters must be > 0, got (-1.0, 1.0)"),

@@ -160,7 +160,7 @@ def test_push_uploads_config_weights_processors_and_model_card(hub, pushed):
     meta = card.split("---")[1]
     assert "model_name: tidal" in meta and f"datasets: {DATASET_ID}" in meta and "library_name: lerobot" in meta
     assert f"# TIDAL policy: `{REPO_ID}`" in card
-    assert "| Schedule | `tidal` |" in card
+    assert "| Inference schedule | `tidal` |" in card
     assert "| H: actions per chunk (`chunk_size`) | 16 |" in card
     assert "| N: actions executed per micro step (`n_action_steps`) | 4 |" in card
     assert "| K: micro steps under one intent in training (`latency_stages`) | 4 |" in card

@@ -96,7 +96,7 @@ def test_micro_cam_buffer_swaps_and_clears():
 @pytest.mark.parametrize("schedule", ["tidal", "open_loop"])
 def test_policy_buffer_holds_previous_micro_frame_and_reset_clears_it(schedule):
     policy = make_policy("predicted")
-    policy.config.schedule = schedule
+    policy.config.inference_schedule = schedule
     policy = TidalPolicy(policy.config).eval()
     pairs = []
     policy.motion.register_forward_pre_hook(lambda mod, args: pairs.append((args[0][0, 0, 0, 0].item(), args[1][0, 0, 0, 0].item())))

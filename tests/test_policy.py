@@ -112,7 +112,7 @@ def test_one_euler_step_from_noise_lands_on_an_overfit_chunk():
 
 @pytest.mark.parametrize("schedule", ["tidal", "open_loop", "replan"])
 def test_checkpoint_round_trip_gives_identical_actions(tmp_path, synthetic_dataset, schedule):
-    _, policy, dataset, pre, _ = make_policy_and_data(synthetic_dataset, schedule=schedule)
+    _, policy, dataset, pre, _ = make_policy_and_data(synthetic_dataset, inference_schedule=schedule)
     perturb_weights(policy, seed=0)  # fresh, the zero-initialised head gives the same actions for any weights
     policy.save_pretrained(tmp_path / "ckpt")
     loaded = TidalPolicy.from_pretrained(tmp_path / "ckpt")
@@ -142,7 +142,7 @@ def test_a_deep_copy_acts_with_its_own_weights(synthetic_dataset):
         torch.manual_seed(123)
         p.reset()
         runs.append(torch.stack([p.select_action(obs) for _ in range(8)]))
-    assert (runs[0] - runs[1]).abs().max() > 0.05  # the copy's scheduler runs the copy, not the original
+    assert (runs[0] - runs[1]).abs().max() > 0.05  # the copy's inference loop runs the copy, not the original
     assert clone.call_counts.steps == 8 and policy.call_counts.steps == 8
 
 

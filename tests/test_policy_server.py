@@ -34,7 +34,7 @@ def tiny_checkpoint(tmp_path_factory) -> Path:
 
 def _policy(schedule: str = "tidal") -> TidalPolicy:
     cfg = TidalConfig(
-        device="cpu", schedule=schedule, chunk_size=16, n_action_steps=4, dim_model=32, n_heads=2, n_head_layers=1,
+        device="cpu", inference_schedule=schedule, chunk_size=16, n_action_steps=4, dim_model=32, n_heads=2, n_head_layers=1,
         dim_feedforward=64, backbone_dim=32, backbone_layers=1, backbone_heads=2,
         input_features={"observation.image": PolicyFeature(FeatureType.VISUAL, (3, 32, 32)),
                         "observation.state": PolicyFeature(FeatureType.STATE, (2,))},
@@ -64,7 +64,7 @@ def test_a_chunk_request_is_the_next_micro_cycle_on_the_cached_intent():
     # Call 5 used call 4's intent and call 5's state.
     intent = encode(_obs(4))
     policy.reset()
-    policy._scheduler.intent, policy._scheduler.counts.steps = intent, 20
+    policy._loop.intent, policy._loop.counts.steps = intent, 20
     torch.manual_seed(3)
     continued = policy.predict_action_chunk(_obs(5), continue_schedule=True)
     torch.manual_seed(3)

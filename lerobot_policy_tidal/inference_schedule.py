@@ -19,13 +19,13 @@ from typing import Any, Callable
 from gym_intercept.latency import format_call_pattern
 
 
-class Schedule(str, Enum):
+class InferenceSchedule(str, Enum):
     TIDAL = "tidal"  # backbone every `intent_refresh_steps`, one-step chunk every N, execute N
     OPEN_LOOP = "open_loop"  # backbone + full integration every H, execute all H
     REPLAN = "replan"  # backbone + full integration every N, execute N
 
 
-SCHEDULES = tuple(s.value for s in Schedule)
+SCHEDULES = tuple(s.value for s in InferenceSchedule)
 
 
 class CallKind(str, Enum):
@@ -55,7 +55,7 @@ class StepPlan:
 
 
 def plan_step(
-    schedule: Schedule | str,
+    schedule: InferenceSchedule | str,
     step: int,
     *,
     chunk_size: int,
@@ -70,35 +70,35 @@ def plan_step(
     from that call is then executed from its action d: `tidal` and `replan` execute actions d..d+N-1,
     `open_loop` the remaining H - d (so its cycle is H - d calls). None executes from action 0.
     """
-    schedule = Schedule(schedule)
+    schedule = InferenceSchedule(schedule)
     elapsed = elapsed or {}
-    if schedule is Schedule.OPEN_LOOP:
+    if schedule is InferenceSchedule.OPEN_LOOP:
         skip = elapsed.get(CallKind.FULL.value if flow_steps > 1 else CallKind.MACRO.value, 0)
         boundary = step % (chunk_size - skip) == 0
         return StepPlan(boundary, boundary, flow_steps, chunk_size - skip, skip)
     resample = step % n_action_steps == 0
-    refresh = resample if schedule is Schedule.REPLAN else step % intent_refresh_steps == 0
+    refresh = resample if schedule is InferenceSchedule.REPLAN else step % intent_refresh_steps == 0
     plan = StepPlan(refresh, resample, flow_steps, n_action_steps)
     return StepPlan(refresh, resample, flow_steps, n_action_steps, elapsed.get(plan.kind.value, 0) if resample else 0)
 
 
-def call_period(schedule: Schedule | str, *, chunk_size: int, n_action_steps: int, intent_refresh_steps: int,
+def call_period(schedule: InferenceSchedule | str, *, chunk_size: int, n_action_steps: int, intent_refresh_steps: int,
                 elapsed: Mapping[str, int] | None = None, flow_steps: int = 1) -> int:
     """Calls after which the plans repeat."""
-    if Schedule(schedule) is Schedule.OPEN_LOOP:
+    if InferenceSchedule(schedule) is InferenceSchedule.OPEN_LOOP:
         skip = (elapsed or {}).get(CallKind.FULL.value if flow_steps > 1 else CallKind.MACRO.value, 0)
         return chunk_size - skip
-    if Schedule(schedule) is Schedule.REPLAN:
+    if InferenceSchedule(schedule) is InferenceSchedule.REPLAN:
         return n_action_steps
     return math.lcm(n_action_steps, intent_refresh_steps)
 
 
-def call_kinds(schedule: Schedule | str, **plan) -> tuple[str, ...]:
+def call_kinds(schedule: InferenceSchedule | str, **plan) -> tuple[str, ...]:
     """One period of call kinds: what a declared-latency env charges (see gym_intercept.latency)."""
     return tuple(plan_step(schedule, step, **plan).kind.value for step in range(call_period(schedule, **plan)))
 
 
-def call_pattern(schedule: Schedule | str, **plan) -> str:
+def call_pattern(schedule: InferenceSchedule | str, **plan) -> str:
     """`call_kinds` as the env's `call_pattern` string, e.g. "macro,queued*3,micro,queued*3,..."."""
     return format_call_pattern(call_kinds(schedule, **plan))
 
@@ -113,7 +113,7 @@ class CallCounts:
     steps: int = 0
 
 
-class InterleavedScheduler:
+class InferenceLoop:
     """Runs Algorithm 1 over two callables.
 
     `encode(obs) -> intent` is the macro loop (backbone); `generate(intent, obs, flow_steps) -> (B, H, A)`
@@ -135,7 +135,7 @@ class InterleavedScheduler:
         encode: Callable[[Any], Any],
         generate: Callable[[Any, Any, int], Any],
         *,
-        schedule: Schedule | str,
+        schedule: InferenceSchedule | str,
         chunk_size: int,
         n_action_steps: int,
         intent_refresh_steps: int,
@@ -146,8 +146,8 @@ class InterleavedScheduler:
     ):
         self.encode = encode
         self.generate = generate
-        self.schedule = Schedule(schedule)
-        if async_refresh and self.schedule is not Schedule.TIDAL:
+        self.schedule = InferenceSchedule(schedule)
+        if async_refresh and self.schedule is not InferenceSchedule.TIDAL:
             raise ValueError(f"async_refresh needs schedule='tidal', got {self.schedule.value!r}: open_loop and "
                              "replan use a new intent on the call that computes it")
         if async_swap_calls is not None and not (

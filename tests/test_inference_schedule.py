@@ -1,7 +1,7 @@
 import pytest
 import torch
 
-from lerobot_policy_tidal.scheduler import CallKind, InterleavedScheduler, plan_step
+from lerobot_policy_tidal.inference_schedule import CallKind, InferenceLoop, plan_step
 
 H, N = 16, 4
 
@@ -25,7 +25,7 @@ class Recorder:
 
 def run(schedule, flow_steps, refresh=H, steps=48):
     rec = Recorder()
-    sched = InterleavedScheduler(rec.encode, rec.generate, schedule=schedule, chunk_size=H,
+    sched = InferenceLoop(rec.encode, rec.generate, schedule=schedule, chunk_size=H,
                                  n_action_steps=N, intent_refresh_steps=refresh, flow_steps=flow_steps)
     actions = []
     for t in range(steps):
