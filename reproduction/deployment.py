@@ -168,7 +168,7 @@ def render(results: dict, dest: Path) -> None:
 
     md = ["# Deployment paths on intercept_sim (easy, wall clock)", "",
           f"Commit `{results['commit']}`; {results['machine']}. Models: the first-seed models without the contact "
-          f"gate of the run `{results['run']}` (recipes {', '.join(sorted({c['recipe'] for c in results['cells']}))}). "
+          f"gate of a reproduction run (recipes {', '.join(sorted({c['recipe'] for c in results['cells']}))}). "
           f"{results['episodes']} episodes per row, robot seeds {test_seed_base(0)} + k (the same episodes in every "
           "row). "
           "Success: rate and 95 % bootstrap interval over episodes (one training seed: the interval says nothing "
