@@ -6,7 +6,6 @@ import json
 import os
 import re
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -18,6 +17,7 @@ from lerobot.configs.types import FeatureType, PolicyFeature
 
 from lerobot_policy_tidal import TidalConfig, TidalPolicy
 from helpers.cli import train_tiny_checkpoint
+from reproduction.processes import free_port, stop
 
 
 # Each process imports torch, lerobot and the plugin first: 35-60 s on a loaded 2-core machine, once over 240 s.
@@ -137,12 +137,6 @@ def test_an_observation_past_the_last_sent_action_is_run_even_if_similar(tmp_pat
     assert not server._obs_sanity_checks(obs(24), last)  # run once per timestep
 
 
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _wait_for(predicate, timeout: float, what: str, *procs: subprocess.Popen, logs: tuple[Path, ...] = ()):
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -157,21 +151,11 @@ def _wait_for(predicate, timeout: float, what: str, *procs: subprocess.Popen, lo
                 f"\n{tails}")
 
 
-def _stop(proc: subprocess.Popen, sig: int) -> None:
-    if proc.poll() is None:
-        proc.send_signal(sig)
-        try:
-            proc.wait(timeout=STOP_S)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=STOP_S)
-
-
 def test_lerobot_robot_client_drives_the_robot_through_the_server(tiny_checkpoint, tmp_path):
     pytest.importorskip("grpc", reason="LeRobot's async inference needs grpcio (pip install 'lerobot[async]')")
     from gym_intercept.tiers import TIERS
 
-    port = _free_port()
+    port = free_port()
     episodes, server_log, client_log = tmp_path / "episodes.jsonl", tmp_path / "server.log", tmp_path / "client.log"
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", "MUJOCO_GL": "egl"}
     # cwd=tmp_path: both of LeRobot's async processes write logs/<name>_<time>.log into their working directory.
@@ -196,8 +180,9 @@ def test_lerobot_robot_client_drives_the_robot_through_the_server(tiny_checkpoin
                       "two logged episodes", server, client, logs=(server_log, client_log))
         finally:
             if client is not None:
-                _stop(client, signal.SIGINT)  # Ctrl-C: the client disconnects the robot, which logs `interrupted`
-            _stop(server, signal.SIGTERM)
+                # Ctrl-C: the client disconnects the robot, which logs `interrupted`
+                stop(client, signal.SIGINT, timeout=STOP_S)
+            stop(server, signal.SIGTERM, timeout=STOP_S)
 
     records = [json.loads(line) for line in episodes.read_text().splitlines()]
     # The last record may be the episode Ctrl-C cut short (`interrupted`), if it had ticked before the disconnect.
