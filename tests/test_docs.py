@@ -101,7 +101,7 @@ def test_env_md_lists_the_env_config_fields_with_their_defaults():
     assert_documented(DOCS / "env.md", expected)
 
 
-def test_readme_timeline_is_what_the_scheduler_plans():
+def test_readme_timeline_is_what_the_inference_schedule_plans():
     from lerobot_policy_tidal import TidalConfig
     from lerobot_policy_tidal.inference_schedule import SCHEDULES, plan_step
 
