@@ -15,7 +15,8 @@ LeRobot user deploys with:
   `tidal` and `replan`; `open_loop` H = 16, of which it executes 15).
 
 Every (method, path) runs the same `--episodes` easy episodes: robot seeds `test_seed_base(0) + k`, the
-episode seeds of the run's first-seed test cells. The robot logs each command's arrival; the gaps between
+episode seeds of the run's first-seed test cells, each in a fresh process (nothing resets the policy when
+the cell resets itself; docs/deployment.md). The robot logs each command's arrival; the gaps between
 arrivals are the control loop's ticks as the arm sees them (20 ms when every call fits its tick). Writes
 `results.json` (every episode record and command), `tables.md` and `tick_gaps.png` to `--publish`.
 """
