@@ -5,7 +5,8 @@
 Drives the robot in this process the way lerobot-rollout's sync engine does (one `select_action` per 20 ms
 tick, the policy's own processors), twice over the same episodes: once without touching the policy when
 the cell resets itself (what lerobot-rollout's default strategy and LeRobot's async client do), once with
-`policy.reset()` at each new episode. The checkpoint must deploy on the robot (no contact gate, no
+`policy.reset()` at each new episode, and traces the gripper through the first ticks of the second episode.
+The checkpoint must deploy on the robot (no contact gate, no
 privileged cue; docs/deployment.md).
 """
 
@@ -28,7 +29,8 @@ from lerobot_policy_tidal import TidalPolicy  # noqa: E402
 DT = 0.02
 
 
-def run(checkpoint: str, episodes: int, seed: int, reset: bool) -> list[dict]:
+def run(checkpoint: str, episodes: int, seed: int, reset: bool) -> tuple[list[dict], list[tuple[float, float]]]:
+    """The episode records, and (gripper command, gripper opening in m) at each tick of the second episode."""
     policy = TidalPolicy.from_pretrained(checkpoint).eval()
     pre, post = make_pre_post_processors(policy.config, checkpoint)
     log = Path(tempfile.mkdtemp()) / "episodes.jsonl"
@@ -45,7 +47,7 @@ def run(checkpoint: str, episodes: int, seed: int, reset: bool) -> list[dict]:
         with torch.no_grad():
             return post(policy.select_action(pre(batch)))[0]
 
-    seen = 0
+    seen, trace = 0, []
     try:
         for _ in range(2 * policy.config.chunk_size):  # warm up while the first episode waits for a command
             act()
@@ -56,11 +58,14 @@ def run(checkpoint: str, episodes: int, seed: int, reset: bool) -> list[dict]:
                 if reset:
                     policy.reset()
             tick = time.monotonic()
-            robot.send_action(dict(zip(ACTION_KEYS, act().tolist())))
+            action = act()
+            robot.send_action(dict(zip(ACTION_KEYS, action.tolist())))
+            if done == 1:
+                trace.append((float(action[3]), robot.get_observation()["gripper_opening.pos"]))
             time.sleep(max(0.0, DT - (time.monotonic() - tick)))
     finally:
         robot.disconnect()
-    return [json.loads(line) for line in log.read_text().splitlines()][:episodes]
+    return [json.loads(line) for line in log.read_text().splitlines()][:episodes], trace
 
 
 def main() -> None:
@@ -73,11 +78,19 @@ def main() -> None:
     print("| policy at each cell reset | " + " | ".join(f"seed {args.seed + k}" for k in range(args.episodes))
           + " | successes |")
     print("|---|" + "---|" * (args.episodes + 1))
+    traces = {}
     for reset in (False, True):
-        records = run(args.checkpoint, args.episodes, args.seed, reset)
+        records, traces[reset] = run(args.checkpoint, args.episodes, args.seed, reset)
         print(f"| {'policy.reset()' if reset else 'left as is'} | "
               + " | ".join(f"{r['end']} ({r['sim_steps']} ticks)" for r in records)
               + f" | {sum(r['success'] for r in records)}/{len(records)} |", flush=True)
+    ticks = range(0, 40, 4)
+    print("\nSecond episode, gripper command (-1 open, +1 closed) / opening (mm) at tick k after the reset\n")
+    print("| policy at each cell reset | " + " | ".join(f"k={k}" for k in ticks) + " |")
+    print("|---|" + "---|" * len(ticks))
+    for reset, trace in traces.items():
+        print(f"| {'policy.reset()' if reset else 'left as is'} | "
+              + " | ".join(f"{c:+.1f} / {o * 1000:.0f}" for c, o in trace[:40:4]) + " |")
 
 
 if __name__ == "__main__":
