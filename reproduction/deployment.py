@@ -35,6 +35,8 @@ from pathlib import Path
 import numpy as np
 
 from gym_intercept.tiers import TIERS
+from lerobot_policy_tidal import TidalConfig
+from lerobot_policy_tidal.inference_schedule import plan_step
 from reproduction import stats
 from reproduction.cells import DEPLOYABLE_ROWS
 from reproduction.processes import free_port, stop, wait_for
@@ -89,31 +91,37 @@ def robot_args(run_dir: Path, image_size: int, episode_steps: int | None, seed: 
             f"--task={TIERS[TIER].description}"]
 
 
-def actions_per_request(config: dict, schedule: str) -> int:
+def executed_per_chunk(config: TidalConfig) -> int:
+    """Actions of a new chunk that the policy's own schedule executes (N, or H for open_loop)."""
+    return plan_step(config.inference_schedule, 0, **config.plan_kwargs).execute
+
+
+def actions_per_request(config: TidalConfig) -> int:
     """The client drops a chunk's first action (its timestep has been executed), so a request of k actions
     executes k - 1: N + 1 for the schedules that execute N per chunk; H for open_loop (H - 1 executed)."""
-    return config["chunk_size"] if schedule == "open_loop" else config["n_action_steps"] + 1
+    return min(executed_per_chunk(config) + 1, config.chunk_size)
 
 
-def run_cell(cell: Cell, ckpt: Path, cell_dir: Path, args: argparse.Namespace, env: dict, port: int) -> list[str]:
+def run_cell(cell: Cell, ckpt: Path, config: TidalConfig, cell_dir: Path, args: argparse.Namespace, env: dict,
+             port: int) -> list[str]:
     """One deployment process per episode (seed test_seed_base(0) + k), stopped once the robot has logged
     that episode: neither lerobot-rollout's default strategy nor the async client resets the policy when the
     cell resets itself, and a policy that runs on into the next episode fails it. Returns the first argv."""
-    argvs = [run_episode(cell, ckpt, cell_dir / f"episode{k}", args, env, port, test_seed_base(0) + k)
+    argvs = [run_episode(cell, ckpt, config, cell_dir / f"episode{k}", args, env, port, test_seed_base(0) + k)
              for k in range(args.episodes)]
     return argvs[0]
 
 
-def run_episode(cell: Cell, ckpt: Path, run_dir: Path, args: argparse.Namespace, env: dict, port: int,
-                seed: int) -> list[str]:
+def run_episode(cell: Cell, ckpt: Path, config: TidalConfig, run_dir: Path, args: argparse.Namespace, env: dict,
+                port: int, seed: int) -> list[str]:
     run_dir.mkdir(parents=True)
-    config = json.loads((ckpt / "config.json").read_text())
-    robot = robot_args(run_dir, config["input_features"]["observation.image"]["shape"][-1], args.episode_steps, seed)
+    image_size = config.image_features["observation.image"].shape[-1]
+    robot = robot_args(run_dir, image_size, args.episode_steps, seed)
     if cell.path == "async server":
         argv = [sys.executable, "-m", "lerobot.async_inference.robot_client", *robot,
                 f"--server_address=127.0.0.1:{port}", "--policy_type=tidal",
                 f"--pretrained_name_or_path={ckpt}", "--policy_device=cpu", "--fps=50",
-                f"--actions_per_chunk={actions_per_request(config, cell.schedule)}", "--chunk_size_threshold=0.5",
+                f"--actions_per_chunk={actions_per_request(config)}", "--chunk_size_threshold=0.5",
                 "--aggregate_fn_name=weighted_average"]
     else:
         argv = [str(BIN / "lerobot-rollout"), *robot, f"--policy.path={ckpt}", "--inference.type=sync", "--fps=50",
@@ -137,15 +145,20 @@ def complete(path: Path) -> list[dict]:
     return [r for r in map(json.loads, path.read_text().splitlines()) if r["end"] != "interrupted"]
 
 
+def tick_gaps_ms(records: list[dict]) -> np.ndarray:
+    """The gaps between successive command arrivals within each episode, in ms."""
+    return np.concatenate([np.diff(r["command_times_s"]) * 1000 for r in records])
+
+
 def summarise(cell: Cell, records: list[dict], logged: list[dict], server_text: str | None,
-              executed_per_chunk: int) -> dict:
+              executed: int) -> dict:
     """`records`: the cell's first episodes, which every figure but the server's request rate comes from;
     `logged`: every episode the robot logged while the client ran (its requests are not per episode)."""
     seconds = sum(r["duration_s"] for r in records)
     commands = sum(r["commands"] for r in records)
-    gaps_ms = np.concatenate([np.diff(r["command_times_s"]) * 1000 for r in records])
-    if server_text is None:  # one select_action per command; a new chunk every `executed_per_chunk` of them
-        chunks_per_s = commands / executed_per_chunk / seconds
+    gaps_ms = tick_gaps_ms(records)
+    if server_text is None:  # one select_action per command; a new chunk every `executed` of them
+        chunks_per_s = commands / executed / seconds
     else:
         requests = len(re.findall(r"Running inference for observation #\d+", server_text))
         chunks_per_s = requests / sum(r["duration_s"] for r in logged)
@@ -187,7 +200,7 @@ def render(results: dict, dest: Path) -> None:
     (dest / "tables.md").write_text("\n".join(md) + "\n")
 
     fig, ax = plt.subplots(figsize=(8, 3.6))
-    gaps = [np.concatenate([np.diff(r["command_times_s"]) * 1000 for r in c["records"]]) for c in results["cells"]]
+    gaps = [tick_gaps_ms(c["records"]) for c in results["cells"]]
     ax.boxplot(gaps, whis=(1, 99), showfliers=True, flierprops={"markersize": 2})
     ax.set_xticks(range(1, len(gaps) + 1),
                   [f"{c['method']}\n{c['path']}" for c in results["cells"]], fontsize=6)
@@ -234,15 +247,14 @@ def main(argv: list[str] | None = None) -> None:
                 shutil.rmtree(cell_dir, ignore_errors=True)
                 cell_dir.mkdir(parents=True)
                 ckpt = derived_checkpoint(run, cell, out)
+                config = TidalConfig.from_pretrained(ckpt)
                 offset = len(server_log.read_text())
-                command = run_cell(cell, ckpt, cell_dir, args, env, server_port)
-                config = json.loads((ckpt / "config.json").read_text())
-                executed = config["chunk_size"] if cell.schedule == "open_loop" else config["n_action_steps"]
+                command = run_cell(cell, ckpt, config, cell_dir, args, env, server_port)
                 logs = [cell_dir / f"episode{k}" / "episodes.jsonl" for k in range(args.episodes)]
                 logged = [json.loads(line) for log in logs for line in log.read_text().splitlines()]
                 records = [complete(log)[0] for log in logs]
                 server_text = server_log.read_text()[offset:] if cell.path == "async server" else None
-                summary = summarise(cell, records, logged, server_text, executed)
+                summary = summarise(cell, records, logged, server_text, executed_per_chunk(config))
                 summaries.append({**summary, "command": command, "records": records})
                 print({k: summary[k] for k in ("name", "successes", "commands_per_s", "chunks_per_s", "gap_ms")},
                       flush=True)
