@@ -56,6 +56,9 @@ class TidalConfig(PreTrainedConfig):
 
     # Training (§III-B).
     training_alignment: str = "misaligned"  # misaligned (k ~ U{0..K-1}) | aligned (k = 0)
+    # Stages drawn, without replacement, from each loaded window: the backbone encodes the window's image once
+    # and the head trains on every drawn stage. 1 is the paper's one k per sample; up to latency_stages.
+    stages_per_window: int = 1
     flow_time_sampling: str = "beta"  # beta: tau = 1 - u, u ~ Beta(alpha, beta) | uniform
     flow_beta_alpha: float = 5.0
     flow_beta_beta: float = 1.0
@@ -131,6 +134,12 @@ class TidalConfig(PreTrainedConfig):
         _require(self.latency_stages >= 1, "latency_stages", f"must be >= 1, got {self.latency_stages}")
         _require_choice(self.inference_schedule, "inference_schedule", SCHEDULES)
         _require_choice(self.training_alignment, "training_alignment", ALIGNMENTS)
+        _require(
+            1 <= self.stages_per_window <= self.sampled_stages,
+            "stages_per_window",
+            f"({self.stages_per_window}) must be between 1 and the stages a window holds ({self.sampled_stages}: "
+            "latency_stages with training_alignment='misaligned', 1 with 'aligned')",
+        )
         _require_choice(self.flow_time_sampling, "flow_time_sampling", FLOW_TIME_SAMPLINGS)
         _require_choice(self.backbone, "backbone", BACKBONES)
         _require(

@@ -1,8 +1,9 @@
 """Temporally misaligned training samples (paper §III-B, Eq. 3, "Dynamic Latency Injection").
 
 From lerobot's windows (every `observation.*` key at the same offsets, actions at [0, L)), pick per
-sample a stage k ~ U{0..K-1}: image at offset 0 (the frozen intent), state at o_k = kN, target
-actions [o_k, o_k + H), and for the motion cue (§III-C) the frame pair (p_k, o_k), p_k = kN - N.
+sample a stage k ~ U{0..K-1} (or several distinct stages of one window, which share its intent): image at
+offset 0 (the frozen intent), state at o_k = kN, target actions [o_k, o_k + H), and for the motion cue
+(§III-C) the frame pair (p_k, o_k), p_k = kN - N.
 Trained for a deployment latency, o_k and p_k are the frames that deployment observes instead
 (`deployment_offsets`). Padded targets get zero loss weight. `aligned` mode is K = 1 (k = 0).
 """
@@ -42,18 +43,25 @@ def observation_offsets(state_offsets: Sequence[int], partner_offsets: Sequence[
 
 @dataclass
 class MisalignedSample:
-    stage: Tensor  # (B,) latency stage k
-    intent: dict[str, Tensor]  # camera key -> (B, C, H, W) at offset 0
-    state: dict[str, Tensor]  # state key -> (B, D) at offset o_k
-    motion: dict[str, tuple[Tensor, Tensor]]  # camera key -> frames at (p_k, o_k)
-    actions: Tensor  # (B, H, A) target chunk a[o_k, o_k + H)
-    valid: Tensor  # (B, H) bool, False where the target action is padding
+    """M stage samples drawn from B windows (M = B x stages per window); `window[m]` is sample m's window."""
+
+    stage: Tensor  # (M,) latency stage k
+    window: Tensor  # (M,) the batch row (window) each stage sample comes from
+    intent: dict[str, Tensor]  # camera key -> (B, C, H, W) at offset 0, one per window
+    state: dict[str, Tensor]  # state key -> (M, D) at offset o_k
+    motion: dict[str, tuple[Tensor, Tensor]]  # camera key -> (M, ...) frames at (p_k, o_k)
+    actions: Tensor  # (M, H, A) target chunk a[o_k, o_k + H)
+    valid: Tensor  # (M, H) bool, False where the target action is padding
 
 
 def sample_stages(
-    batch_size: int, num_stages: int, device=None, generator: torch.Generator | None = None
+    batch_size: int, num_stages: int, device=None, generator: torch.Generator | None = None, per_window: int = 1
 ) -> Tensor:
-    return torch.randint(0, num_stages, (batch_size,), device=device, generator=generator)
+    """(batch_size * per_window,) stages: per_window distinct k ~ U{0..num_stages-1} per window, window-major."""
+    if per_window == 1:
+        return torch.randint(0, num_stages, (batch_size,), device=device, generator=generator)
+    scores = torch.rand(batch_size, num_stages, device=device, generator=generator)
+    return scores.argsort(dim=1)[:, :per_window].reshape(-1)
 
 
 def pick_misaligned(
@@ -69,11 +77,15 @@ def pick_misaligned(
     motion_keys: tuple[str, ...] = (),
     action_key: str = "action",
 ) -> MisalignedSample:
-    """Gather the stage-k inputs per sample. `batch[key]` has the window at dim 1: (B, len(offsets), ...),
-    except for `offsets == [0]`, which lerobot delivers without a window dimension."""
+    """Gather the stage-k inputs of each stage sample. `batch[key]` has the window at dim 1: (B, len(offsets),
+    ...), except for `offsets == [0]`, which lerobot delivers without a window dimension. `stage` holds
+    M = B x s stages, s per window, window-major (`sample_stages(..., per_window=s)`)."""
     if offsets == [0]:
         batch = {**batch, **{key: batch[key][:, None] for key in {*intent_keys, *state_keys, *motion_keys}}}
-    rows = torch.arange(stage.shape[0], device=stage.device)
+    windows = batch[action_key].shape[0]
+    if stage.shape[0] % windows:
+        raise ValueError(f"{stage.shape[0]} stages do not split evenly over {windows} windows")
+    rows = torch.arange(windows, device=stage.device).repeat_interleave(stage.shape[0] // windows)  # (M,)
     position = {offset: i for i, offset in enumerate(offsets)}
     lookup = torch.full((max(offsets) - min(offsets) + 1,), -1, dtype=torch.long, device=stage.device)
     for offset, i in position.items():
@@ -92,4 +104,4 @@ def pick_misaligned(
     actions = batch[action_key][rows[:, None], idx]  # (B, H, A)
     pad = batch.get(f"{action_key}_is_pad")
     valid = torch.ones_like(idx, dtype=torch.bool) if pad is None else ~pad[rows[:, None], idx]
-    return MisalignedSample(stage, intent, state, motion, actions, valid)
+    return MisalignedSample(stage, rows, intent, state, motion, actions, valid)

@@ -146,7 +146,8 @@ class TidalPolicy(PreTrainedPolicy):
         self._checks.batch(batch)  # NaN/inf in the batch: an error naming feature, episode and frame
         cfg = self.config
         actions = batch[ACTION]  # (B, L, A)
-        stage = sample_stages(actions.shape[0], cfg.sampled_stages, device=actions.device)
+        stage = sample_stages(actions.shape[0], cfg.sampled_stages, device=actions.device,
+                              per_window=cfg.stages_per_window)
         sample = pick_misaligned(
             batch,
             stage=stage,
@@ -159,6 +160,7 @@ class TidalPolicy(PreTrainedPolicy):
             motion_keys=(cfg.motion_camera_key,) if self.motion is not None else (),
         )
         intent = self.encode_intent({**sample.intent, "task": batch.get("task")})  # E_0 from the image at 0
+        intent = intent[sample.window]  # one backbone pass per window, shared by its stages
         micro_obs = dict(sample.state)
         for key, (previous, current) in sample.motion.items():
             micro_obs[key], micro_obs[MOTION_PREV_FRAME] = current, previous
@@ -173,8 +175,9 @@ class TidalPolicy(PreTrainedPolicy):
         v = self.head(interpolate(x0, x1, tau), tau, state, intent)
         weights = self.loss_weights[None] * sample.valid  # (B, H): horizon weights, zero on padding
         info = {"stage_mean": stage.float().mean().item(), "tau_mean": tau.mean().item()}
-        if reduction == "none":
-            return flow_matching_loss(v, x0, x1, weights, per_sample=True), info
+        if reduction == "none":  # one loss per window: the mean over its stages
+            per_stage = flow_matching_loss(v, x0, x1, weights, per_sample=True)
+            return per_stage.view(actions.shape[0], cfg.stages_per_window).mean(dim=1), info
         loss = flow_matching_loss(v, x0, x1, weights)
         self._checks.loss(loss, batch, self)  # a NaN loss stops training before the optimizer step
         info["loss"] = loss.item()

@@ -46,7 +46,7 @@ class Preset:
     tiers: tuple[str, ...]  # tiers evaluated; the training data mixes all of them
     episodes: int  # oracle episodes in the mixed-tier dataset
     steps: int  # training steps per model
-    batch_size: int
+    batch_size: int  # windows per update
     seeds: tuple[int, ...]  # training seeds
     eval_episodes: int  # per cell and training seed
     learned_motion: str  # embedding | decoded: what `learned` recipes feed into the motion slot
@@ -63,6 +63,8 @@ class Preset:
     eval_workers: int = 1  # parallel evaluation processes; with eval_batch=1 each steps its env itself
     eval_batch: int = 1
     recipes: tuple[str, ...] = field(default=tuple(RECIPES))
+    stages_per_window: int = 1  # stages a misaligned recipe trains on per window (--policy.stages_per_window)
+    aligned_batch_size: int | None = None  # windows per update of the aligned recipes; None = batch_size
     extras_first_seed: bool = False  # compensation (skip) and lifespan cells on the first training seed only
 
     def motion_of(self, recipe: str) -> tuple[str, str] | None:
@@ -78,6 +80,12 @@ class Preset:
         """The φ_motion inputs the preset's recipes need, one pretraining each."""
         return sorted({m[1] for m in map(self.motion_of, self.recipes) if m is not None})
 
+    def batch_of(self, recipe: str) -> tuple[int, int]:
+        """(windows per update, stages per window) of a recipe: an aligned recipe has one stage per window."""
+        if "--policy.training_alignment=aligned" in RECIPES[recipe].flags:
+            return (self.batch_size if self.aligned_batch_size is None else self.aligned_batch_size), 1
+        return self.batch_size, self.stages_per_window
+
     def seeds_of(self, recipe: str) -> tuple[int, ...]:
         return self.seeds if RECIPES[recipe].all_seeds else self.seeds[:1]
 
@@ -86,20 +94,21 @@ PRESETS = {
     # CI: every stage, table and plot, at a size that says nothing about the method.
     "tiny": Preset(tiers=("static", "easy", "hard"), episodes=3, steps=10, batch_size=8, seeds=(0,),
                    eval_episodes=1, learned_motion="decoded", motion_input="difference_and_frame", motion_steps=5,
-                   motion_batch=16, lifespan=(16, 32), image_size=32, episode_length=40, eval_workers=2,
+                   motion_batch=16, lifespan=(16, 32), image_size=32, episode_length=40, eval_workers=2, stages_per_window=2,
                    recipes=("tidal", "baseline_motion", "tidal_privileged", "tidal_matched_orin")),
-    # CPU, 2 cores (docs/results/quick/tables.md has the measured wall time): 32 px frames, a 0.4 M parameter
-    # model and 1,500 steps of 24 samples; lerobot's per-sample data loading bounds training here (~7 min a
-    # model, docs/reproduction.md), so the compensation and lifespan cells run on the first training seed,
-    # and the rows no claim uses train one seed.
-    "quick": Preset(tiers=("static", "easy", "hard"), episodes=300, steps=1500, batch_size=24, seeds=(0, 1, 2),
+    # CPU, 2 cores, within 90 minutes (docs/results/quick/tables.md has the measured wall time): 32 px frames,
+    # a 0.4 M parameter model, 1,000 updates. Reading a TIDAL window costs LeRobot's loader more than the
+    # update (docs/reproduction.md), so a TIDAL-trained model reads 8 windows an update and trains on all 4
+    # stages of each (32 targets); the aligned baseline has one stage a window and reads 16. The compensation
+    # and lifespan cells run on the first training seed, and the rows no claim uses train one seed.
+    "quick": Preset(tiers=("static", "easy", "hard"), episodes=200, steps=1000, batch_size=8, seeds=(0, 1, 2),
                     eval_episodes=34, learned_motion="decoded", motion_input="difference_and_frame",
-                    motion_steps=6000, lifespan=(16, 32, 48), image_size=32, video=False,
+                    motion_steps=3000, lifespan=(16, 32, 48), image_size=32, video=False,
                     model=QUICK_MODEL, num_workers=2, eval_workers=2,
                     recipes=("tidal", "baseline_motion", "tidal_privileged", "tidal_matched_orin",
                              "tidal_matched_heavy", "tidal_embedding", "tidal_nomotion", "baseline",
                              "tidal_nocontact", "baseline_motion_nocontact"),
-                    extras_first_seed=True),
+                    extras_first_seed=True, stages_per_window=4, aligned_batch_size=16),
     # GPU machine: paper-sized data.
     "full": Preset(tiers=("static", "easy", "hard"), episodes=6000, steps=60_000, batch_size=64, seeds=(0, 1, 2),
                    eval_episodes=100, learned_motion="decoded", motion_input="difference_and_frame", motion_steps=20_000,

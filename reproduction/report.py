@@ -196,6 +196,16 @@ def claim_row(text: str, kind: str, a: dict | None, b: dict | None, threshold: f
             f"[{lo:+.2f}, {hi:+.2f}] | {mark} |")
 
 
+def _updates(preset: dict) -> str:
+    """What each model trained on: its updates and the windows and stages in each."""
+    stages = preset.get("stages_per_window", 1)
+    aligned = preset.get("aligned_batch_size") or preset["batch_size"]
+    if stages == 1 and aligned == preset["batch_size"]:
+        return f"{preset['steps']} training steps of {preset['batch_size']}"
+    return (f"{preset['steps']} training updates, each of {preset['batch_size']} windows × {stages} stages "
+            f"(misaligned recipes) or {aligned} windows (aligned recipes, one stage a window)")
+
+
 def _table_one(results: dict) -> list[str]:
     md = ["## Table I — latency", "", "Declared profiles (what the non-paused env charges per call; 20 ms control "
           "steps; `gym_intercept.latency`):", "",
@@ -228,7 +238,7 @@ def render(results: dict, dest: Path) -> None:
           f"device {results['machine']['device']}; torch {results['machine']['torch']}, lerobot "
           f"{results['machine']['lerobot']}, mujoco {results['machine']['mujoco']}.", "",
           f"Data: one mixed-tier dataset of {preset['episodes']} oracle episodes ({', '.join(preset['tiers'])}); "
-          f"{preset['steps']} training steps of {preset['batch_size']}; training seeds {preset['seeds']} (a cell "
+          f"{_updates(preset)}; training seeds {preset['seeds']} (a cell "
           f"with one seed's successes ran the first training seed only); {preset['eval_episodes']} {split} episodes "
           "per cell and seed, the same episode seeds in every cell. Learned motion cue: φ_motion's "
           f"**{preset['learned_motion']}** output, from **{preset['motion_input'].replace('_', ' ')}**. "

@@ -92,10 +92,13 @@ def train_argv(preset: Preset, out: Path, recipe: str, seed: int, device: str) -
                   f"--policy.motion_image_size={preset.image_size}"]
     if spec.matched_latency:
         flags += [f"--policy.deployment_latency={spec.matched_latency}", "--policy.latency_matched_training=true"]
+    batch_size, stages = preset.batch_of(recipe)
+    if stages > 1:
+        flags.append(f"--policy.stages_per_window={stages}")
     run_dir = checkpoint(out, recipe, seed).parents[2]
     return ["lerobot-train", "--policy.type=tidal", *preset.model, *spec.flags, *flags,
             f"--dataset.repo_id=local/intercept_{DATASET}", f"--dataset.root={dataset_root(out)}",
-            f"--steps={preset.steps}", f"--batch_size={preset.batch_size}", f"--num_workers={preset.num_workers}",
+            f"--steps={preset.steps}", f"--batch_size={batch_size}", f"--num_workers={preset.num_workers}",
             f"--save_freq={preset.steps}", f"--log_freq={max(1, preset.steps // 10)}", f"--seed={seed}",
             f"--policy.device={device}", "--policy.push_to_hub=false", "--wandb.enable=false",
             f"--output_dir={run_dir}"]

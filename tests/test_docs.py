@@ -145,8 +145,10 @@ def test_reproduction_md_preset_table_matches_the_presets():
             table[cells[0].strip("`")] = cells[1:]
     assert set(table) == set(PRESETS)
     for name, preset in PRESETS.items():
+        batch = str(preset.batch_size) + (f" × {preset.stages_per_window}" if preset.stages_per_window > 1 else "")
+        batch += f", aligned {preset.aligned_batch_size}" if preset.aligned_batch_size is not None else ""
         want = [preset.episodes, preset.image_size, "video" if preset.video else "PNG", preset.steps,
-                preset.batch_size, len(preset.seeds), preset.eval_episodes, f"`{preset.learned_motion}`, `{preset.motion_input}`"]
+                int(batch) if batch.isdigit() else batch, len(preset.seeds), preset.eval_episodes, f"`{preset.learned_motion}`, `{preset.motion_input}`"]
         got = [int(c) if c.isdigit() else c for c in table[name]]
         assert got == want, name
 

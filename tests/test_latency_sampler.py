@@ -86,6 +86,32 @@ def test_all_stages_occur_uniformly():
     assert (counts - 10_000).abs().max() < 400
 
 
+def test_several_stages_per_window_are_distinct_stages_of_that_window():
+    offsets = offsets_for(K, with_motion=True)
+    starts = [100, 200, 300, 400, 500]
+    windows = [frame_index_batch(1, offsets, start=start) for start in starts]
+    batch = {key: torch.cat([w[key] for w in windows]) for key in windows[0]}
+    stage = sample_stages(len(starts), K, generator=torch.Generator().manual_seed(0), per_window=3)
+    s = pick(batch, stage, offsets, motion=True)
+    assert s.intent["observation.image"].shape[0] == len(starts)  # one intent image per window
+    assert s.window.tolist() == [b for b in range(len(starts)) for _ in range(3)]
+    previous, current = s.motion["observation.image"]
+    for m, (b, k) in enumerate(zip(s.window.tolist(), stage.tolist())):
+        start = starts[b]
+        assert torch.all(s.state["observation.state"][m] == start + k * N)
+        assert s.actions[m, :, 0].tolist() == list(range(start + k * N, start + k * N + H))
+        assert torch.all(previous[m] == start + k * N - N) and torch.all(current[m] == start + k * N)
+    for b in range(len(starts)):
+        assert len(set(stage[3 * b:3 * b + 3].tolist())) == 3  # drawn without replacement
+
+
+def test_every_stage_per_window_is_each_stage_once():
+    stage = sample_stages(50, K, generator=torch.Generator().manual_seed(2), per_window=K).view(50, K)
+    assert all(sorted(row) == list(range(K)) for row in stage.tolist())
+    stage = sample_stages(20_000, K, generator=torch.Generator().manual_seed(3), per_window=2)
+    assert (torch.bincount(stage, minlength=K) - 10_000).abs().max() < 400  # each stage equally likely
+
+
 def test_padded_targets_get_zero_weight():
     # The episode ends 20 frames after the window start: targets beyond frame 20 are padding.
     offsets = offsets_for(K, with_motion=False)

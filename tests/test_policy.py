@@ -39,6 +39,19 @@ def test_dataset_windows_reach_forward_with_the_expected_shapes(synthetic_datase
     assert per_sample.shape == (4,)
 
 
+def test_several_stages_per_window_share_one_backbone_pass(synthetic_dataset):
+    _, policy, dataset, pre, _ = make_policy_and_data(synthetic_dataset, stages_per_window=4)
+    batch = pre(next(iter(torch.utils.data.DataLoader(dataset, batch_size=3))))
+    seen = {}
+    policy.backbone.register_forward_hook(lambda m, args, out: seen.update(backbone=len(args[1])))
+    policy.head.register_forward_hook(lambda m, args, out: seen.update(head=args[0].shape[0]))
+    loss, info = policy.forward(batch)
+    assert seen == {"backbone": 3, "head": 12} and torch.isfinite(loss)
+    assert info["stage_mean"] == 1.5  # each window trains on all four stages, 0..3
+    per_window, _ = policy.forward(batch, reduction="none")
+    assert per_window.shape == (3,)
+
+
 def test_training_lowers_the_loss(synthetic_dataset):
     torch.manual_seed(0)
     _, policy, dataset, pre, _ = make_policy_and_data(synthetic_dataset)
