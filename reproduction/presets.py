@@ -103,7 +103,7 @@ PRESETS = {
     # and lifespan cells run on the first training seed, and the rows no claim uses train one seed.
     "quick": Preset(tiers=("static", "easy", "hard"), episodes=200, steps=1000, batch_size=8, seeds=(0, 1, 2),
                     eval_episodes=34, learned_motion="decoded", motion_input="difference_and_frame",
-                    motion_steps=3000, lifespan=(16, 32, 48), image_size=32, video=False,
+                    motion_steps=6000, lifespan=(16, 32, 48), image_size=32, video=False,
                     model=QUICK_MODEL, num_workers=2, eval_workers=2,
                     recipes=("tidal", "baseline_motion", "tidal_privileged", "tidal_matched_orin",
                              "tidal_matched_heavy", "tidal_embedding", "tidal_nomotion", "baseline",
