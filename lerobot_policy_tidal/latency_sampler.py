@@ -91,17 +91,17 @@ def pick_misaligned(
     for offset, i in position.items():
         lookup[offset - min(offsets)] = i
 
-    def at(offset: Tensor) -> Tensor:  # (B,) frame offsets -> (B,) window positions
+    def at(offset: Tensor) -> Tensor:  # (M,) frame offsets -> (M,) window positions
         return lookup[offset - min(offsets)]
 
-    now = torch.tensor(list(state_offsets), device=stage.device)[stage]  # (B,) o_k
-    before = torch.tensor(list(partner_offsets), device=stage.device)[stage]  # (B,) p_k
+    now = torch.tensor(list(state_offsets), device=stage.device)[stage]  # (M,) o_k
+    before = torch.tensor(list(partner_offsets), device=stage.device)[stage]  # (M,) p_k
     intent = {key: batch[key][:, position[0]] for key in intent_keys}
     state = {key: batch[key][rows, at(now)] for key in state_keys}
     motion = {key: (batch[key][rows, at(before)], batch[key][rows, at(now)]) for key in motion_keys}
 
-    idx = now[:, None] + torch.arange(chunk_size, device=stage.device)[None]  # (B, H)
-    actions = batch[action_key][rows[:, None], idx]  # (B, H, A)
+    idx = now[:, None] + torch.arange(chunk_size, device=stage.device)[None]  # (M, H)
+    actions = batch[action_key][rows[:, None], idx]  # (M, H, A)
     pad = batch.get(f"{action_key}_is_pad")
     valid = torch.ones_like(idx, dtype=torch.bool) if pad is None else ~pad[rows[:, None], idx]
     return MisalignedSample(stage, rows, intent, state, motion, actions, valid)

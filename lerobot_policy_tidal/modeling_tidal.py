@@ -166,14 +166,14 @@ class TidalPolicy(PreTrainedPolicy):
             micro_obs[key], micro_obs[MOTION_PREV_FRAME] = current, previous
         state = self.fuse_state(micro_obs)  # s~ at offset kN
 
-        x1 = sample.actions  # (B, H, A)
+        x1 = sample.actions  # (M, H, A), M = windows x stages_per_window
         x0 = torch.randn_like(x1)
         tau = sample_flow_time(
             x1.shape[0], mode=cfg.flow_time_sampling, alpha=cfg.flow_beta_alpha, beta=cfg.flow_beta_beta,
             device=x1.device,
         )
         v = self.head(interpolate(x0, x1, tau), tau, state, intent)
-        weights = self.loss_weights[None] * sample.valid  # (B, H): horizon weights, zero on padding
+        weights = self.loss_weights[None] * sample.valid  # (M, H): horizon weights, zero on padding
         info = {"stage_mean": stage.float().mean().item(), "tau_mean": tau.mean().item()}
         if reduction == "none":  # one loss per window: the mean over its stages
             per_stage = flow_matching_loss(v, x0, x1, weights, per_sample=True)
