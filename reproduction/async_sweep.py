@@ -21,9 +21,11 @@ import subprocess
 import sys
 from pathlib import Path
 
+from gym_intercept.tiers import TIERS
+
 from reproduction.processes import free_port, stop, wait_for
 
-TASK = "Intercept the moving red cube, put it in the drawer and close the drawer."
+TASK = TIERS["easy"].description
 RENAME = '{"observation.images.workspace": "observation.image"}'
 EPISODE_STEPS = 100  # 2 s episodes at 50 Hz
 # (actions_per_chunk, chunk_size_threshold, aggregate_fn_name)
