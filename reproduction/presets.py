@@ -94,8 +94,8 @@ PRESETS = {
     # CI: every stage, table and plot, at a size that says nothing about the method.
     "tiny": Preset(tiers=("static", "easy", "hard"), episodes=3, steps=10, batch_size=8, seeds=(0,),
                    eval_episodes=1, learned_motion="decoded", motion_input="difference_and_frame", motion_steps=5,
-                   motion_batch=16, lifespan=(16, 32), image_size=32, episode_length=40, eval_workers=2, stages_per_window=2,
-                   recipes=("tidal", "baseline_motion", "tidal_privileged", "tidal_matched_orin")),
+                   motion_batch=16, lifespan=(16, 32), image_size=32, episode_length=40, eval_workers=2,
+                   recipes=("tidal", "baseline_motion", "tidal_privileged", "tidal_matched_orin"), stages_per_window=2),
     # CPU, 2 cores, within 90 minutes (docs/results/quick/tables.md has the measured wall time): 32 px frames,
     # a 0.4 M parameter model, 1,000 updates. Reading a TIDAL window costs LeRobot's loader more than the
     # update (docs/reproduction.md), so a TIDAL-trained model reads 8 windows an update and trains on all 4
