@@ -5,7 +5,8 @@ from dataclasses import dataclass, field
 # The paper's TIDAL recipe: misaligned samples, Beta(5, 1) flow time, w = 2 on the prefix (TidalConfig's
 # defaults), and its GR00T-style baseline: aligned samples, uniform flow time, flat weights, open-loop.
 TIDAL = ("--policy.inference_schedule=tidal",)
-BASELINE = ("--policy.inference_schedule=open_loop", "--policy.training_alignment=aligned",
+ALIGNED = "--policy.training_alignment=aligned"  # one stage per window: stages_per_window does not apply
+BASELINE = ("--policy.inference_schedule=open_loop", ALIGNED,
             "--policy.flow_time_sampling=uniform", "--policy.horizon_prefix_weight=1.0")
 # lerobot-rollout hands a policy the robot's `*.pos` / `*.vel` state and its cameras only, so a model that a
 # robot runs through it must not read the gripper contact (docs/deployment.md).
@@ -20,6 +21,10 @@ class Recipe:
     motion: str = "none"  # none | learned (the preset's φ_motion variant) | embedding (the paper's) | privileged
     matched_latency: str | None = None  # latency profile the misaligned offsets are matched to
     all_seeds: bool = True  # False: the first training seed only (rows that no claim uses)
+
+    @property
+    def aligned(self) -> bool:
+        return ALIGNED in self.flags
 
 
 RECIPES = {
@@ -82,7 +87,7 @@ class Preset:
 
     def batch_of(self, recipe: str) -> tuple[int, int]:
         """(windows per update, stages per window) of a recipe: an aligned recipe has one stage per window."""
-        if "--policy.training_alignment=aligned" in RECIPES[recipe].flags:
+        if RECIPES[recipe].aligned:
             return (self.batch_size if self.aligned_batch_size is None else self.aligned_batch_size), 1
         return self.batch_size, self.stages_per_window
 
