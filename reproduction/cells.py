@@ -17,6 +17,13 @@ DEPLOYABLE_ROWS = (("Open-loop baseline", "baseline_motion_nocontact", "open_loo
                    ("Compute-heavy replan", "baseline_motion_nocontact", "replan", "baseline_motion"),
                    ("TIDAL", "tidal_nocontact", "tidal", "tidal"))
 MOVING_TIERS = ("easy", "hard")
+# The paused claims with a margin, "a within `margin` of b": (text, tier, a's (recipe, schedule), b's, margin).
+# Telling two rates apart by less than a margin needs a narrower interval than an ordering does, so the cells
+# these claims pair run `Preset.margin_episodes` episodes per training seed.
+MARGIN_CLAIMS = (("TIDAL within 0.1 of replan", "easy", ("tidal", "tidal"), MAIN_ROWS[1][1:], 0.1),
+                 ("TIDAL within 0.05 of the open-loop baseline", "static", ("tidal", "tidal"), MAIN_ROWS[0][1:], 0.05),
+                 ("learned cue within 0.1 of the privileged cue (TIDAL)", "easy", ("tidal", "tidal"),
+                  (CUE_ROWS[1][1], "tidal"), 0.1))
 
 
 @dataclass(frozen=True)
@@ -46,6 +53,14 @@ class Cell:
         if self.flow_steps is not None:
             parts.append(f"euler{self.flow_steps}")
         return "-".join(parts)
+
+    def episodes(self, preset: Preset) -> int:
+        """Episodes per training seed: `preset.margin_episodes` in a cell that a margin claim pairs."""
+        plain_paused = self.protocol == "paused" and self.refresh == 16 and self.flow_steps is None
+        paired = any(self.tier == tier and (self.recipe, self.schedule) in (a, b) for _, tier, a, b, _ in MARGIN_CLAIMS)
+        if plain_paused and paired and preset.margin_episodes is not None:
+            return preset.margin_episodes
+        return preset.eval_episodes
 
     def seeds(self, preset: Preset) -> tuple[int, ...]:
         seeds = preset.seeds_of(self.recipe)

@@ -70,6 +70,7 @@ class Preset:
     recipes: tuple[str, ...] = field(default=tuple(RECIPES))
     stages_per_window: int = 1  # stages a misaligned recipe trains on per window (--policy.stages_per_window)
     aligned_batch_size: int | None = None  # windows per update of the aligned recipes; None = batch_size
+    margin_episodes: int | None = None  # per training seed in the cells of cells.MARGIN_CLAIMS; None = eval_episodes
     extras_first_seed: bool = False  # compensation (skip) and lifespan cells on the first training seed only
 
     def motion_of(self, recipe: str) -> tuple[str, str] | None:
@@ -100,12 +101,14 @@ PRESETS = {
     "tiny": Preset(tiers=("static", "easy", "hard"), episodes=3, steps=10, batch_size=8, seeds=(0,),
                    eval_episodes=1, learned_motion="decoded", motion_input="difference_and_frame", motion_steps=5,
                    motion_batch=16, lifespan=(16, 32), image_size=32, episode_length=40, eval_workers=2,
-                   recipes=("tidal", "baseline_motion", "tidal_privileged", "tidal_matched_orin"), stages_per_window=2),
+                   recipes=("tidal", "baseline_motion", "tidal_privileged", "tidal_matched_orin"), stages_per_window=2,
+                   margin_episodes=2),
     # CPU, 2 cores, within 90 minutes (docs/results/quick/tables.md has the measured wall time): 32 px frames,
     # a 0.4 M parameter model, 1,000 updates. Reading a TIDAL window costs LeRobot's loader more than the
     # update (docs/reproduction.md), so a TIDAL-trained model reads 8 windows an update and trains on all 4
     # stages of each (32 targets); the aligned baseline has one stage a window and reads 16. The compensation
-    # and lifespan cells run on the first training seed, and the rows no claim uses train one seed.
+    # and lifespan cells run on the first training seed, and the rows no claim uses train one seed. The cells a
+    # claim with a margin pairs run 100 episodes a seed: at 34 the interval of a paired difference is ~±0.15.
     "quick": Preset(tiers=("static", "easy", "hard"), episodes=200, steps=1000, batch_size=8, seeds=(0, 1, 2),
                     eval_episodes=34, learned_motion="decoded", motion_input="difference_and_frame",
                     motion_steps=6000, lifespan=(16, 32, 48), image_size=32, video=False,
@@ -113,7 +116,7 @@ PRESETS = {
                     recipes=("tidal", "baseline_motion", "tidal_privileged", "tidal_matched_orin",
                              "tidal_matched_heavy", "tidal_embedding", "tidal_nomotion", "baseline",
                              "tidal_nocontact", "baseline_motion_nocontact"),
-                    extras_first_seed=True, stages_per_window=4, aligned_batch_size=16),
+                    extras_first_seed=True, stages_per_window=4, aligned_batch_size=16, margin_episodes=100),
     # GPU machine: paper-sized data.
     "full": Preset(tiers=("static", "easy", "hard"), episodes=6000, steps=60_000, batch_size=64, seeds=(0, 1, 2),
                    eval_episodes=100, learned_motion="decoded", motion_input="difference_and_frame", motion_steps=20_000,

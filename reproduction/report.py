@@ -11,10 +11,11 @@ from dataclasses import asdict
 from pathlib import Path
 
 from reproduction import stats
-from reproduction.cells import CUE_ROWS, DEPLOYABLE_ROWS, MAIN_ROWS, MOVING_TIERS, Cell, cells_for
+from reproduction.cells import CUE_ROWS, DEPLOYABLE_ROWS, MAIN_ROWS, MARGIN_CLAIMS, MOVING_TIERS, Cell, cells_for
 from reproduction.presets import Preset
 from reproduction.seeds import episode_seeds, seed_base
-from reproduction.stages import checkpoint, eval_argv, eval_dir, eval_root, held_log_file, motion_weights, train_argv, train_jobs
+from reproduction.stages import (checkpoint, eval_argv, eval_dir, eval_root, held_log_file, motion_weights,
+                                 recorded_successes, train_argv, train_jobs)
 
 RESAMPLES = 10_000
 
@@ -57,11 +58,9 @@ def collect_results(preset_name: str, preset: Preset, out: Path, device: str, sp
     for cell in cells_for(preset):
         seeds = []
         for seed in cell.seeds(preset):
-            info_path = eval_dir(out, cell, seed, split) / "eval_info.json"
-            if not info_path.exists():
+            successes = recorded_successes(eval_dir(out, cell, seed, split))
+            if successes is None:
                 continue
-            info = json.loads(info_path.read_text())
-            successes = [int(bool(ok)) for task in info["per_task"] for ok in task["metrics"]["successes"]]
             # lerobot-eval runs episode i of a cell with seed --seed + i (one env per batch).
             record = {"seed": seed, "episode_seeds": episode_seeds(seed_base(split, seed), len(successes)),
                       "successes": successes,
@@ -175,12 +174,9 @@ def claims(cells: Cells, preset: dict) -> list[tuple[str, str, dict | None, dict
                       cells.get(**tidal, **moving), cells.get(**open_loop, **moving), 2.0),
                      (f"{tier}, non-paused ({profile}): TIDAL > compute-heavy replan", "greater",
                       cells.get(**tidal, **moving), cells.get(**replan, **moving), 0.0)]
-    rows += [("easy, paused: TIDAL within 0.1 of replan", "within", cells.get(**tidal, tier="easy"),
-              cells.get(**replan, tier="easy"), 0.1),
-             ("static, paused: TIDAL within 0.05 of the open-loop baseline", "within", cells.get(**tidal, tier="static"),
-              cells.get(**open_loop, tier="static"), 0.05),
-             ("easy, paused: learned cue within 0.1 of the privileged cue (TIDAL)", "within",
-              cells.get(**tidal, tier="easy"), cells.get(recipe="tidal_privileged", schedule="tidal", tier="easy"), 0.1)]
+    for text, tier, (recipe_a, schedule_a), (recipe_b, schedule_b), margin in MARGIN_CLAIMS:
+        rows.append((f"{tier}, paused: {text}", "within", cells.get(recipe=recipe_a, schedule=schedule_a, tier=tier),
+                     cells.get(recipe=recipe_b, schedule=schedule_b, tier=tier), margin))
     return rows
 
 
@@ -194,6 +190,13 @@ def claim_row(text: str, kind: str, a: dict | None, b: dict | None, threshold: f
     mark = f"**{v['verdict']}**" if v["verdict"] != "holds" else v["verdict"]
     return (f"| {text} | {v['a']:.2f} vs {v['b']:.2f} | {what} {v['difference']['mean']:+.2f} "
             f"[{lo:+.2f}, {hi:+.2f}] | {mark} |")
+
+
+def _episodes(preset: dict) -> str:
+    margin = preset.get("margin_episodes")
+    if margin is None:
+        return str(preset["eval_episodes"])
+    return f"{preset['eval_episodes']} ({margin} in the cells the claims with a margin pair)"
 
 
 def _updates(preset: dict) -> str:
@@ -239,7 +242,7 @@ def render(results: dict, dest: Path) -> None:
           f"{results['machine']['lerobot']}, mujoco {results['machine']['mujoco']}.", "",
           f"Data: one mixed-tier dataset of {preset['episodes']} oracle episodes ({', '.join(preset['tiers'])}); "
           f"{_updates(preset)}; training seeds {preset['seeds']} (a cell "
-          f"with one seed's successes ran the first training seed only); {preset['eval_episodes']} {split} episodes "
+          f"with one seed's successes ran the first training seed only); {_episodes(preset)} {split} episodes "
           "per cell and seed, the same episode seeds in every cell. Learned motion cue: φ_motion's "
           f"**{preset['learned_motion']}** output, from **{preset['motion_input'].replace('_', ' ')}**. "
           "Each cell: mean over training seeds of the per-seed success rate, its 95 % two-level bootstrap "

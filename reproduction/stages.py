@@ -128,6 +128,14 @@ def eval_dir(out: Path, cell: Cell, seed: int, split: str = "test") -> Path:
     return eval_root(out, split) / cell.name / f"seed{seed}"
 
 
+def recorded_successes(cell_dir: Path) -> list[int] | None:
+    """Per-episode successes (0/1, in episode order) of a lerobot-eval output directory; None before it ran."""
+    info = cell_dir / "eval_info.json"
+    if not info.exists():
+        return None
+    return [int(bool(ok)) for task in json.loads(info.read_text())["per_task"] for ok in task["metrics"]["successes"]]
+
+
 def call_pattern(cell: Cell) -> str:
     """What the evaluated policy computes per call, from the policy's own definition of its schedule."""
     from lerobot_policy_tidal import TidalConfig
@@ -145,7 +153,7 @@ def eval_argv(preset: Preset, out: Path, cell: Cell, seed: int, device: str, spl
         "--env.type=intercept", f"--env.task={cell.tier}", f"--env.image_size={preset.image_size}",
         f"--env.protocol={cell.protocol}", f"--env.latency_source={cell.source}",
         f"--env.latency_profile={cell.profile}", f"--env.call_pattern={call_pattern(cell)}",
-        f"--eval.n_episodes={preset.eval_episodes}", f"--eval.batch_size={preset.eval_batch}",
+        f"--eval.n_episodes={cell.episodes(preset)}", f"--eval.batch_size={preset.eval_batch}",
         f"--seed={seed_base(split, seed)}",  # the same episodes in every cell: paired comparisons
         f"--output_dir={eval_dir(out, cell, seed, split)}",
     ]
@@ -169,6 +177,13 @@ def held_log_file(out: Path, cell: Cell, seed: int, split: str = "test") -> Path
     return eval_root(out, split) / f"{cell.name}.held" / f"seed{seed}.jsonl"
 
 
+def pending(preset: Preset, out: Path, split: str = "test") -> list[tuple[Cell, int]]:
+    """(cell, training seed) pairs to evaluate: not run yet, or run on another number of episodes than the
+    preset asks (the preset changed since)."""
+    return [(c, s) for c in cells_for(preset) for s in c.seeds(preset)
+            if len(recorded_successes(eval_dir(out, c, s, split)) or ()) != c.episodes(preset)]
+
+
 def evaluate(preset: Preset, out: Path, device: str, split: str = "test") -> None:
     """All cells through lerobot-eval's own entry point, in `eval_workers` long-lived processes.
 
@@ -176,8 +191,7 @@ def evaluate(preset: Preset, out: Path, device: str, split: str = "test") -> Non
     steps in it (SyncVectorEnv), so two processes keep two cores busy without pipes between them. A replay
     cell goes to the worker of its measured twin, after it.
     """
-    todo = [(c, s) for c in cells_for(preset) for s in c.seeds(preset)
-            if not (eval_dir(out, c, s, split) / "eval_info.json").exists()]
+    todo = pending(preset, out, split)
     untrained = sorted({f"{c.recipe}-seed{s}" for c, s in todo if not checkpoint(out, c.recipe, s).exists()})
     if untrained:  # `--stages eval` before every model is trained evaluates what is there
         print(f"eval: skipping the cells of untrained models {untrained}", flush=True)

@@ -147,8 +147,11 @@ def test_reproduction_md_preset_table_matches_the_presets():
     for name, preset in PRESETS.items():
         batch = str(preset.batch_size) + (f" × {preset.stages_per_window}" if preset.stages_per_window > 1 else "")
         batch += f", aligned {preset.aligned_batch_size}" if preset.aligned_batch_size is not None else ""
+        episodes = str(preset.eval_episodes)
+        episodes += f", margin cells {preset.margin_episodes}" if preset.margin_episodes is not None else ""
         want = [preset.episodes, preset.image_size, "video" if preset.video else "PNG", preset.steps,
-                int(batch) if batch.isdigit() else batch, len(preset.seeds), preset.eval_episodes, f"`{preset.learned_motion}`, `{preset.motion_input}`"]
+                int(batch) if batch.isdigit() else batch, len(preset.seeds), int(episodes) if episodes.isdigit()
+                else episodes, f"`{preset.learned_motion}`, `{preset.motion_input}`"]
         got = [int(c) if c.isdigit() else c for c in table[name]]
         assert got == want, name
 

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from reproduction import report, seeds
+from reproduction import report, seeds, stages
 from reproduction.cells import cells_for
 from reproduction.presets import PRESETS
 
@@ -41,10 +41,12 @@ def test_every_cell_table_and_artifact_of_the_tiny_run(tiny_run):
         assert (publish / name).stat().st_size > 0, name
     results = json.loads((publish / "results.json").read_text())
     assert [c["name"] for c in results["cells"]] == [c.name for c in cells_for(preset)]
+    episodes = {c.name: c.episodes(preset) for c in cells_for(preset)}
+    assert sorted(set(episodes.values())) == [preset.eval_episodes, preset.margin_episodes]
     for cell in results["cells"]:
         assert [s["seed"] for s in cell["seeds"]] == list(preset.seeds)
         for s in cell["seeds"]:
-            assert s["episode_seeds"] == seeds.episode_seeds(seeds.test_seed_base(s["seed"]), preset.eval_episodes)
+            assert s["episode_seeds"] == seeds.episode_seeds(seeds.test_seed_base(s["seed"]), episodes[cell["name"]])
             assert s["argv"][0] == "lerobot-eval" and f"--seed={seeds.test_seed_base(s['seed'])}" in s["argv"]
             assert (publish / "eval" / cell["name"] / f"seed{s['seed']}.json").is_file()
             if cell["protocol"] == "non_paused":  # every non-paused cell keeps its held steps
@@ -109,3 +111,25 @@ def test_validation_and_test_episode_seeds_are_disjoint():
     assert all(seeds.test_seed_base(s) >= seeds.TEST_BASE for s in preset.seeds)
     with pytest.raises(ValueError, match="MAX_EPISODES"):
         seeds.episode_seeds(0, seeds.MAX_EPISODES + 1)
+
+
+def test_margin_claim_cells_run_margin_episodes_and_a_cell_of_another_count_is_run_again(tmp_path):
+    preset = PRESETS["quick"]
+    cells = {c.name: c for c in cells_for(preset)}
+    margin = {name for name, c in cells.items() if c.episodes(preset) == preset.margin_episodes}
+    assert margin == {"tidal-tidal-easy-paused", "baseline_motion-replan-easy-paused",
+                      "tidal_privileged-tidal-easy-paused", "tidal-tidal-static-paused",
+                      "baseline_motion-open_loop-static-paused"}
+    assert preset.margin_episodes > preset.eval_episodes
+    cell = cells["tidal-tidal-easy-paused"]
+
+    def record(episodes: int) -> None:
+        info = stages.eval_dir(tmp_path, cell, 0) / "eval_info.json"
+        info.parent.mkdir(parents=True, exist_ok=True)
+        info.write_text(json.dumps({"per_task": [{"metrics": {"successes": [True] * episodes}}]}))
+
+    record(preset.eval_episodes)  # evaluated before the preset asked for more
+    assert (cell, 0) in stages.pending(preset, tmp_path)
+    record(preset.margin_episodes)
+    assert (cell, 0) not in stages.pending(preset, tmp_path)
+    assert (cells["tidal-tidal-hard-paused"], 0) in stages.pending(preset, tmp_path)

@@ -1,0 +1,199 @@
+"""Where the learned-cue model loses to the privileged-cue one: in the cue it is given, or in what it learned
+from its cue? Each model is evaluated with its own cue and with the other's.
+
+    python -m reproduction.cue_swap --run results/quick [--episodes 100] [--publish docs/results/cue_swap]
+
+On validation episodes of `easy`, paused (the column of the cue claim; the validation range of
+`reproduction/seeds.py`), for every training seed of the run's `tidal` (learned cue) and `tidal_privileged`
+models:
+
+- `tidal`, its own cue: φ_motion's decoded estimate of the target's position and velocity;
+- `tidal`, given the privileged cue (the true position and velocity);
+- `tidal_privileged`, its own cue;
+- `tidal_privileged`, given the decoded estimate of the run's pretrained φ_motion (the one `tidal` uses).
+
+A model given the other cue is a derived checkpoint: its config names the other motion source and its weights
+gain (or lose) φ_motion's, so stock lerobot-eval runs it. φ_motion estimates the target `horizon` steps ahead
+(its pretraining report names it) and the privileged cue is the current state, so a swap also moves the cue
+by that horizon. Writes `results.json` (every episode) and `tables.md` to `--publish`.
+"""
+
+import argparse
+import json
+import os
+import shutil
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+from safetensors.torch import load_file, save_file
+
+from reproduction import stats
+from reproduction.presets import PRESETS, Preset
+from reproduction.report import commit, cpu
+from reproduction.seeds import episode_seeds, validation_seed_base
+from reproduction.stages import check, checkpoint, motion_weights, spare_cores, start
+
+TIER, PROTOCOL = "easy", "paused"
+LEARNED, PRIVILEGED = "tidal", "tidal_privileged"
+RESAMPLES = 10_000
+
+
+@dataclass(frozen=True)
+class Condition:
+    recipe: str
+    cue: str  # own | privileged | decoded
+
+    @property
+    def name(self) -> str:
+        return f"{self.recipe}-{self.cue}"
+
+    @property
+    def label(self) -> str:
+        model = "learned-cue model" if self.recipe == LEARNED else "privileged-cue model"
+        cue = {"own": "its own cue", "privileged": "the privileged cue", "decoded": "φ_motion's decoded cue"}
+        return f"{model}, {cue[self.cue]}"
+
+
+CONDITIONS = (Condition(LEARNED, "own"), Condition(LEARNED, "privileged"),
+              Condition(PRIVILEGED, "own"), Condition(PRIVILEGED, "decoded"))
+# (what the difference measures, a, b): a - b paired by (training seed, episode seed).
+CONTRASTS = (("the learned cue's error, for the learned-cue model", CONDITIONS[1], CONDITIONS[0]),
+             ("the learned cue's error, for the privileged-cue model", CONDITIONS[2], CONDITIONS[3]),
+             ("training on the learned cue, each model with its own cue", CONDITIONS[0], CONDITIONS[2]),
+             ("training on the learned cue, both models given the decoded cue", CONDITIONS[0], CONDITIONS[3]))
+
+
+def swapped_checkpoint(source: Path, cue: str, motion: Path, target: Path) -> Path:
+    """`source` with the motion slot fed by `cue` (privileged | decoded, φ_motion's weights from `motion`)."""
+    shutil.rmtree(target, ignore_errors=True)
+    shutil.copytree(source, target)
+    config = json.loads((target / "config.json").read_text())
+    weights = load_file(target / "model.safetensors")
+    if cue == "privileged":
+        config.update(motion_source="privileged")
+        weights = {k: v for k, v in weights.items() if not k.startswith("motion.")}
+    elif cue == "decoded":
+        pretrained = json.loads(motion.with_suffix(".json").read_text())["args"]
+        config.update(motion_source="predicted", motion_representation="decoded", motion_input=pretrained["input"],
+                      motion_dim=pretrained["motion_dim"], motion_image_size=pretrained["image_size"],
+                      motion_trainable=False)
+        weights |= {f"motion.{k}": v for k, v in load_file(motion).items()}
+    else:
+        raise ValueError(f"cue must be 'privileged' or 'decoded', got {cue!r}")
+    save_file(weights, target / "model.safetensors")
+    (target / "config.json").write_text(json.dumps(config, indent=4))
+    return target
+
+
+def model_of(run: Path, condition: Condition, seed: int, preset_name: str, out: Path) -> Path:
+    source = checkpoint(run, condition.recipe, seed)
+    if not source.is_dir():
+        raise FileNotFoundError(f"{source}: no checkpoint of {condition.recipe}, seed {seed}; train it with "
+                                f"`python -m reproduction --preset {preset_name} --stages train`.")
+    if condition.cue == "own":
+        return source
+    motion = motion_weights(run, PRESETS[preset_name].motion_input)
+    return swapped_checkpoint(source, condition.cue, motion, out / "checkpoints" / f"{condition.name}-seed{seed}")
+
+
+def eval_argv(preset: Preset, model: Path, seed: int, episodes: int, output_dir: Path) -> list[str]:
+    argv = [f"--policy.path={model}", "--policy.device=cpu", "--policy.inference_schedule=tidal",
+            "--env.type=intercept", f"--env.task={TIER}", f"--env.image_size={preset.image_size}",
+            f"--env.protocol={PROTOCOL}", f"--eval.n_episodes={episodes}", "--eval.batch_size=1",
+            f"--seed={validation_seed_base(seed)}", f"--output_dir={output_dir}"]
+    if preset.episode_length is not None:
+        argv.append(f"--env.episode_length={preset.episode_length}")
+    return argv
+
+
+def successes(output_dir: Path) -> list[int] | None:
+    info = output_dir / "eval_info.json"
+    if not info.exists():
+        return None
+    return [int(bool(ok)) for task in json.loads(info.read_text())["per_task"] for ok in task["metrics"]["successes"]]
+
+
+def evaluate(jobs: list[list[str]], out: Path, workers: int) -> None:
+    """The jobs through lerobot-eval's entry point in `workers` processes (reproduction.eval_worker)."""
+    queues = [jobs[w::workers] for w in range(min(workers, len(jobs)))]
+    procs = []
+    for w, queue in enumerate(queues):
+        spec = out / f"todo{w}.json"
+        spec.write_text(json.dumps(queue))
+        cmd = [sys.executable, "-m", "reproduction.eval_worker", str(spec)]
+        procs.append((start(cmd, out / f"eval{w}.log", threads=spare_cores(len(queues) - 1)), cmd, out / f"eval{w}.log"))
+    for proc, cmd, log in procs:
+        proc.wait()
+        check(proc, cmd, log)
+
+
+def render(results: dict, dest: Path) -> None:
+    cells = {c["name"]: c["seeds"] for c in results["conditions"]}
+    lines = [f"# The cue swap — run `{results['run']}`, preset `{results['preset']}`", "",
+             f"Commit `{results['commit']}`; {results['machine']}. {results['episodes']} validation episodes of "
+             f"`{TIER}`, {PROTOCOL}, per training seed ({', '.join(map(str, results['seeds']))}); "
+             "the same episode seeds in every row. Each cell: mean over training seeds of the per-seed success "
+             "rate, its 95 % two-level bootstrap interval, the episodes behind it and each seed's successes.", "",
+             "| model | cue at evaluation | success |", "|---|---|---|"]
+    for condition in CONDITIONS:
+        seeds = cells[condition.name]
+        rate = stats.bootstrap_rate(seeds, resamples=RESAMPLES)
+        model, cue = condition.label.split(", ")
+        lines.append(f"| {model} | {cue} | {rate['mean']:.2f} [{rate['ci95'][0]:.2f}, {rate['ci95'][1]:.2f}] "
+                     f"(n={rate['episodes']}; {'/'.join(str(sum(s['successes'])) for s in seeds)}) |")
+    lines += ["", "Paired differences (a − b over the same training seed and episode seed), 95 % two-level "
+              "bootstrap interval:", "", "| what it measures | a | b | a − b [95 %] |", "|---|---|---|---|"]
+    for text, a, b in CONTRASTS:
+        diff = stats.bootstrap_paired(cells[a.name], cells[b.name], resamples=RESAMPLES)
+        lines.append(f"| {text} | {a.label} | {b.label} | {diff['mean']:+.2f} "
+                     f"[{diff['ci95'][0]:+.2f}, {diff['ci95'][1]:+.2f}] |")
+    dest.mkdir(parents=True, exist_ok=True)
+    (dest / "tables.md").write_text("\n".join(lines) + "\n")
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m reproduction.cue_swap", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--run", type=Path, default=Path("results/quick"), help="a reproduction run directory")
+    parser.add_argument("--preset", choices=sorted(PRESETS), default="quick", help="the preset the run was made with")
+    parser.add_argument("--episodes", type=int, default=100, help="validation episodes per condition and seed")
+    parser.add_argument("--out", type=Path, default=Path("outputs/cue_swap"), help="working directory")
+    parser.add_argument("--publish", type=Path, default=Path("docs/results/cue_swap"))
+    parser.add_argument("--report-only", action="store_true", help="rebuild tables.md from --publish's results.json")
+    args = parser.parse_args(argv)
+    publish = args.publish.resolve()
+    if args.report_only:
+        render(json.loads((publish / "results.json").read_text()), publish)
+        print((publish / "tables.md").read_text())
+        return
+    if args.episodes < 1:
+        parser.error("--episodes must be >= 1")
+    for key, value in (("HF_HUB_OFFLINE", "1"), ("WANDB_MODE", "disabled"), ("MUJOCO_GL", "egl")):
+        os.environ.setdefault(key, value)
+    preset, run, out = PRESETS[args.preset], args.run.resolve(), args.out.resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    seeds = preset.seeds_of(PRIVILEGED)
+    planned = {(c, s): (model_of(run, c, s, args.preset, out), out / "eval" / c.name / f"seed{s}")
+               for c in CONDITIONS for s in seeds}
+    # A condition evaluated on as many episodes as asked is kept: an interrupted run resumes.
+    jobs = [eval_argv(preset, model, s, args.episodes, output_dir) for (c, s), (model, output_dir) in planned.items()
+            if len(successes(output_dir) or []) != args.episodes]
+    if jobs:
+        evaluate(jobs, out, preset.eval_workers)
+    conditions = [{"name": c.name, "recipe": c.recipe, "cue": c.cue, "seeds": [
+        {"seed": s, "episode_seeds": episode_seeds(validation_seed_base(s), args.episodes),
+         "successes": successes(planned[c, s][1]),
+         "argv": ["lerobot-eval", *eval_argv(preset, planned[c, s][0], s, args.episodes, planned[c, s][1])]}
+        for s in seeds]} for c in CONDITIONS]
+    results = {"commit": commit(), "machine": f"{cpu()}, {os.cpu_count()} cores", "run": str(args.run),
+               "preset": args.preset, "episodes": args.episodes, "seeds": list(seeds), "conditions": conditions}
+    publish.mkdir(parents=True, exist_ok=True)
+    # The paths of this machine written as <out> and <run>.
+    text = json.dumps(results, indent=1).replace(str(out), "<out>").replace(str(run), "<run>")
+    (publish / "results.json").write_text(text)
+    render(results, publish)
+    print((publish / "tables.md").read_text())
+
+
+if __name__ == "__main__":
+    main()
