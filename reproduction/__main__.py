@@ -1,6 +1,7 @@
 """Command line of the reproduction: `python -m reproduction --help`."""
 
 import argparse
+import dataclasses
 import json
 import os
 import time
@@ -26,6 +27,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--stages", default=",".join(STAGES), help=f"comma-separated subset of {','.join(STAGES)}")
     parser.add_argument("--split", choices=("test", "validation"), default="test",
                         help="episodes to evaluate on: test (reported) or validation (tuning; never reported as results)")
+    parser.add_argument("--recipes", default=None, help="comma-separated subset of the preset's recipes to train "
+                        "and evaluate (default: all of them)")
     parser.add_argument("--report-only", action="store_true",
                         help="rebuild tables.md and the figures in --out from its results.json; runs nothing")
     args = parser.parse_args(argv)
@@ -40,6 +43,12 @@ def main(argv: list[str] | None = None) -> None:
     if unknown:
         parser.error(f"--stages: unknown {sorted(unknown)}; choose from {list(STAGES)}")
     preset = PRESETS[args.preset]
+    if args.recipes is not None:
+        recipes = tuple(args.recipes.split(","))
+        if set(recipes) - set(preset.recipes):
+            parser.error(f"--recipes: {sorted(set(recipes) - set(preset.recipes))} are not recipes of preset "
+                         f"{args.preset!r}, which trains {list(preset.recipes)}")
+        preset = dataclasses.replace(preset, recipes=recipes)
     out = (args.out or Path("results") / args.preset).resolve()
     suffix = "" if args.split == "test" else f"-{args.split}"
     publish = (args.publish or Path("docs") / "results" / f"{args.preset}{suffix}").resolve()

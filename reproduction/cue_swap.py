@@ -1,11 +1,12 @@
 """Where the learned-cue model loses to the privileged-cue one: in the cue it is given, or in what it learned
 from its cue? Each model is evaluated with its own cue and with the other's.
 
-    python -m reproduction.cue_swap --run results/quick [--episodes 100] [--publish docs/results/cue_swap]
+    python -m reproduction.cue_swap --run results/quick [--episodes 100] [--split validation]
+        [--publish docs/results/cue_swap]
 
-On validation episodes of `easy`, paused (the column of the cue claim; the validation range of
-`reproduction/seeds.py`), for every training seed of the run's `tidal` (learned cue) and `tidal_privileged`
-models:
+On episodes of `easy`, paused (the column of the cue claim; `--split` picks the range of
+`reproduction/seeds.py`: validation for a diagnosis, test for a result), for every training seed of the
+run's `tidal` (learned cue) and `tidal_privileged` models:
 
 - `tidal`, its own cue: φ_motion's decoded estimate of the target's position and velocity;
 - `tidal`, given the privileged cue (the true position and velocity);
@@ -15,7 +16,8 @@ models:
 A model given the other cue is a derived checkpoint: its config names the other motion source and its weights
 gain (or lose) φ_motion's, so stock lerobot-eval runs it. φ_motion estimates the target `horizon` steps ahead
 (its pretraining report names it) and the privileged cue is the current state, so a swap also moves the cue
-by that horizon. Writes `results.json` (every episode) and `tables.md` to `--publish`.
+by that horizon. Then φ_motion's error is traced over the first seed's learned-cue episodes (`trace_cue`).
+Writes `results.json` (every episode) and `tables.md` to `--publish`.
 """
 
 import argparse
@@ -31,7 +33,7 @@ from safetensors.torch import load_file, save_file
 from reproduction import stats
 from reproduction.presets import PRESETS, Preset
 from reproduction.report import commit, cpu
-from reproduction.seeds import episode_seeds, validation_seed_base
+from reproduction.seeds import SPLITS, episode_seeds, seed_base
 from reproduction.stages import check, checkpoint, motion_weights, spare_cores, start
 
 TIER, PROTOCOL = "easy", "paused"
@@ -97,11 +99,11 @@ def model_of(run: Path, condition: Condition, seed: int, preset_name: str, out: 
     return swapped_checkpoint(source, condition.cue, motion, out / "checkpoints" / f"{condition.name}-seed{seed}")
 
 
-def eval_argv(preset: Preset, model: Path, seed: int, episodes: int, output_dir: Path) -> list[str]:
+def eval_argv(preset: Preset, model: Path, seed: int, episodes: int, output_dir: Path, split: str) -> list[str]:
     argv = [f"--policy.path={model}", "--policy.device=cpu", "--policy.inference_schedule=tidal",
             "--env.type=intercept", f"--env.task={TIER}", f"--env.image_size={preset.image_size}",
             f"--env.protocol={PROTOCOL}", f"--eval.n_episodes={episodes}", "--eval.batch_size=1",
-            f"--seed={validation_seed_base(seed)}", f"--output_dir={output_dir}"]
+            f"--seed={seed_base(split, seed)}", f"--output_dir={output_dir}"]
     if preset.episode_length is not None:
         argv.append(f"--env.episode_length={preset.episode_length}")
     return argv
@@ -128,10 +130,75 @@ def evaluate(jobs: list[list[str]], out: Path, workers: int) -> None:
         check(proc, cmd, log)
 
 
+FRAME_KINDS = ("first call (ΔI = 0)", "before the first contact, in an episode that makes one",
+               "in an episode that never makes contact", "after a contact ends")
+
+
+def trace_cue(run: Path, preset: Preset, seed: int, episodes: int, split: str = "validation") -> dict:
+    """φ_motion's error on the frames the learned-cue model meets in closed loop (`easy`, paused, episodes of
+    `split`): the mean squared error of its decoded estimate against the target's state `horizon` steps
+    later, in the units of its held-out error, by kind of frame (frames in contact are gated and left out).
+
+    The episodes (the split's episode seeds) run through LeRobot's own `rollout` with the observations
+    returned; φ_motion is applied to the recorded frames after.
+    """
+    import torch
+    from lerobot.envs.factory import make_env, make_env_pre_post_processors
+    from lerobot.policies.factory import make_pre_post_processors
+    from lerobot.scripts.lerobot_eval import rollout
+    from lerobot.utils.random_utils import set_seed
+
+    from gym_intercept.lerobot_config import InterceptEnvConfig
+    from lerobot_policy_tidal import TidalPolicy
+
+    ckpt = checkpoint(run, LEARNED, seed)
+    policy = TidalPolicy.from_pretrained(ckpt).eval()
+    pretrained = json.loads(motion_weights(run, preset.motion_input).with_suffix(".json").read_text())["args"]
+    lag, horizon = pretrained["lag"], pretrained["horizon"]
+    stats = json.loads((run / "data" / "mixed" / "meta" / "stats.json").read_text())["observation.environment_state"]
+    labels = pretrained["label_indices"]
+    mean, std = (torch.tensor(stats[k], dtype=torch.float32)[labels] for k in ("mean", "std"))
+    env_cfg = InterceptEnvConfig(task=TIER, image_size=preset.image_size, protocol=PROTOCOL,
+                                 **({} if preset.episode_length is None else {"episode_length": preset.episode_length}))
+    env = next(iter(next(iter(make_env(env_cfg, n_envs=1).values())).values()))
+    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(ckpt))
+    env_pre, env_post = make_env_pre_post_processors(env_cfg, policy.config)
+    squared = {kind: [] for kind in FRAME_KINDS}
+    outcomes = []
+    set_seed(seed_base(split, seed))
+    try:
+        with torch.no_grad():
+            for episode in range(episodes):
+                data = rollout(env, policy, env_pre, env_post, pre, post, seeds=[seed_base(split, seed) + episode],
+                               return_observations=True)
+                steps = int(data["done"][0].long().argmax()) + 1  # the observations the policy acted on
+                outcomes.append(int(data["success"][0, :steps].any()))
+                frames = data["observation"]["observation.image"][0, :steps]
+                target = (data["observation"]["observation.environment_state"][0, :steps, labels] - mean) / std
+                contact = data["observation"]["observation.contact"][0, :steps].reshape(-1) > 0.5
+                t = torch.arange(steps)
+                estimate = policy.motion.pretrain_head(policy.motion(frames[(t - lag).clamp(min=0)], frames))
+                error = ((estimate - target[(t + horizon).clamp(max=steps - 1)]) ** 2).mean(dim=1)
+                touched = bool(contact.any())
+                first = int(contact.long().argmax()) if touched else steps
+                for i in range(steps):
+                    if contact[i]:
+                        continue
+                    kind = (FRAME_KINDS[0] if i == 0 else FRAME_KINDS[1] if touched and i < first
+                            else FRAME_KINDS[2] if not touched else FRAME_KINDS[3])
+                    squared[kind].append(float(error[i]))
+    finally:
+        env.close()
+    return {"seed": seed, "episodes": episodes, "successes": outcomes,
+            "frames": {k: {"count": len(v), "mse": (sum(v) / len(v)) if v else None} for k, v in squared.items()}}
+
+
 def render(results: dict, dest: Path) -> None:
     cells = {c["name"]: c["seeds"] for c in results["conditions"]}
-    lines = [f"# The cue swap — run `{results['run']}`, preset `{results['preset']}`", "",
-             f"Commit `{results['commit']}`; {results['machine']}. {results['episodes']} validation episodes of "
+    lines = [f"# The cue swap — preset `{results['preset']}`", "",
+             f"Commit `{results['commit']}`; {results['machine']}; the models of a run whose training ran at "
+             f"{', '.join(f'`{c[:7]}`' for c in results['models_trained_at']) or 'an unrecorded commit'}. "
+             f"{results['episodes']} {results.get('split', 'validation')} episodes of "
              f"`{TIER}`, {PROTOCOL}, per training seed ({', '.join(map(str, results['seeds']))}); "
              "the same episode seeds in every row. Each cell: mean over training seeds of the per-seed success "
              "rate, its 95 % two-level bootstrap interval, the episodes behind it and each seed's successes.", "",
@@ -148,6 +215,19 @@ def render(results: dict, dest: Path) -> None:
         diff = stats.bootstrap_paired(cells[a.name], cells[b.name], resamples=RESAMPLES)
         lines.append(f"| {text} | {a.label} | {b.label} | {diff['mean']:+.2f} "
                      f"[{diff['ci95'][0]:+.2f}, {diff['ci95'][1]:+.2f}] |")
+    trace = results.get("trace")
+    if trace:
+        motion = results["motion_pretraining"]
+        lines += ["", f"φ_motion's error in closed loop: the learned-cue model (training seed {trace['seed']}) on the "
+                  f"first {trace['episodes']} of these episodes ({sum(trace['successes'])} successes), decoded estimate "
+                  f"against the target's state {motion['args']['horizon']} steps later, frames in contact left out "
+                  "(the gate zeroes the cue there):", "", "| frames | count | MSE (normalised labels) |", "|---|---|---|"]
+        for kind, frames in trace["frames"].items():
+            mse = "–" if frames["mse"] is None else f"{frames['mse']:.3f}"
+            lines.append(f"| {kind} | {frames['count']} | {mse} |")
+        lines += [f"| held-out frames of the oracle episodes (pretraining report) | {motion['val_frames']} | "
+                  f"{motion['motion_predictor']:.3f} |",
+                  f"| zero motion on those frames (the label mean) | {motion['val_frames']} | {motion['zero_motion']:.3f} |"]
     dest.mkdir(parents=True, exist_ok=True)
     (dest / "tables.md").write_text("\n".join(lines) + "\n")
 
@@ -156,7 +236,12 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m reproduction.cue_swap", description=__doc__.split("\n\n")[0])
     parser.add_argument("--run", type=Path, default=Path("results/quick"), help="a reproduction run directory")
     parser.add_argument("--preset", choices=sorted(PRESETS), default="quick", help="the preset the run was made with")
-    parser.add_argument("--episodes", type=int, default=100, help="validation episodes per condition and seed")
+    parser.add_argument("--episodes", type=int, default=100, help="episodes per condition and seed")
+    parser.add_argument("--split", choices=sorted(SPLITS), default="validation",
+                        help="episode seeds (reproduction/seeds.py): validation for a diagnosis, test for a result")
+    parser.add_argument("--trace-episodes", type=int, default=50,
+                        help="episodes of the first seed's learned-cue model over which φ_motion's closed-loop error "
+                             "is traced (0: none)")
     parser.add_argument("--out", type=Path, default=Path("outputs/cue_swap"), help="working directory")
     parser.add_argument("--publish", type=Path, default=Path("docs/results/cue_swap"))
     parser.add_argument("--report-only", action="store_true", help="rebuild tables.md from --publish's results.json")
@@ -166,32 +251,38 @@ def main(argv: list[str] | None = None) -> None:
         render(json.loads((publish / "results.json").read_text()), publish)
         print((publish / "tables.md").read_text())
         return
-    if args.episodes < 1:
-        parser.error("--episodes must be >= 1")
+    if args.episodes < 1 or not 0 <= args.trace_episodes <= args.episodes:
+        parser.error("--episodes must be >= 1 and --trace-episodes between 0 and --episodes")
     for key, value in (("HF_HUB_OFFLINE", "1"), ("WANDB_MODE", "disabled"), ("MUJOCO_GL", "egl")):
         os.environ.setdefault(key, value)
     preset, run, out = PRESETS[args.preset], args.run.resolve(), args.out.resolve()
     out.mkdir(parents=True, exist_ok=True)
     seeds = preset.seeds_of(PRIVILEGED)
-    planned = {(c, s): (model_of(run, c, s, args.preset, out), out / "eval" / c.name / f"seed{s}")
+    planned = {(c, s): (model_of(run, c, s, args.preset, out), out / f"eval-{args.split}" / c.name / f"seed{s}")
                for c in CONDITIONS for s in seeds}
     # A condition evaluated on as many episodes as asked is kept: an interrupted run resumes.
-    jobs = [eval_argv(preset, model, s, args.episodes, output_dir) for (c, s), (model, output_dir) in planned.items()
+    jobs = [eval_argv(preset, model, s, args.episodes, output_dir, args.split) for (c, s), (model, output_dir) in planned.items()
             if len(successes(output_dir) or []) != args.episodes]
     if jobs:
         evaluate(jobs, out, preset.eval_workers)
     conditions = [{"name": c.name, "recipe": c.recipe, "cue": c.cue, "seeds": [
-        {"seed": s, "episode_seeds": episode_seeds(validation_seed_base(s), args.episodes),
+        {"seed": s, "episode_seeds": episode_seeds(seed_base(args.split, s), args.episodes),
          "successes": successes(planned[c, s][1]),
-         "argv": ["lerobot-eval", *eval_argv(preset, planned[c, s][0], s, args.episodes, planned[c, s][1])]}
+         "argv": ["lerobot-eval", *eval_argv(preset, planned[c, s][0], s, args.episodes, planned[c, s][1], args.split)]}
         for s in seeds]} for c in CONDITIONS]
+    trace = trace_cue(run, preset, seeds[0], args.trace_episodes, args.split) if args.trace_episodes else None
+    times = run / "stage_times.json"
+    trained_at = sorted({t["commit"] for t in json.loads(times.read_text()) if t["stage"] == "train"}) if times.exists() else []
     results = {"commit": commit(), "machine": f"{cpu()}, {os.cpu_count()} cores", "run": str(args.run),
-               "preset": args.preset, "episodes": args.episodes, "seeds": list(seeds), "conditions": conditions}
+               "models_trained_at": trained_at,
+               "preset": args.preset, "split": args.split, "episodes": args.episodes, "seeds": list(seeds), "conditions": conditions,
+               "motion_pretraining": json.loads(motion_weights(run, preset.motion_input).with_suffix(".json").read_text()),
+               "trace": trace}
     publish.mkdir(parents=True, exist_ok=True)
     # The paths of this machine written as <out> and <run>.
     text = json.dumps(results, indent=1).replace(str(out), "<out>").replace(str(run), "<run>")
     (publish / "results.json").write_text(text)
-    render(results, publish)
+    render(json.loads(text), publish)
     print((publish / "tables.md").read_text())
 
 

@@ -5,6 +5,7 @@ from dataclasses import dataclass, field
 # The paper's TIDAL recipe: misaligned samples, Beta(5, 1) flow time, w = 2 on the prefix (TidalConfig's
 # defaults), and its GR00T-style baseline: aligned samples, uniform flow time, flat weights, open-loop.
 TIDAL = ("--policy.inference_schedule=tidal",)
+PAPER_HORIZON = 4  # φ_motion's pretraining target, steps ahead: the paper's "future position and velocity" (N)
 ALIGNED = "--policy.training_alignment=aligned"  # one stage per window: stages_per_window does not apply
 BASELINE = ("--policy.inference_schedule=open_loop", ALIGNED,
             "--policy.flow_time_sampling=uniform", "--policy.horizon_prefix_weight=1.0")
@@ -59,6 +60,13 @@ class Preset:
     motion_steps: int  # φ_motion pretraining steps
     lifespan: tuple[int, ...]  # intent_refresh_steps of the Fig. 3 sweep
     motion_batch: int = 128  # φ_motion pretraining batch (its frames are held in memory, so steps are cheap)
+    # Episodes with a wandering start (gym_intercept.collect --wander-steps) that join φ_motion's pretraining
+    # only, no policy's data: frames with the arm anywhere relative to the target, which oracle episodes lack.
+    motion_episodes: int = 0
+    wander_steps: int = 120  # the most calls of random hand motion before the oracle takes over
+    # Steps ahead of the target state that the learned cue's φ_motion is pretrained to estimate: 0 is the
+    # current state, what the privileged cue holds. The paper's embedding keeps its future target (PAPER_HORIZON).
+    learned_horizon: int = PAPER_HORIZON
     profiles: tuple[str, ...] = ("orin", "heavy")  # declared latency profiles of the non-paused cells
     image_size: int = 64
     video: bool = True  # store frames as AV1 video; False: PNG frames, decoded ~20x faster by the data loader
@@ -82,6 +90,10 @@ class Preset:
             return self.learned_motion, self.motion_input
         return ("embedding", "difference") if motion == "embedding" else None
 
+    def horizon_of(self, motion_input: str) -> int:
+        """Pretraining horizon of the φ_motion that sees `motion_input` (one pretraining per input)."""
+        return self.learned_horizon if motion_input == self.motion_input else PAPER_HORIZON
+
     def motion_inputs(self) -> list[str]:
         """The φ_motion inputs the preset's recipes need, one pretraining each."""
         return sorted({m[1] for m in map(self.motion_of, self.recipes) if m is not None})
@@ -102,7 +114,7 @@ PRESETS = {
                    eval_episodes=1, learned_motion="decoded", motion_input="difference_and_frame", motion_steps=5,
                    motion_batch=16, lifespan=(16, 32), image_size=32, episode_length=40, eval_workers=2,
                    recipes=("tidal", "baseline_motion", "tidal_privileged", "tidal_matched_orin"), stages_per_window=2,
-                   margin_episodes=2),
+                   margin_episodes=2, motion_episodes=2, learned_horizon=0),
     # CPU, 2 cores, within 90 minutes (docs/results/quick/tables.md has the measured wall time): 32 px frames,
     # a 0.4 M parameter model, 1,000 updates. Reading a TIDAL window costs LeRobot's loader more than the
     # update (docs/reproduction.md), so a TIDAL-trained model reads 8 windows an update and trains on all 4
@@ -116,9 +128,10 @@ PRESETS = {
                     recipes=("tidal", "baseline_motion", "tidal_privileged", "tidal_matched_orin",
                              "tidal_matched_heavy", "tidal_embedding", "tidal_nomotion", "baseline",
                              "tidal_nocontact", "baseline_motion_nocontact"),
-                    extras_first_seed=True, stages_per_window=4, aligned_batch_size=16, margin_episodes=100),
+                    extras_first_seed=True, stages_per_window=4, aligned_batch_size=16, margin_episodes=100,
+                    motion_episodes=200, learned_horizon=0),
     # GPU machine: paper-sized data.
     "full": Preset(tiers=("static", "easy", "hard"), episodes=6000, steps=60_000, batch_size=64, seeds=(0, 1, 2),
                    eval_episodes=100, learned_motion="decoded", motion_input="difference_and_frame", motion_steps=20_000,
-                   lifespan=(16, 20, 24, 28, 32, 36, 40, 44, 48), eval_batch=8),
+                   lifespan=(16, 20, 24, 28, 32, 36, 40, 44, 48), eval_batch=8, motion_episodes=2000, learned_horizon=0),
 }

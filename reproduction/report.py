@@ -192,6 +192,14 @@ def claim_row(text: str, kind: str, a: dict | None, b: dict | None, threshold: f
             f"[{lo:+.2f}, {hi:+.2f}] | {mark} |")
 
 
+def _motion_training(report: dict) -> str:
+    """The episodes φ_motion trained on, with the wandering-start ones (collect --wander-steps) if any."""
+    extra = report.get("extra_episodes")
+    if not extra:
+        return ""
+    return f" on {report['train_episodes']} episodes of the training data and {extra} episodes with a wandering start"
+
+
 def _episodes(preset: dict) -> str:
     margin = preset.get("margin_episodes")
     if margin is None:
@@ -261,7 +269,8 @@ def render(results: dict, dest: Path) -> None:
                f"| constant velocity from the true state (privileged reference) | {any_report['constant_velocity']:.3f} |",
                "", f"Labels: the target's position and velocity {any_report['args']['horizon']} steps ahead. "
                f"{any_report['val_frames']} frames of {any_report['val_episodes']} held-out episodes; "
-               f"{any_report['steps']} steps of {any_report['args']['batch_size']}.", ""]
+               f"{any_report['steps']} steps of {any_report['args']['batch_size']}" + _motion_training(any_report)
+               + ".", ""]
 
     columns = [("static", "paused", None), ("easy", "paused", None), ("hard", "paused", None)]
     columns += [(tier, "non_paused", profile) for profile in preset["profiles"] for tier in MOVING_TIERS]

@@ -54,11 +54,22 @@ def dataset_root(out: Path) -> Path:
     return out / "data" / DATASET
 
 
+def wander_root(out: Path) -> Path:
+    return out / "data" / "wander"
+
+
+WANDER_SEED = 1  # the wandering episodes' base seed: env seeds other than the policy dataset's (seed 0)
+
+
 def collect(preset: Preset, out: Path) -> None:
-    run([sys.executable, "-m", "gym_intercept.collect", "--task", ",".join(preset.tiers),
-         "--episodes", str(preset.episodes), "--root", str(dataset_root(out)),
-         "--image-size", str(preset.image_size), "--video" if preset.video else "--no-video"],
-        out / "logs" / "collect.log")
+    common = ["--task", ",".join(preset.tiers), "--image-size", str(preset.image_size),
+              "--video" if preset.video else "--no-video"]
+    run([sys.executable, "-m", "gym_intercept.collect", *common, "--episodes", str(preset.episodes),
+         "--root", str(dataset_root(out))], out / "logs" / "collect.log")
+    if preset.motion_episodes:
+        run([sys.executable, "-m", "gym_intercept.collect", *common, "--episodes", str(preset.motion_episodes),
+             "--root", str(wander_root(out)), "--seed", str(WANDER_SEED), "--wander-steps", str(preset.wander_steps)],
+            out / "logs" / "collect-wander.log")
 
 
 def motion_weights(out: Path, motion_input: str) -> Path:
@@ -71,7 +82,9 @@ def pretrain_motion(preset: Preset, out: Path) -> None:
             run([sys.executable, "-m", "lerobot_policy_tidal.cli.pretrain_motion",
                  "--dataset-root", str(dataset_root(out)), "--out", str(motion_weights(out, motion_input)),
                  "--input", motion_input, "--steps", str(preset.motion_steps), "--batch-size", str(preset.motion_batch),
-                 "--image-size", str(preset.image_size), "--num-workers", str(preset.num_workers)],
+                 "--image-size", str(preset.image_size), "--num-workers", str(preset.num_workers),
+                 "--horizon", str(preset.horizon_of(motion_input)),
+                 *(["--extra-root", str(wander_root(out))] if preset.motion_episodes else [])],
                 out / "logs" / f"motion-{motion_input}.log")
 
 

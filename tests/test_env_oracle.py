@@ -1,10 +1,12 @@
-"""The scripted oracle solves every tier under paused physics (the collector's premise)."""
+"""The scripted oracle solves every tier under paused physics (the collector's premise), also after a
+wandering start."""
 
+import numpy as np
 import pytest
 
 import gym_intercept
 from gym_intercept.env import InterceptEnv
-from gym_intercept.oracle import InterceptOracle, run_episode
+from gym_intercept.oracle import OPEN, InterceptOracle, Phase, WanderingOracle, run_episode
 
 
 @pytest.mark.parametrize("task", sorted(gym_intercept.TIERS))
@@ -26,3 +28,37 @@ def test_oracle_grasps_the_moving_cube_before_it_is_released_from_its_drive():
     while info["target_driven"]:
         obs, _, _, _, info = env.step(oracle.act(obs))
     assert info["grasped"] and obs["contact"][0] == 1.0  # released by the grasp, not by a bump
+
+
+def test_a_wandering_start_moves_the_hand_away_from_the_oracle_then_hands_over():
+    env = InterceptEnv(task="easy", pixels=False)
+    wandering, oracle = WanderingOracle(env, max_steps=60), InterceptOracle(env)
+    draws = []
+    for seed in range(6):
+        wandering.reset(seed=seed)
+        draws.append(wandering.wander_steps)
+    assert len(set(draws)) > 1 and all(0 <= d <= 60 for d in draws)
+    seed = next(s for s, d in enumerate(draws) if d >= 20)
+    obs, _ = env.reset(seed=seed)
+    wandering.reset(seed=seed)
+    oracle.reset()
+    hands = []
+    for call in range(wandering.wander_steps + 1):
+        action = wandering.act(obs)
+        if call < wandering.wander_steps:  # random points, gripper open: not what the oracle does
+            assert not np.allclose(action, oracle.act(obs)) and action[3] == OPEN
+        else:
+            assert wandering.phase is Phase.APPROACH  # the oracle takes over from its first phase
+        hands.append(obs["agent_pos"][:3].copy())
+        obs, *_ = env.step(action)
+    assert np.linalg.norm(hands[-1] - hands[0]) > 0.05  # the hand went somewhere meanwhile
+    wandering.reset(seed=seed)
+    assert wandering.wander_steps == draws[seed]  # the episode's seed fixes its wandering
+
+
+def test_wandering_episodes_mostly_still_succeed():
+    # Measured with up to 120 wandering calls: easy 20 of 20 seeds (static 15, hard 19: a long wander can
+    # use up the time budget).
+    env = InterceptEnv(task="easy", pixels=False)
+    results = [run_episode(env, WanderingOracle(env, max_steps=120), seed) for seed in range(10)]
+    assert sum(r["success"] for r in results) >= 8, results

@@ -218,3 +218,21 @@ def test_policy_loads_pretrained_motion_weights_frozen(tmp_path):
     with pytest.raises(FileNotFoundError, match="motion_pretrained_path='/nonexistent.safetensors' does not exist"):
         TidalPolicy(TidalConfig(device="cpu", motion_source="predicted", motion_pretrained_path="/nonexistent.safetensors",
                                 input_features=features(), output_features={"action": PolicyFeature(FeatureType.ACTION, (4,))}))
+
+
+def test_extra_roots_join_the_training_split_only(tmp_path, intercept_dataset, synthetic_dataset):
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+    from lerobot_policy_tidal.cli import pretrain_motion
+
+    args = ["--dataset-root", str(intercept_dataset), "--steps", "2", "--batch-size", "8", "--image-size", "32",
+            "--val-fraction", "0.5"]
+    alone = pretrain_motion.main([*args, "--out", str(tmp_path / "alone.safetensors")])
+    both = pretrain_motion.main([*args, "--out", str(tmp_path / "both.safetensors"),
+                                 "--extra-root", str(intercept_dataset)])
+    extra = LeRobotDatasetMetadata("x", root=intercept_dataset)
+    assert both["train_frames"] == alone["train_frames"] + extra.total_frames
+    assert both["extra_episodes"] == extra.total_episodes
+    assert both["val_frames"] == alone["val_frames"]  # the held-out episodes are --dataset-root's alone
+    with pytest.raises(ValueError, match="--extra-root"):  # no environment_state to label it with
+        pretrain_motion.main([*args, "--out", str(tmp_path / "bad.safetensors"), "--extra-root", str(synthetic_dataset)])

@@ -54,6 +54,8 @@ def test_every_cell_table_and_artifact_of_the_tiny_run(tiny_run):
     assert set(results["train_argv"]) == {f"{r}-seed0" for r in preset.recipes}
     assert set(results["motion_pretraining"]) == {"difference_and_frame"}  # tiny trains no embedding recipe
     assert results["motion_pretraining"]["difference_and_frame"]["steps"] == preset.motion_steps
+    # φ_motion also trained on the wandering-start episodes, which no policy's dataset holds
+    assert results["motion_pretraining"]["difference_and_frame"]["extra_episodes"] == preset.motion_episodes > 0
     assert "--policy.motion_input=difference_and_frame" in results["train_argv"]["tidal-seed0"]
     assert {"cpu", "cores", "torch", "lerobot", "mujoco"} <= set(results["machine"])
     assert {t["stage"] for t in results["stage_times"]} == {"collect", "motion", "train", "eval", "latency"}

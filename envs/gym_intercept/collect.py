@@ -28,7 +28,7 @@ import numpy as np
 from tqdm import tqdm
 
 from gym_intercept.lerobot_config import ACTION_NAMES, AGENT_POS_NAMES, ENV_STATE_NAMES
-from gym_intercept.oracle import InterceptOracle, run_episode
+from gym_intercept.oracle import InterceptOracle, WanderingOracle, run_episode
 from gym_intercept.tiers import get_tier
 
 STATE_DIR = ".collect"  # inside the dataset root; lerobot reads only meta/, data/ and videos/
@@ -137,6 +137,7 @@ def collect(
     checkpoint_every: int = 10,
     repo_id: str | None = None,
     max_attempts: int | None = None,
+    wander_steps: int = 0,
 ) -> Path:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -145,7 +146,11 @@ def collect(
         raise ValueError(f"--episodes ({episodes}) and --checkpoint-every ({checkpoint_every}) must be >= 1.")
     root = Path(root)
     repo_id = repo_id or f"local/intercept_{'_'.join(t.name for t in tiers)}"
+    if wander_steps < 0:
+        raise ValueError(f"--wander-steps must be >= 0, got {wander_steps}.")
     settings = dict(task=task, seed=seed, image_size=image_size, video=video)
+    if wander_steps:
+        settings["wander_steps"] = wander_steps
     checkpoints = Checkpoints(root)
     state = checkpoints.load() if root.exists() else None
     if root.exists() and state is None:
@@ -177,7 +182,7 @@ def collect(
         dataset = LeRobotDataset.resume(repo_id, root=root, video_backend=READ_BACKEND)
 
     envs = [gym.make(tier.gym_id, image_size=image_size) for tier in tiers]
-    oracles = [InterceptOracle(env) for env in envs]
+    oracles = [WanderingOracle(env, wander_steps) if wander_steps else InterceptOracle(env) for env in envs]
     max_attempts = max_attempts if max_attempts is not None else 2 * episodes + 20
     saved, attempt, attempts = state["episodes"], state["next_attempt"], list(state["attempts"])
     progress = tqdm(total=episodes, initial=saved, desc=f"collect {task}", unit="ep")
@@ -242,10 +247,14 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--checkpoint-every", type=int, default=10, help="finalize after this many episodes")
     parser.add_argument("--repo-id", default=None, help="dataset label (default local/intercept_<tiers>)")
     parser.add_argument("--max-attempts", type=int, default=None, help="give up after this many attempts")
+    parser.add_argument("--wander-steps", type=int, default=0,
+                        help="start each episode with up to this many calls of random hand motion before the oracle "
+                             "(gym_intercept.oracle.WanderingOracle): φ_motion pretraining data, not demonstrations")
     args = parser.parse_args(argv)
     collect(
         args.task, args.episodes, args.root, seed=args.seed, image_size=args.image_size, video=args.video,
         checkpoint_every=args.checkpoint_every, repo_id=args.repo_id, max_attempts=args.max_attempts,
+        wander_steps=args.wander_steps,
     )
 
 

@@ -59,7 +59,8 @@ class InterceptOracle:
         self.hand_speed = self.env.HAND_SPEED
         self.reset()
 
-    def reset(self) -> None:
+    def reset(self, seed: int | None = None) -> None:
+        """`seed` (the episode's) is unused: the oracle is deterministic; `WanderingOracle` draws from it."""
         self.phase = Phase.APPROACH
         self._phase_steps = 0
         self._anchor: np.ndarray | None = None  # where a phase that holds a position started
@@ -163,10 +164,47 @@ class InterceptOracle:
         return np.array([(inner_front + lay.cabinet_front_x) / 2, lay.interior_closed_center[1]])
 
 
-def run_episode(env, oracle: InterceptOracle, seed: int, on_step=None) -> dict:
+class WanderingOracle:
+    """`InterceptOracle` after a wandering start: for the first d calls of an episode (d drawn from 0 ..
+    `max_steps` by the episode's seed) the hand moves between random points of the action box, gripper open,
+    then the oracle takes over. Meanwhile the target moves on its own, so the frames show it anywhere on its
+    path with the arm anywhere relative to it: pretraining data for φ_motion, whose estimate must not be
+    read off the arm's pose (in oracle episodes the arm is near the target only on the way to grasping it).
+    Not demonstrations: the wandering actions go nowhere in particular."""
+
+    WAYPOINT_EVERY = 20  # calls between the hand's random targets
+
+    def __init__(self, env, max_steps: int):
+        if max_steps < 0:
+            raise ValueError(f"max_steps must be >= 0, got {max_steps}")
+        self.oracle = InterceptOracle(env)
+        self.max_steps = max_steps
+        self.reset(seed=0)
+
+    @property
+    def phase(self) -> Phase:
+        return self.oracle.phase
+
+    def reset(self, seed: int | None = None) -> None:
+        self.oracle.reset()
+        self._rng = np.random.default_rng([0 if seed is None else seed, 1])
+        self.wander_steps = int(self._rng.integers(0, self.max_steps + 1))
+        self._calls, self._target = 0, None
+
+    def act(self, obs: dict) -> np.ndarray:
+        env = self.oracle.env
+        if self._calls >= self.wander_steps:
+            return self.oracle.act(obs)
+        if self._calls % self.WAYPOINT_EVERY == 0:
+            self._target = self._rng.uniform(env.ACTION_LOW[:3], env.ACTION_HIGH[:3])
+        self._calls += 1
+        return np.array([*self._target, OPEN], dtype=np.float32)
+
+
+def run_episode(env, oracle: InterceptOracle | WanderingOracle, seed: int, on_step=None) -> dict:
     """Roll the oracle out for one episode; `on_step(obs, action)` sees every call's input pair."""
     obs, info = env.reset(seed=seed)
-    oracle.reset()
+    oracle.reset(seed=seed)
     steps = 0
     while True:
         action = oracle.act(obs)

@@ -80,12 +80,20 @@ def pretrain(args: argparse.Namespace) -> dict:
             f"{root}: the training split ({len(train_eps)} of {n_eps} episodes) has {train_frames} frames, "
             f"fewer than --batch-size={args.batch_size}. Pass --batch-size <= {train_frames} or collect more episodes."
         )
+    extras = [(Path(extra), LeRobotDatasetMetadata("local/motion", root=extra)) for extra in args.extra_root]
+    for extra, extra_meta in extras:
+        for key in (camera, "observation.environment_state"):
+            if key not in extra_meta.features or extra_meta.features[key]["shape"] != meta.features[key]["shape"]:
+                raise ValueError(f"--extra-root {extra}: its `{key}` does not match --dataset-root {root}'s "
+                                 f"{meta.features[key]['shape']}; collect it with the same --image-size.")
     height, width, channels = meta.features[camera]["shape"]
-    needed_gb = meta.total_frames * height * width * channels / 2**30
+    total_frames = meta.total_frames + sum(m.total_frames for _, m in extras)
+    needed_gb = total_frames * height * width * channels / 2**30
     if needed_gb > args.max_memory_gb:
         raise ValueError(
-            f"{root}: its {meta.total_frames} frames of {camera} take {needed_gb:.1f} GiB as uint8, more than "
-            f"--max-memory-gb={args.max_memory_gb}; raise it (the frames are held in memory) or pretrain on fewer episodes."
+            f"{root} and --extra-root: {total_frames} frames of {camera} take {needed_gb:.1f} GiB as uint8, more "
+            f"than --max-memory-gb={args.max_memory_gb}; raise it (the frames are held in memory) or pretrain on "
+            "fewer episodes."
         )
 
     stats = meta.stats["observation.environment_state"]
@@ -94,6 +102,10 @@ def pretrain(args: argparse.Namespace) -> dict:
     std = torch.as_tensor(stats["std"], dtype=torch.float32)[idx].clamp_min(1e-6)
     splits = {name: _load_frames(root, camera, eps, args.num_workers) for name, eps in
               (("train", train_eps), ("val", val_eps))}
+    for extra, extra_meta in extras:  # training episodes only: the held-out error stays --dataset-root's
+        more = _load_frames(extra, camera, list(range(extra_meta.total_episodes)), args.num_workers)
+        more["episode"] += splits["train"]["episode"].max() + 1  # distinct from every episode before it
+        splits["train"] = {key: torch.cat([splits["train"][key], more[key]]) for key in more}
     for split in splits.values():
         split["previous"], split["future"] = _pair_indices(split["episode"], args.lag, args.horizon)
         split["labels"] = split.pop("env")[:, idx]  # once, not per step
@@ -140,7 +152,8 @@ def pretrain(args: argparse.Namespace) -> dict:
             for name, p in (("motion_predictor", pred), ("zero_motion", zero), ("constant_velocity", cv)):
                 errors[name] += F.mse_loss(p, target, reduction="sum").item() / target.shape[1]
     report = {name: err / count for name, err in errors.items()}
-    report.update(val_frames=count, train_episodes=len(train_eps), val_episodes=len(val_eps), steps=args.steps)
+    report.update(val_frames=count, train_episodes=len(train_eps), val_episodes=len(val_eps), steps=args.steps,
+                  extra_episodes=sum(m.total_episodes for _, m in extras), train_frames=train["frames"].shape[0])
 
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -152,6 +165,10 @@ def pretrain(args: argparse.Namespace) -> dict:
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description="Pretrain φ_motion on a collected interception dataset.")
     parser.add_argument("--dataset-root", required=True, help="LeRobotDataset root written by gym_intercept.collect")
+    parser.add_argument("--extra-root", nargs="*", default=[],
+                        help="more datasets whose episodes join the training split only (e.g. collected with "
+                             "`gym_intercept.collect --wander-steps`); labels keep --dataset-root's normalisation, "
+                             "which is the policy's")
     parser.add_argument("--out", required=True, help="output .safetensors (a .json report is written beside it)")
     parser.add_argument("--camera", default=None, help="image key (default: the first camera)")
     parser.add_argument("--lag", type=int, default=4, help="frame-difference lag δ (= N)")
