@@ -31,6 +31,7 @@ from pathlib import Path
 from safetensors.torch import load_file, save_file
 
 from reproduction import stats
+from reproduction.cells import MARGIN_CLAIMS
 from reproduction.presets import PRESETS, Preset
 from reproduction.report import commit, cpu
 from reproduction.seeds import SPLITS, episode_seeds, seed_base
@@ -57,6 +58,7 @@ class Condition:
         return f"{model}, {cue[self.cue]}"
 
 
+CUE_CLAIM = next(claim for claim in MARGIN_CLAIMS if claim[3][0] == PRIVILEGED)
 CONDITIONS = (Condition(LEARNED, "own"), Condition(LEARNED, "privileged"),
               Condition(PRIVILEGED, "own"), Condition(PRIVILEGED, "decoded"))
 # (what the difference measures, a, b): a - b paired by (training seed, episode seed).
@@ -215,6 +217,13 @@ def render(results: dict, dest: Path) -> None:
         diff = stats.bootstrap_paired(cells[a.name], cells[b.name], resamples=RESAMPLES)
         lines.append(f"| {text} | {a.label} | {b.label} | {diff['mean']:+.2f} "
                      f"[{diff['ci95'][0]:+.2f}, {diff['ci95'][1]:+.2f}] |")
+    text, _, _, _, margin = CUE_CLAIM
+    claim = stats.verdict("within", cells[CONDITIONS[0].name], cells[CONDITIONS[2].name], margin, resamples=RESAMPLES)
+    lines += ["", f"The report's claim on these episodes, each model with its own cue: {text} — "
+              f"**{claim['verdict']}** (difference {claim['difference']['mean']:+.2f} "
+              f"[{claim['difference']['ci95'][0]:+.2f}, {claim['difference']['ci95'][1]:+.2f}]; *holds* needs the whole "
+              f"interval within ±{margin})." if claim["difference"] else
+              f"The report's claim, {text}: {claim['verdict']} ({claim.get('reason', '')})."]
     trace = results.get("trace")
     if trace:
         motion = results["motion_pretraining"]
