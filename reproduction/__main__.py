@@ -10,6 +10,7 @@ from pathlib import Path
 
 import reproduction
 from reproduction import report, stages
+from reproduction.processes import OFFLINE_ENV
 from reproduction.presets import PRESETS
 
 STAGES = ("collect", "motion", "train", "eval", "latency", "report")
@@ -35,9 +36,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.report_only:
         if args.out is None or not (args.out / "results.json").is_file():
             parser.error("--report-only needs --out DIR holding a results.json (e.g. docs/results/quick)")
-        report.render(json.loads((args.out / "results.json").read_text()), args.out)
-        print((args.out / "tables.md").read_text())
-        return
+        return report.rebuild(args.out, report.render)
     chosen = args.stages.split(",")
     unknown = set(chosen) - set(STAGES)
     if unknown:
@@ -53,7 +52,7 @@ def main(argv: list[str] | None = None) -> None:
     suffix = "" if args.split == "test" else f"-{args.split}"
     publish = (args.publish or Path("docs") / "results" / f"{args.preset}{suffix}").resolve()
     out.mkdir(parents=True, exist_ok=True)
-    for key, value in (("HF_HUB_OFFLINE", "1"), ("WANDB_MODE", "disabled"), ("MUJOCO_GL", "egl")):
+    for key, value in OFFLINE_ENV.items():
         os.environ.setdefault(key, value)
 
     import torch

@@ -23,7 +23,7 @@ from pathlib import Path
 
 from gym_intercept.tiers import TIERS
 
-from reproduction.processes import free_port, stop, wait_for
+from reproduction.processes import OFFLINE_ENV, free_port, stop, wait_for
 
 TASK = TIERS["easy"].description
 RENAME = '{"observation.images.workspace": "observation.image"}'
@@ -105,7 +105,7 @@ def main() -> None:
     args = parser.parse_args()
     out = args.out.resolve()
     out.mkdir(parents=True, exist_ok=True)
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", "MUJOCO_GL": "egl"}
+    env = {**os.environ, **OFFLINE_ENV}
     port = free_port()
     server_log = out / "server.log"
     server_cmd = [sys.executable, "-m", "lerobot_policy_tidal.cli.policy_server", "--host=127.0.0.1",

@@ -33,9 +33,10 @@ from safetensors.torch import load_file, save_file
 from reproduction import stats
 from reproduction.cells import MARGIN_CLAIMS
 from reproduction.presets import PRESETS, Preset
-from reproduction.report import commit, cpu
+from reproduction.report import commit, cpu, rebuild
 from reproduction.seeds import SPLITS, episode_seeds, seed_base
-from reproduction.stages import check, checkpoint, motion_weights, spare_cores, start
+from reproduction.processes import OFFLINE_ENV
+from reproduction.stages import check, checkpoint, motion_weights, recorded_successes, spare_cores, start
 
 TIER, PROTOCOL = "easy", "paused"
 LEARNED, PRIVILEGED = "tidal", "tidal_privileged"
@@ -109,13 +110,6 @@ def eval_argv(preset: Preset, model: Path, seed: int, episodes: int, output_dir:
     if preset.episode_length is not None:
         argv.append(f"--env.episode_length={preset.episode_length}")
     return argv
-
-
-def successes(output_dir: Path) -> list[int] | None:
-    info = output_dir / "eval_info.json"
-    if not info.exists():
-        return None
-    return [int(bool(ok)) for task in json.loads(info.read_text())["per_task"] for ok in task["metrics"]["successes"]]
 
 
 def evaluate(jobs: list[list[str]], out: Path, workers: int) -> None:
@@ -257,12 +251,10 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     publish = args.publish.resolve()
     if args.report_only:
-        render(json.loads((publish / "results.json").read_text()), publish)
-        print((publish / "tables.md").read_text())
-        return
+        return rebuild(publish, render)
     if args.episodes < 1 or not 0 <= args.trace_episodes <= args.episodes:
         parser.error("--episodes must be >= 1 and --trace-episodes between 0 and --episodes")
-    for key, value in (("HF_HUB_OFFLINE", "1"), ("WANDB_MODE", "disabled"), ("MUJOCO_GL", "egl")):
+    for key, value in OFFLINE_ENV.items():
         os.environ.setdefault(key, value)
     preset, run, out = PRESETS[args.preset], args.run.resolve(), args.out.resolve()
     out.mkdir(parents=True, exist_ok=True)
@@ -271,12 +263,12 @@ def main(argv: list[str] | None = None) -> None:
                for c in CONDITIONS for s in seeds}
     # A condition evaluated on as many episodes as asked is kept: an interrupted run resumes.
     jobs = [eval_argv(preset, model, s, args.episodes, output_dir, args.split) for (c, s), (model, output_dir) in planned.items()
-            if len(successes(output_dir) or []) != args.episodes]
+            if len(recorded_successes(output_dir) or []) != args.episodes]
     if jobs:
         evaluate(jobs, out, preset.eval_workers)
     conditions = [{"name": c.name, "recipe": c.recipe, "cue": c.cue, "seeds": [
         {"seed": s, "episode_seeds": episode_seeds(seed_base(args.split, s), args.episodes),
-         "successes": successes(planned[c, s][1]),
+         "successes": recorded_successes(planned[c, s][1]),
          "argv": ["lerobot-eval", *eval_argv(preset, planned[c, s][0], s, args.episodes, planned[c, s][1], args.split)]}
         for s in seeds]} for c in CONDITIONS]
     trace = trace_cue(run, preset, seeds[0], args.trace_episodes, args.split) if args.trace_episodes else None

@@ -39,8 +39,8 @@ from lerobot_policy_tidal import TidalConfig
 from lerobot_policy_tidal.inference_schedule import plan_step
 from reproduction import stats
 from reproduction.cells import DEPLOYABLE_ROWS
-from reproduction.processes import free_port, stop, wait_for
-from reproduction.report import commit, cpu
+from reproduction.processes import OFFLINE_ENV, free_port, stop, wait_for
+from reproduction.report import commit, cpu, rebuild
 from reproduction.seeds import test_seed_base
 from reproduction.stages import BIN, checkpoint
 
@@ -225,13 +225,11 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     publish = args.publish.resolve()
     if args.report_only:
-        render(json.loads((publish / "results.json").read_text()), publish)
-        print((publish / "tables.md").read_text())
-        return
+        return rebuild(publish, render)
     if args.episodes < 1:
         parser.error("--episodes must be >= 1")
     run, out = args.run.resolve(), args.out.resolve()
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", "MUJOCO_GL": "egl"}
+    env = {**os.environ, **OFFLINE_ENV}
     server_port = free_port()
     server_log = out / "server.log"
     out.mkdir(parents=True, exist_ok=True)

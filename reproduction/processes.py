@@ -1,8 +1,11 @@
-"""Helpers for the measurements that run LeRobot's deployment CLIs as subprocesses on 127.0.0.1."""
+"""Helpers for the measurements that run LeRobot's CLIs as subprocesses (servers on 127.0.0.1)."""
 
 import socket
 import subprocess
 import time
+
+# What every process of a reproduction runs with: nothing fetched from the Hub, no W&B, headless rendering.
+OFFLINE_ENV = {"HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", "MUJOCO_GL": "egl"}
 
 
 def free_port() -> int:

@@ -233,6 +233,12 @@ def _table_one(results: dict) -> list[str]:
     return md + [""]
 
 
+def rebuild(publish: Path, render_fn) -> None:
+    """`--report-only` of a measurement: its tables (and figures) again from `publish`/results.json alone."""
+    render_fn(json.loads((publish / "results.json").read_text()), publish)
+    print((publish / "tables.md").read_text())
+
+
 def render(results: dict, dest: Path) -> None:
     """tables.md, lifespan.png and latency.png from results.json alone (deterministic)."""
     import matplotlib
