@@ -36,7 +36,7 @@ from reproduction.presets import PRESETS, Preset
 from reproduction.report import commit, cpu, rebuild
 from reproduction.seeds import SPLITS, episode_seeds, seed_base
 from reproduction.processes import OFFLINE_ENV
-from reproduction.stages import check, checkpoint, motion_weights, recorded_successes, spare_cores, start
+from reproduction.stages import check, checkpoint, dataset_root, motion_weights, recorded_successes, spare_cores, start
 
 TIER, PROTOCOL = "easy", "paused"
 LEARNED, PRIVILEGED = "tidal", "tidal_privileged"
@@ -120,7 +120,8 @@ def evaluate(jobs: list[list[str]], out: Path, workers: int) -> None:
         spec = out / f"todo{w}.json"
         spec.write_text(json.dumps(queue))
         cmd = [sys.executable, "-m", "reproduction.eval_worker", str(spec)]
-        procs.append((start(cmd, out / f"eval{w}.log", threads=spare_cores(len(queues) - 1)), cmd, out / f"eval{w}.log"))
+        log = out / f"eval{w}.log"
+        procs.append((start(cmd, log, threads=spare_cores(len(queues) - 1)), cmd, log))
     for proc, cmd, log in procs:
         proc.wait()
         check(proc, cmd, log)
@@ -151,7 +152,7 @@ def trace_cue(run: Path, preset: Preset, seed: int, episodes: int, split: str = 
     policy = TidalPolicy.from_pretrained(ckpt).eval()
     pretrained = json.loads(motion_weights(run, preset.motion_input).with_suffix(".json").read_text())["args"]
     lag, horizon = pretrained["lag"], pretrained["horizon"]
-    stats = json.loads((run / "data" / "mixed" / "meta" / "stats.json").read_text())["observation.environment_state"]
+    stats = json.loads((dataset_root(run) / "meta" / "stats.json").read_text())["observation.environment_state"]
     labels = pretrained["label_indices"]
     mean, std = (torch.tensor(stats[k], dtype=torch.float32)[labels] for k in ("mean", "std"))
     env_cfg = InterceptEnvConfig(task=TIER, image_size=preset.image_size, protocol=PROTOCOL,
@@ -262,7 +263,8 @@ def main(argv: list[str] | None = None) -> None:
     planned = {(c, s): (model_of(run, c, s, args.preset, out), out / f"eval-{args.split}" / c.name / f"seed{s}")
                for c in CONDITIONS for s in seeds}
     # A condition evaluated on as many episodes as asked is kept: an interrupted run resumes.
-    jobs = [eval_argv(preset, model, s, args.episodes, output_dir, args.split) for (c, s), (model, output_dir) in planned.items()
+    jobs = [eval_argv(preset, model, s, args.episodes, output_dir, args.split)
+            for (c, s), (model, output_dir) in planned.items()
             if len(recorded_successes(output_dir) or []) != args.episodes]
     if jobs:
         evaluate(jobs, out, preset.eval_workers)
@@ -273,10 +275,12 @@ def main(argv: list[str] | None = None) -> None:
         for s in seeds]} for c in CONDITIONS]
     trace = trace_cue(run, preset, seeds[0], args.trace_episodes, args.split) if args.trace_episodes else None
     times = run / "stage_times.json"
-    trained_at = sorted({t["commit"] for t in json.loads(times.read_text()) if t["stage"] == "train"}) if times.exists() else []
+    stage_runs = json.loads(times.read_text()) if times.exists() else []
+    trained_at = sorted({t["commit"] for t in stage_runs if t["stage"] == "train"})
     results = {"commit": commit(), "machine": f"{cpu()}, {os.cpu_count()} cores", "run": str(args.run),
                "models_trained_at": trained_at,
-               "preset": args.preset, "split": args.split, "episodes": args.episodes, "seeds": list(seeds), "conditions": conditions,
+               "preset": args.preset, "split": args.split, "episodes": args.episodes, "seeds": list(seeds),
+               "conditions": conditions,
                "motion_pretraining": json.loads(motion_weights(run, preset.motion_input).with_suffix(".json").read_text()),
                "trace": trace}
     publish.mkdir(parents=True, exist_ok=True)
