@@ -270,10 +270,16 @@ def render(results: dict, dest: Path) -> None:
         any_report = next(iter(motion.values()))
         md += ["## φ_motion pretraining (held-out episodes of the training data)", "",
                "| predictor | held-out MSE (normalised labels) |", "|---|---|"]
-        md += [f"| φ_motion, {inputs[i]} | {report['motion_predictor']:.3f} |" for i, report in motion.items()]
-        md += [f"| zero motion (label mean) | {any_report['zero_motion']:.3f} |",
-               f"| constant velocity from the true state (privileged reference) | {any_report['constant_velocity']:.3f} |",
-               "", f"Labels: the target's position and velocity {any_report['args']['horizon']} steps ahead. "
+        by_horizon = {r["args"]["horizon"]: r for r in motion.values()}  # the references depend on the labels
+        ahead = (lambda r: "") if len(by_horizon) == 1 else (lambda r: f", {r['args']['horizon']} steps ahead")
+        md += [f"| φ_motion, {inputs[i]}{ahead(r)} | {r['motion_predictor']:.3f} |" for i, r in motion.items()]
+        for r in by_horizon.values():
+            md += [f"| zero motion (label mean){ahead(r)} | {r['zero_motion']:.3f} |",
+                   f"| constant velocity from the true state (privileged reference){ahead(r)} | "
+                   f"{r['constant_velocity']:.3f} |"]
+        labels = (f"{any_report['args']['horizon']} steps ahead" if len(by_horizon) == 1
+                  else "as many steps ahead as each row says (0: the current state)")
+        md += ["", f"Labels: the target's position and velocity {labels}. "
                f"{any_report['val_frames']} frames of {any_report['val_episodes']} held-out episodes; "
                f"{any_report['steps']} steps of {any_report['args']['batch_size']}" + _motion_training(any_report)
                + ".", ""]

@@ -135,3 +135,17 @@ def test_margin_claim_cells_run_margin_episodes_and_a_cell_of_another_count_is_r
     record(preset.margin_episodes)
     assert (cell, 0) not in stages.pending(preset, tmp_path)
     assert (cells["tidal-tidal-hard-paused"], 0) in stages.pending(preset, tmp_path)
+
+
+def test_the_report_names_each_pretraining_horizon_when_they_differ(tmp_path):
+    results = json.loads((FIXTURE / "results.json").read_text())
+    (learned,) = results["motion_pretraining"].values()
+    paper = {**learned, "motion_predictor": 0.5, "zero_motion": 2.0,
+             "args": {**learned["args"], "horizon": learned["args"]["horizon"] + 4, "input": "difference"}}
+    results["motion_pretraining"] = {"difference": paper, **results["motion_pretraining"]}
+    report.render(results, tmp_path)
+    tables = (tmp_path / "tables.md").read_text()
+    for r in (paper, learned):  # each predictor and each label horizon's references, under their own horizon
+        h = r["args"]["horizon"]
+        assert f", {h} steps ahead | {r['motion_predictor']:.3f} |" in tables
+        assert f"| zero motion (label mean), {h} steps ahead | {r['zero_motion']:.3f} |" in tables
