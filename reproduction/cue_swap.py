@@ -24,7 +24,6 @@ import argparse
 import json
 import os
 import shutil
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -36,7 +35,7 @@ from reproduction.presets import PRESETS, Preset
 from reproduction.report import commit, cpu, rebuild
 from reproduction.seeds import SPLITS, episode_seeds, seed_base
 from reproduction.processes import OFFLINE_ENV
-from reproduction.stages import check, checkpoint, dataset_root, motion_weights, recorded_successes, spare_cores, start
+from reproduction.stages import checkpoint, dataset_root, motion_weights, recorded_successes, run_eval_workers
 
 TIER, PROTOCOL = "easy", "paused"
 LEARNED, PRIVILEGED = "tidal", "tidal_privileged"
@@ -110,21 +109,6 @@ def eval_argv(preset: Preset, model: Path, seed: int, episodes: int, output_dir:
     if preset.episode_length is not None:
         argv.append(f"--env.episode_length={preset.episode_length}")
     return argv
-
-
-def evaluate(jobs: list[list[str]], out: Path, workers: int) -> None:
-    """The jobs through lerobot-eval's entry point in `workers` processes (reproduction.eval_worker)."""
-    queues = [jobs[w::workers] for w in range(min(workers, len(jobs)))]
-    procs = []
-    for w, queue in enumerate(queues):
-        spec = out / f"todo{w}.json"
-        spec.write_text(json.dumps(queue))
-        cmd = [sys.executable, "-m", "reproduction.eval_worker", str(spec)]
-        log = out / f"eval{w}.log"
-        procs.append((start(cmd, log, threads=spare_cores(len(queues) - 1)), cmd, log))
-    for proc, cmd, log in procs:
-        proc.wait()
-        check(proc, cmd, log)
 
 
 FRAME_KINDS = ("first call (ΔI = 0)", "before the first contact, in an episode that makes one",
@@ -214,11 +198,13 @@ def render(results: dict, dest: Path) -> None:
                      f"[{diff['ci95'][0]:+.2f}, {diff['ci95'][1]:+.2f}] |")
     text, _, _, _, margin = CUE_CLAIM
     claim = stats.verdict("within", cells[CONDITIONS[0].name], cells[CONDITIONS[2].name], margin, resamples=RESAMPLES)
-    lines += ["", f"The report's claim on these episodes, each model with its own cue: {text} — "
-              f"**{claim['verdict']}** (difference {claim['difference']['mean']:+.2f} "
-              f"[{claim['difference']['ci95'][0]:+.2f}, {claim['difference']['ci95'][1]:+.2f}]; *holds* needs the whole "
-              f"interval within ±{margin})." if claim["difference"] else
-              f"The report's claim, {text}: {claim['verdict']} ({claim.get('reason', '')})."]
+    if claim["difference"] is None:  # too few seeds or episodes: no interval to read a verdict off
+        lines += ["", f"The report's claim, {text}: {claim['verdict']} ({claim.get('reason', '')})."]
+    else:
+        lo, hi = claim["difference"]["ci95"]
+        lines += ["", f"The report's claim on these episodes, each model with its own cue: {text} — "
+                  f"**{claim['verdict']}** (difference {claim['difference']['mean']:+.2f} [{lo:+.2f}, {hi:+.2f}]; "
+                  f"*holds* needs the whole interval within ±{margin})."]
     trace = results.get("trace")
     if trace:
         motion = results["motion_pretraining"]
@@ -267,7 +253,8 @@ def main(argv: list[str] | None = None) -> None:
             for (c, s), (model, output_dir) in planned.items()
             if len(recorded_successes(output_dir) or []) != args.episodes]
     if jobs:
-        evaluate(jobs, out, preset.eval_workers)
+        workers = min(preset.eval_workers, len(jobs))
+        run_eval_workers([jobs[w::workers] for w in range(workers)], out, "todo")
     conditions = [{"name": c.name, "recipe": c.recipe, "cue": c.cue, "seeds": [
         {"seed": s, "episode_seeds": episode_seeds(seed_base(args.split, s), args.episodes),
          "successes": recorded_successes(planned[c, s][1]),

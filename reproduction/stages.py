@@ -219,13 +219,21 @@ def evaluate(preset: Preset, out: Path, device: str, split: str = "test") -> Non
             owner.append((cell, seed))
         else:
             queues[i % len(queues)].append((cell, seed))
+    run_eval_workers([[eval_argv(preset, out, c, s, device, split) for c, s in queue] for queue in queues],
+                     out / "logs", f"eval_{split}_todo")
+
+
+def run_eval_workers(queues: list[list[list[str]]], directory: Path, spec_name: str) -> None:
+    """One `reproduction.eval_worker` process per queue of lerobot-eval argument lists, all at once: its spec
+    is `directory`/<spec_name><w>.json, its output `directory`/eval<w>.log. Waits for all, then raises on a
+    failed one."""
+    directory.mkdir(parents=True, exist_ok=True)
     workers = []
     for w, queue in enumerate(queues):
-        spec = out / "logs" / f"eval_{split}_todo{w}.json"
-        spec.parent.mkdir(parents=True, exist_ok=True)
-        spec.write_text(json.dumps([eval_argv(preset, out, c, s, device, split) for c, s in queue]))
+        spec = directory / f"{spec_name}{w}.json"
+        spec.write_text(json.dumps(queue))
         cmd = [sys.executable, "-m", "reproduction.eval_worker", str(spec)]
-        log = out / "logs" / f"eval{w}.log"
+        log = directory / f"eval{w}.log"
         workers.append((start(cmd, log, threads=spare_cores(len(queues) - 1)), cmd, log))
     for proc, _, _ in tqdm(workers, desc="eval workers"):
         proc.wait()
