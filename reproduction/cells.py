@@ -2,7 +2,11 @@
 
 from dataclasses import dataclass
 
+from lerobot_policy_tidal import TidalConfig
+
 from reproduction.presets import RECIPES, Preset
+
+NATIVE_REFRESH = TidalConfig.chunk_size  # intent_refresh_steps' default: one backbone call per chunk of H actions
 
 # Table II's paper rows: (row, recipe, schedule). Every model takes the preset's learned motion cue, so the
 # rows differ by schedule and training recipe only.
@@ -36,7 +40,7 @@ class Cell:
     protocol: str = "paused"
     profile: str = "orin"
     source: str = "declared"  # declared | measured | replay
-    refresh: int = 16
+    refresh: int = NATIVE_REFRESH
     flow_steps: int | None = None
     skip: bool = False  # skip_elapsed_actions at the cell's declared profile
     first_seed_only: bool = False
@@ -48,7 +52,7 @@ class Cell:
             parts += [self.source, self.profile]
         if self.skip:
             parts.append("skip")
-        if self.refresh != 16:
+        if self.refresh != NATIVE_REFRESH:
             parts.append(f"refresh{self.refresh}")
         if self.flow_steps is not None:
             parts.append(f"euler{self.flow_steps}")
@@ -56,7 +60,7 @@ class Cell:
 
     def episodes(self, preset: Preset) -> int:
         """Episodes per training seed: `preset.margin_episodes` in a cell that a margin claim pairs."""
-        plain_paused = self.protocol == "paused" and self.refresh == 16 and self.flow_steps is None
+        plain_paused = self.protocol == "paused" and self.refresh == NATIVE_REFRESH and self.flow_steps is None
         paired = any(self.tier == tier and (self.recipe, self.schedule) in (a, b) for _, tier, a, b, _ in MARGIN_CLAIMS)
         if plain_paused and paired and preset.margin_episodes is not None:
             return preset.margin_episodes
@@ -102,7 +106,7 @@ def _all_cells(preset: Preset) -> list[Cell]:
     cells.append(Cell("ablation", "Baseline", "baseline", "open_loop", "easy"))
     cells.append(Cell("ablation", "w/o motion", "tidal_nomotion", "tidal", "easy"))
     for refresh in preset.lifespan:
-        if refresh != 16:
+        if refresh != NATIVE_REFRESH:
             cells.append(Cell("lifespan", "TIDAL", "tidal", "tidal", "easy", refresh=refresh,
                               first_seed_only=preset.extras_first_seed))
             cells.append(Cell("lifespan", "TIDAL", "tidal", "tidal", "easy", "non_paused", preset.profiles[0],

@@ -35,7 +35,8 @@ from reproduction.presets import PRESETS, Preset
 from reproduction.report import commit, cpu, rebuild
 from reproduction.seeds import SPLITS, episode_seeds, seed_base
 from reproduction.processes import OFFLINE_ENV
-from reproduction.stages import checkpoint, dataset_root, motion_weights, recorded_successes, run_eval_workers
+from reproduction.stages import (checkpoint, dataset_root, motion_weights, pretraining_report, recorded_successes,
+                                 run_eval_workers)
 
 TIER, PROTOCOL = "easy", "paused"
 LEARNED, PRIVILEGED = "tidal", "tidal_privileged"
@@ -78,7 +79,7 @@ def swapped_checkpoint(source: Path, cue: str, motion: Path, target: Path) -> Pa
         config.update(motion_source="privileged")
         weights = {k: v for k, v in weights.items() if not k.startswith("motion.")}
     elif cue == "decoded":
-        pretrained = json.loads(motion.with_suffix(".json").read_text())["args"]
+        pretrained = pretraining_report(motion)["args"]
         config.update(motion_source="predicted", motion_representation="decoded", motion_input=pretrained["input"],
                       motion_dim=pretrained["motion_dim"], motion_image_size=pretrained["image_size"],
                       motion_trainable=False)
@@ -134,7 +135,7 @@ def trace_cue(run: Path, preset: Preset, seed: int, episodes: int, split: str = 
 
     ckpt = checkpoint(run, LEARNED, seed)
     policy = TidalPolicy.from_pretrained(ckpt).eval()
-    pretrained = json.loads(motion_weights(run, preset.motion_input).with_suffix(".json").read_text())["args"]
+    pretrained = pretraining_report(motion_weights(run, preset.motion_input))["args"]
     lag, horizon = pretrained["lag"], pretrained["horizon"]
     stats = json.loads((dataset_root(run) / "meta" / "stats.json").read_text())["observation.environment_state"]
     labels = pretrained["label_indices"]
@@ -268,7 +269,7 @@ def main(argv: list[str] | None = None) -> None:
                "models_trained_at": trained_at,
                "preset": args.preset, "split": args.split, "episodes": args.episodes, "seeds": list(seeds),
                "conditions": conditions,
-               "motion_pretraining": json.loads(motion_weights(run, preset.motion_input).with_suffix(".json").read_text()),
+               "motion_pretraining": pretraining_report(motion_weights(run, preset.motion_input)),
                "trace": trace}
     publish.mkdir(parents=True, exist_ok=True)
     # The paths of this machine written as <out> and <run>.

@@ -11,7 +11,8 @@ from dataclasses import asdict
 from pathlib import Path
 
 from reproduction import stats
-from reproduction.cells import CUE_ROWS, DEPLOYABLE_ROWS, MAIN_ROWS, MARGIN_CLAIMS, MOVING_TIERS, Cell, cells_for
+from reproduction.cells import (CUE_ROWS, DEPLOYABLE_ROWS, MAIN_ROWS, MARGIN_CLAIMS, MOVING_TIERS, NATIVE_REFRESH, Cell,
+                               cells_for)
 from reproduction.presets import Preset
 from reproduction.seeds import episode_seeds, seed_base
 from reproduction.stages import (checkpoint, eval_argv, eval_dir, eval_root, held_log_file, motion_weights,
@@ -394,9 +395,9 @@ def render(results: dict, dest: Path) -> None:
             ax.errorbar([r for r, _ in pts], ys, yerr=[[y - s["ci95"][0] for y, (_, s) in zip(ys, pts)],
                                                        [s["ci95"][1] - y for y, (_, s) in zip(ys, pts)]],
                         marker="o", capsize=3, label=label)
-    ax.axvline(16, color="gray", ls="--", lw=1)
-    ax.set(xlabel="control steps per intent refresh (16 = native chunk)", ylabel="success rate", ylim=(0, 1),
-           title="Intent lifespan (TIDAL, easy)")
+    ax.axvline(NATIVE_REFRESH, color="gray", ls="--", lw=1)
+    ax.set(xlabel=f"control steps per intent refresh ({NATIVE_REFRESH} = native chunk)", ylabel="success rate",
+           ylim=(0, 1), title="Intent lifespan (TIDAL, easy)")
     ax.legend()
     fig.tight_layout()
     fig.savefig(dest / "lifespan.png", dpi=120, metadata={"Software": None})

@@ -76,6 +76,11 @@ def motion_weights(out: Path, motion_input: str) -> Path:
     return out / "motion" / f"{DATASET}-{motion_input}.safetensors"
 
 
+def pretraining_report(weights: Path) -> dict:
+    """What pretrain_motion wrote beside φ_motion's `weights`: its args, held-out errors and frame counts."""
+    return json.loads(weights.with_suffix(".json").read_text())
+
+
 def pretrain_motion(preset: Preset, out: Path) -> None:
     for motion_input in preset.motion_inputs():
         if not motion_weights(out, motion_input).exists():
