@@ -115,13 +115,13 @@ PRESETS = {
                    motion_batch=16, lifespan=(16, 32), image_size=32, episode_length=40, eval_workers=2,
                    recipes=("tidal", "baseline_motion", "tidal_privileged", "tidal_matched_orin"), stages_per_window=2,
                    margin_episodes=2, motion_episodes=2, learned_horizon=0),
-    # CPU, 2 cores, within 90 minutes (docs/results/quick/tables.md has the measured wall time of a run made
-    # before motion_episodes and learned_horizon, which add about 3 minutes): 32 px frames,
-    # a 0.4 M parameter model, 1,000 updates. Reading a TIDAL window costs LeRobot's loader more than the
-    # update (docs/reproduction.md), so a TIDAL-trained model reads 8 windows an update and trains on all 4
-    # stages of each (32 targets); the aligned baseline has one stage a window and reads 16. The compensation
-    # and lifespan cells run on the first training seed, and the rows no claim uses train one seed. The cells a
-    # claim with a margin pairs run 100 episodes a seed: at 34 the interval of a paired difference is ~±0.15.
+    # CPU, 2 cores, meant for 90 minutes (docs/results/quick/tables.md has the measured wall time, and
+    # docs/reproduction.md why it is over): 32 px frames, a 0.4 M parameter model, 1,000 updates. Reading a
+    # TIDAL window costs LeRobot's loader more than the update (docs/reproduction.md), so a TIDAL-trained model
+    # reads 8 windows an update and trains on all 4 stages of each (32 targets); the aligned baseline has one
+    # stage a window and reads 16. The compensation and lifespan cells run on the first training seed, and the
+    # rows no claim uses train one seed. The cells a claim with a margin pairs run 100 episodes a seed: at 34
+    # the interval of a paired difference is ~±0.15.
     "quick": Preset(tiers=("static", "easy", "hard"), episodes=200, steps=1000, batch_size=8, seeds=(0, 1, 2),
                     eval_episodes=34, learned_motion="decoded", motion_input="difference_and_frame",
                     motion_steps=6000, lifespan=(16, 32, 48), image_size=32, video=False,
