@@ -2,11 +2,11 @@
 
 from dataclasses import dataclass
 
-from lerobot_policy_tidal import TidalConfig
-
 from reproduction.presets import RECIPES, Preset
 
-NATIVE_REFRESH = TidalConfig.chunk_size  # intent_refresh_steps' default: one backbone call per chunk of H actions
+# intent_refresh_steps' default, TidalConfig.chunk_size (H): one backbone call per chunk. Written out so that
+# the tables import without LeRobot (~10 s here); tests/test_reproduce.py checks it against the config.
+NATIVE_REFRESH = 16
 
 # Table II's paper rows: (row, recipe, schedule). Every model takes the preset's learned motion cue, so the
 # rows differ by schedule and training recipe only.

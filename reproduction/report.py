@@ -16,7 +16,7 @@ from reproduction.cells import (CUE_ROWS, DEPLOYABLE_ROWS, MAIN_ROWS, MARGIN_CLA
 from reproduction.presets import Preset
 from reproduction.seeds import episode_seeds, seed_base
 from reproduction.stages import (checkpoint, eval_argv, eval_dir, eval_root, held_log_file, motion_weights,
-                                 recorded_successes, train_argv, train_jobs)
+                                 pretraining_report, recorded_successes, train_argv, train_jobs)
 
 RESAMPLES = 10_000
 
@@ -71,7 +71,7 @@ def collect_results(preset_name: str, preset: Preset, out: Path, device: str, sp
                 record["held_log"] = [json.loads(line) for line in log.read_text().splitlines()] if log.exists() else []
             seeds.append(record)
         cells.append({**asdict(cell), "name": cell.name, "seeds": seeds})
-    motion_reports = {i: motion_weights(out, i).with_suffix(".json") for i in preset.motion_inputs()}
+    motion_reports = {i: motion_weights(out, i) for i in preset.motion_inputs()}
     times = out / "stage_times.json"
     return _relative_to_run({
         "preset": preset_name,
@@ -82,7 +82,8 @@ def collect_results(preset_name: str, preset: Preset, out: Path, device: str, sp
                     "python": platform.python_version(), **_versions()},
         "stage_times": json.loads(times.read_text()) if times.exists() else [],
         "declared_profiles": {p: LATENCY_PROFILES[p] for p in preset.profiles},
-        "motion_pretraining": {i: json.loads(p.read_text()) for i, p in motion_reports.items() if p.exists()},
+        "motion_pretraining": {i: pretraining_report(w) for i, w in motion_reports.items()
+                               if w.with_suffix(".json").exists()},
         "latency_table": (out / "latency.md").read_text() if (out / "latency.md").exists() else None,
         "train_argv": {f"{r}-seed{s}": train_argv(preset, out, r, s, device) for r, s in train_jobs(preset)
                        if checkpoint(out, r, s).exists()},

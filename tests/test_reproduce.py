@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from reproduction import report, seeds, stages
-from reproduction.cells import cells_for
+from reproduction.cells import NATIVE_REFRESH, cells_for
 from reproduction.presets import PRESETS
 
 REPO = Path(__file__).resolve().parents[1]
@@ -149,3 +149,9 @@ def test_the_report_names_each_pretraining_horizon_when_they_differ(tmp_path):
         h = r["args"]["horizon"]
         assert f", {h} steps ahead | {r['motion_predictor']:.3f} |" in tables
         assert f"| zero motion (label mean), {h} steps ahead | {r['zero_motion']:.3f} |" in tables
+
+
+def test_the_native_refresh_is_the_policy_default():
+    from lerobot_policy_tidal import TidalConfig
+
+    assert NATIVE_REFRESH == TidalConfig.chunk_size == TidalConfig().resolved_refresh_steps
