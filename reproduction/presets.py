@@ -73,6 +73,9 @@ class Preset:
     episode_length: int | None = None  # eval budget in simulated steps; None = the tier's (300/400/400)
     model: tuple[str, ...] = ()  # extra --policy.* flags (model size); () = TidalConfig's defaults
     num_workers: int = 1  # lerobot-train data-loader workers
+    # Collections, φ_motion pretrainings and lerobot-train runs that run at once, each with one torch thread
+    # per spare core: one lerobot-train waits on its loader and leaves a core half idle (docs/reproduction.md).
+    side_by_side: int = 1
     eval_workers: int = 1  # parallel evaluation processes; with eval_batch=1 each steps its env itself
     eval_batch: int = 1
     recipes: tuple[str, ...] = field(default=tuple(RECIPES))
@@ -114,7 +117,7 @@ PRESETS = {
                    eval_episodes=1, learned_motion="decoded", motion_input="difference_and_frame", motion_steps=5,
                    motion_batch=16, lifespan=(16, 32), image_size=32, episode_length=40, eval_workers=2,
                    recipes=("tidal", "baseline_motion", "tidal_privileged", "tidal_matched_orin"), stages_per_window=2,
-                   margin_episodes=2, motion_episodes=2, learned_horizon=0),
+                   margin_episodes=2, motion_episodes=2, learned_horizon=0, side_by_side=2),
     # CPU, 2 cores, meant for 90 minutes (docs/results/quick/tables.md has the measured wall time, and
     # docs/reproduction.md why it is over): 32 px frames, a 0.4 M parameter model, 1,000 updates. Reading a
     # TIDAL window costs LeRobot's loader more than the update (docs/reproduction.md), so a TIDAL-trained model
@@ -125,7 +128,7 @@ PRESETS = {
     "quick": Preset(tiers=("static", "easy", "hard"), episodes=200, steps=1000, batch_size=8, seeds=(0, 1, 2),
                     eval_episodes=34, learned_motion="decoded", motion_input="difference_and_frame",
                     motion_steps=6000, lifespan=(16, 32, 48), image_size=32, video=False,
-                    model=QUICK_MODEL, num_workers=2, eval_workers=2,
+                    model=QUICK_MODEL, num_workers=1, side_by_side=2, eval_workers=2,
                     recipes=("tidal", "baseline_motion", "tidal_privileged", "tidal_matched_orin",
                              "tidal_matched_heavy", "tidal_embedding", "tidal_nomotion", "baseline",
                              "tidal_nocontact", "baseline_motion_nocontact"),

@@ -8,6 +8,7 @@ import os
 import shutil
 import subprocess
 import sys
+from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
 
 from tqdm import tqdm
@@ -43,6 +44,15 @@ def check(proc: subprocess.Popen, cmd: list[str], log: Path) -> None:
         raise RuntimeError(f"{' '.join(cmd[:3])} ... exited {proc.returncode}; log {log}:\n{tail}")
 
 
+def run_side_by_side(jobs: list[tuple[list[str], Path]], width: int, threads: int | None = None,
+                     desc: str | None = None) -> None:
+    """Run (command, log) `jobs`, `width` at a time, each as `run` does; raises once all have ended if one failed."""
+    with ThreadPoolExecutor(max(1, width)) as pool:
+        futures = [pool.submit(run, cmd, log, threads) for cmd, log in jobs]
+        for future in tqdm(as_completed(futures), total=len(futures), desc=desc, disable=desc is None):
+            future.result()
+
+
 def spare_cores(busy: int) -> int:
     """Intra-op threads for a torch process beside `busy` other busy processes: oversubscribed threads
     wait on each other (2 cores: lerobot-train's update took 0.29 s with 2 threads beside 2 loader
@@ -64,12 +74,14 @@ WANDER_SEED = 1  # the wandering episodes' base seed: env seeds other than the p
 def collect(preset: Preset, out: Path) -> None:
     common = ["--task", ",".join(preset.tiers), "--image-size", str(preset.image_size),
               "--video" if preset.video else "--no-video"]
-    run([sys.executable, "-m", "gym_intercept.collect", *common, "--episodes", str(preset.episodes),
-         "--root", str(dataset_root(out))], out / "logs" / "collect.log")
+    jobs = [([sys.executable, "-m", "gym_intercept.collect", *common, "--episodes", str(preset.episodes),
+              "--root", str(dataset_root(out))], out / "logs" / "collect.log")]
     if preset.motion_episodes:
-        run([sys.executable, "-m", "gym_intercept.collect", *common, "--episodes", str(preset.motion_episodes),
-             "--root", str(wander_root(out)), "--seed", str(WANDER_SEED), "--wander-steps", str(preset.wander_steps)],
-            out / "logs" / "collect-wander.log")
+        jobs.append(([sys.executable, "-m", "gym_intercept.collect", *common, "--episodes", str(preset.motion_episodes),
+                      "--root", str(wander_root(out)), "--seed", str(WANDER_SEED),
+                      "--wander-steps", str(preset.wander_steps)],
+                     out / "logs" / "collect-wander.log"))
+    run_side_by_side(jobs, preset.side_by_side)
 
 
 def motion_weights(out: Path, motion_input: str) -> Path:
@@ -82,15 +94,15 @@ def pretraining_report(weights: Path) -> dict:
 
 
 def pretrain_motion(preset: Preset, out: Path) -> None:
-    for motion_input in preset.motion_inputs():
-        if not motion_weights(out, motion_input).exists():
-            run([sys.executable, "-m", "lerobot_policy_tidal.cli.pretrain_motion",
-                 "--dataset-root", str(dataset_root(out)), "--out", str(motion_weights(out, motion_input)),
-                 "--input", motion_input, "--steps", str(preset.motion_steps), "--batch-size", str(preset.motion_batch),
-                 "--image-size", str(preset.image_size), "--num-workers", str(preset.num_workers),
-                 "--horizon", str(preset.horizon_of(motion_input)),
-                 *(["--extra-root", str(wander_root(out))] if preset.motion_episodes else [])],
-                out / "logs" / f"motion-{motion_input}.log")
+    jobs = [([sys.executable, "-m", "lerobot_policy_tidal.cli.pretrain_motion",
+              "--dataset-root", str(dataset_root(out)), "--out", str(motion_weights(out, motion_input)),
+              "--input", motion_input, "--steps", str(preset.motion_steps), "--batch-size", str(preset.motion_batch),
+              "--image-size", str(preset.image_size), "--num-workers", str(preset.num_workers),
+              "--horizon", str(preset.horizon_of(motion_input)),
+              *(["--extra-root", str(wander_root(out))] if preset.motion_episodes else [])],
+             out / "logs" / f"motion-{motion_input}.log")
+            for motion_input in preset.motion_inputs() if not motion_weights(out, motion_input).exists()]
+    run_side_by_side(jobs, preset.side_by_side, threads=spare_cores(preset.side_by_side * (1 + preset.num_workers) - 1))
 
 
 def checkpoint(out: Path, recipe: str, seed: int) -> Path:
@@ -127,14 +139,16 @@ def train_jobs(preset: Preset) -> list[tuple[str, int]]:
 
 
 def train(preset: Preset, out: Path, device: str) -> None:
-    for recipe, seed in tqdm(train_jobs(preset), desc="train"):
+    jobs = []
+    for recipe, seed in train_jobs(preset):
         ckpt = checkpoint(out, recipe, seed)
         if ckpt.exists():
             continue
         shutil.rmtree(ckpt.parents[2], ignore_errors=True)  # an interrupted run restarts: lerobot refuses a used dir
         argv = train_argv(preset, out, recipe, seed, device)
-        run([str(BIN / argv[0]), *argv[1:]], out / "logs" / f"train_{recipe}-seed{seed}.log",
-            threads=spare_cores(preset.num_workers))
+        jobs.append(([str(BIN / argv[0]), *argv[1:]], out / "logs" / f"train_{recipe}-seed{seed}.log"))
+    run_side_by_side(jobs, preset.side_by_side, threads=spare_cores(preset.side_by_side * (1 + preset.num_workers) - 1),
+                     desc="train")
 
 
 def eval_root(out: Path, split: str) -> Path:

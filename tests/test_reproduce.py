@@ -155,3 +155,24 @@ def test_the_native_refresh_is_the_policy_default():
     from lerobot_policy_tidal import TidalConfig
 
     assert NATIVE_REFRESH == TidalConfig.chunk_size == TidalConfig().resolved_refresh_steps
+
+
+def test_side_by_side_jobs_overlap_up_to_the_width_and_a_failure_is_raised_after_all_end(tmp_path):
+    def job(name: str, code: str = "") -> tuple[list[str], Path]:
+        stamp = tmp_path / f"{name}.times"
+        script = (f"import time; t = time.time(); time.sleep(0.5); {code}"
+                  f"open({str(stamp)!r}, 'w').write(f'{{t}} {{time.time()}}')")
+        return [sys.executable, "-c", script], tmp_path / f"{name}.log"
+
+    def spans(names):
+        return [tuple(map(float, (tmp_path / f"{n}.times").read_text().split())) for n in names]
+
+    stages.run_side_by_side([job("a"), job("b")], width=2)
+    (a0, a1), (b0, b1) = spans("ab")
+    assert a0 < b1 and b0 < a1  # ran at the same time
+    stages.run_side_by_side([job("c"), job("d")], width=1)
+    (c0, c1), (d0, d1) = spans("cd")
+    assert c1 <= d0  # one after the other
+    with pytest.raises(RuntimeError, match="exited 3"):
+        stages.run_side_by_side([job("e", "raise SystemExit(3); "), job("f")], width=1)
+    assert (tmp_path / "f.times").exists()  # the job after the failed one still ran
