@@ -118,8 +118,8 @@ PRESETS = {
                    motion_batch=16, lifespan=(16, 32), image_size=32, episode_length=40, eval_workers=2,
                    recipes=("tidal", "baseline_motion", "tidal_privileged", "tidal_matched_orin"), stages_per_window=2,
                    margin_episodes=2, motion_episodes=2, learned_horizon=0, side_by_side=2),
-    # CPU, 2 cores, meant for 90 minutes (docs/results/quick/tables.md has the measured wall time, and
-    # docs/reproduction.md why it is over): 32 px frames, a 0.4 M parameter model, 1,000 updates. Reading a
+    # CPU, 2 cores, within 90 minutes (docs/results/quick/tables.md has the measured wall time): 32 px
+    # frames, a 0.4 M parameter model, 1,000 updates, two processes at a time where the stages allow. Reading a
     # TIDAL window costs LeRobot's loader more than the update (docs/reproduction.md), so a TIDAL-trained model
     # reads 8 windows an update and trains on all 4 stages of each (32 targets); the aligned baseline has one
     # stage a window and reads 16. The compensation and lifespan cells run on the first training seed, and the
