@@ -60,6 +60,11 @@ def spare_cores(busy: int) -> int:
     return max(1, (os.cpu_count() or 1) - busy)
 
 
+def job_threads(preset: Preset) -> int:
+    """Torch threads of each of the `side_by_side` processes a stage runs, each with its loader workers."""
+    return spare_cores(preset.side_by_side * (1 + preset.num_workers) - 1)
+
+
 def dataset_root(out: Path) -> Path:
     return out / "data" / DATASET
 
@@ -102,7 +107,7 @@ def pretrain_motion(preset: Preset, out: Path) -> None:
               *(["--extra-root", str(wander_root(out))] if preset.motion_episodes else [])],
              out / "logs" / f"motion-{motion_input}.log")
             for motion_input in preset.motion_inputs() if not motion_weights(out, motion_input).exists()]
-    run_side_by_side(jobs, preset.side_by_side, threads=spare_cores(preset.side_by_side * (1 + preset.num_workers) - 1))
+    run_side_by_side(jobs, preset.side_by_side, threads=job_threads(preset))
 
 
 def checkpoint(out: Path, recipe: str, seed: int) -> Path:
@@ -147,7 +152,7 @@ def train(preset: Preset, out: Path, device: str) -> None:
         shutil.rmtree(ckpt.parents[2], ignore_errors=True)  # an interrupted run restarts: lerobot refuses a used dir
         argv = train_argv(preset, out, recipe, seed, device)
         jobs.append(([str(BIN / argv[0]), *argv[1:]], out / "logs" / f"train_{recipe}-seed{seed}.log"))
-    run_side_by_side(jobs, preset.side_by_side, threads=spare_cores(preset.side_by_side * (1 + preset.num_workers) - 1),
+    run_side_by_side(jobs, preset.side_by_side, threads=job_threads(preset),
                      desc="train")
 
 
