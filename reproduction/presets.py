@@ -73,8 +73,8 @@ class Preset:
     episode_length: int | None = None  # eval budget in simulated steps; None = the tier's (300/400/400)
     model: tuple[str, ...] = ()  # extra --policy.* flags (model size); () = TidalConfig's defaults
     num_workers: int = 1  # lerobot-train data-loader workers
-    # Collections, φ_motion pretrainings and lerobot-train runs that run at once, each with one torch thread
-    # per spare core: one lerobot-train waits on its loader and leaves a core half idle (docs/reproduction.md).
+    # Collections, φ_motion pretrainings and lerobot-train runs that run at once (torch threads: job_threads in
+    # stages.py): one lerobot-train with its loader worker leaves part of the second core idle (docs/reproduction.md).
     side_by_side: int = 1
     eval_workers: int = 1  # parallel evaluation processes; with eval_batch=1 each steps its env itself
     eval_batch: int = 1
