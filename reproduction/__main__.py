@@ -13,7 +13,7 @@ from reproduction import report, stages
 from reproduction.processes import OFFLINE_ENV
 from reproduction.presets import PRESETS
 
-STAGES = ("collect", "motion", "train", "eval", "latency", "report")
+STAGES = ("collect", "rollout", "motion", "train", "eval", "latency", "report")
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -58,7 +58,8 @@ def main(argv: list[str] | None = None) -> None:
     import torch
 
     device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
-    run = {"collect": stages.collect, "motion": stages.pretrain_motion, "train": partial(stages.train, device=device),
+    run = {"collect": stages.collect, "rollout": partial(stages.rollout, device=device),
+           "motion": stages.pretrain_motion, "train": partial(stages.train, device=device),
            "eval": partial(stages.evaluate, device=device, split=args.split), "latency": stages.latency}
     times = out / "stage_times.json"
     for stage in STAGES[:-1]:

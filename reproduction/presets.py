@@ -42,6 +42,8 @@ RECIPES = {
 }
 
 # 0.4 M parameters and lr 1e-3 for the short CPU schedule (docs/reproduction.md says how it was chosen).
+ROLLOUT_RECIPE = "tidal_privileged"  # the model whose episodes φ_motion pretrains on (Preset.policy_episodes)
+
 QUICK_MODEL = ("--policy.backbone_dim=64", "--policy.backbone_layers=2", "--policy.dim_model=64",
                "--policy.n_head_layers=2", "--policy.dim_feedforward=192", "--policy.optimizer_lr=1e-3",
                "--policy.scheduler_warmup_steps=100")
@@ -64,6 +66,10 @@ class Preset:
     # only, no policy's data: frames with the arm anywhere relative to the target, which oracle episodes lack.
     motion_episodes: int = 0
     wander_steps: int = 120  # the most calls of random hand motion before the oracle takes over
+    # Closed-loop episodes of ROLLOUT_RECIPE's first-seed model (reproduction.policy_frames) that join φ_motion's
+    # pretraining only: the scene where a policy, not the oracle, puts the arm. That model needs no φ_motion, so
+    # the rollout stage trains it before φ_motion is pretrained.
+    policy_episodes: int = 0
     # Steps ahead of the target state that the learned cue's φ_motion is pretrained to estimate: 0 is the
     # current state, what the privileged cue holds. The paper's embedding keeps its future target (PAPER_HORIZON).
     learned_horizon: int = PAPER_HORIZON
@@ -117,25 +123,26 @@ PRESETS = {
                    eval_episodes=1, learned_motion="decoded", motion_input="difference_and_frame", motion_steps=5,
                    motion_batch=16, lifespan=(16, 32), image_size=32, episode_length=40, eval_workers=2,
                    recipes=("tidal", "baseline_motion", "tidal_privileged", "tidal_matched_orin"), stages_per_window=2,
-                   margin_episodes=2, motion_episodes=2, learned_horizon=0, side_by_side=2),
+                   margin_episodes=2, motion_episodes=2, policy_episodes=3, learned_horizon=0, side_by_side=2),
     # CPU, 2 cores, within 90 minutes (docs/results/quick/tables.md has the measured wall time): 32 px
     # frames, a 0.4 M parameter model, 1,000 updates, two processes at a time where the stages allow. Reading a
     # TIDAL window costs LeRobot's loader more than the update (docs/reproduction.md), so a TIDAL-trained model
     # reads 8 windows an update and trains on all 4 stages of each (32 targets); the aligned baseline has one
     # stage a window and reads 16. The compensation and lifespan cells run on the first training seed, and the
-    # rows no claim uses train one seed. The cells a claim with a margin pairs run 100 episodes a seed: at 34
-    # the interval of a paired difference is ~±0.15.
+    # rows no claim uses train one seed. The cells a claim with a margin pairs run 100 episodes a seed: at 30
+    # the interval of a paired difference is ~±0.16 (30, not 34, leaves room for the policy episodes).
     "quick": Preset(tiers=("static", "easy", "hard"), episodes=200, steps=1000, batch_size=8, seeds=(0, 1, 2),
-                    eval_episodes=34, learned_motion="decoded", motion_input="difference_and_frame",
+                    eval_episodes=30, learned_motion="decoded", motion_input="difference_and_frame",
                     motion_steps=6000, lifespan=(16, 32, 48), image_size=32, video=False,
                     model=QUICK_MODEL, num_workers=1, side_by_side=2, eval_workers=2,
                     recipes=("tidal", "baseline_motion", "tidal_privileged", "tidal_matched_orin",
                              "tidal_matched_heavy", "tidal_embedding", "tidal_nomotion", "baseline",
                              "tidal_nocontact", "baseline_motion_nocontact"),
                     extras_first_seed=True, stages_per_window=4, aligned_batch_size=16, margin_episodes=100,
-                    motion_episodes=200, learned_horizon=0),
+                    motion_episodes=200, policy_episodes=200, learned_horizon=0),
     # GPU machine: paper-sized data.
     "full": Preset(tiers=("static", "easy", "hard"), episodes=6000, steps=60_000, batch_size=64, seeds=(0, 1, 2),
                    eval_episodes=100, learned_motion="decoded", motion_input="difference_and_frame", motion_steps=20_000,
-                   lifespan=(16, 20, 24, 28, 32, 36, 40, 44, 48), eval_batch=8, motion_episodes=2000, learned_horizon=0),
+                   lifespan=(16, 20, 24, 28, 32, 36, 40, 44, 48), eval_batch=8, motion_episodes=2000,
+                   policy_episodes=2000, learned_horizon=0),
 }

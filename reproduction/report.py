@@ -13,7 +13,7 @@ from pathlib import Path
 from reproduction import stats
 from reproduction.cells import (CUE_ROWS, DEPLOYABLE_ROWS, MAIN_ROWS, MARGIN_CLAIMS, MOVING_TIERS, NATIVE_REFRESH, Cell,
                                cells_for)
-from reproduction.presets import Preset
+from reproduction.presets import ROLLOUT_RECIPE, Preset
 from reproduction.seeds import episode_seeds, seed_base
 from reproduction.stages import (checkpoint, eval_argv, eval_dir, eval_root, held_log_file, motion_weights,
                                  pretraining_report, recorded_successes, train_argv, train_jobs)
@@ -194,12 +194,18 @@ def claim_row(text: str, kind: str, a: dict | None, b: dict | None, threshold: f
             f"[{lo:+.2f}, {hi:+.2f}] | {mark} |")
 
 
-def _motion_training(report: dict) -> str:
-    """The episodes φ_motion trained on, with the wandering-start ones (collect --wander-steps) if any."""
-    extra = report.get("extra_episodes")
-    if not extra:
+def _motion_training(report: dict, preset: dict) -> str:
+    """The episodes φ_motion trained on: the training data's, and those with a wandering start (collect
+    --wander-steps) and of a policy's closed-loop episodes (the rollout stage) if any."""
+    if not report.get("extra_episodes"):
         return ""
-    return f" on {report['train_episodes']} episodes of the training data and {extra} episodes with a wandering start"
+    extra = []
+    if preset.get("motion_episodes"):
+        extra.append(f"{preset['motion_episodes']} episodes with a wandering start")
+    if preset.get("policy_episodes"):
+        extra.append(f"{preset['policy_episodes']} closed-loop episodes of the {ROLLOUT_RECIPE} model of training "
+                     f"seed {preset['seeds'][0]} (paused, tiers in turn)")
+    return f" on {report['train_episodes']} episodes of the training data and " + " and ".join(extra)
 
 
 def _episodes(preset: dict) -> str:
@@ -283,7 +289,7 @@ def render(results: dict, dest: Path) -> None:
                   else "as many steps ahead as each row says (0: the current state)")
         md += ["", f"Labels: the target's position and velocity {labels}. "
                f"{any_report['val_frames']} frames of {any_report['val_episodes']} held-out episodes; "
-               f"{any_report['steps']} steps of {any_report['args']['batch_size']}" + _motion_training(any_report)
+               f"{any_report['steps']} steps of {any_report['args']['batch_size']}" + _motion_training(any_report, preset)
                + ".", ""]
 
     columns = [("static", "paused", None), ("easy", "paused", None), ("hard", "paused", None)]

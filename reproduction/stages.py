@@ -1,6 +1,7 @@
 """The pipeline's stages, each skipped where its output exists, so an interrupted run resumes:
-collect (one mixed-tier oracle dataset), motion (φ_motion pretraining), train (lerobot-train per recipe
-and seed), eval (lerobot-eval's entry point in long-lived worker processes), latency (bench table).
+collect (one mixed-tier oracle dataset), rollout (the closed-loop episodes of a model that needs no φ_motion,
+trained first), motion (φ_motion pretraining), train (lerobot-train per recipe and seed), eval (lerobot-eval's
+entry point in long-lived worker processes), latency (bench table).
 """
 
 import json
@@ -14,7 +15,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from reproduction.cells import Cell, cells_for
-from reproduction.presets import RECIPES, Preset
+from reproduction.presets import RECIPES, ROLLOUT_RECIPE, Preset
 from reproduction.seeds import seed_base
 
 BIN = Path(sys.executable).parent
@@ -89,6 +90,43 @@ def collect(preset: Preset, out: Path) -> None:
     run_side_by_side(jobs, preset.side_by_side)
 
 
+ROLLOUT_SHARD = 50  # policy episodes per process and dataset: an interrupted rollout redoes one shard
+
+
+def policy_shards(preset: Preset, out: Path) -> list[tuple[Path, int, int]]:
+    """(dataset root, first episode, episodes) of the preset's policy episodes, ROLLOUT_SHARD to a dataset."""
+    return [(out / "data" / f"policy{k}", first, min(ROLLOUT_SHARD, preset.policy_episodes - first))
+            for k, first in enumerate(range(0, preset.policy_episodes, ROLLOUT_SHARD))]
+
+
+def policy_roots(preset: Preset, out: Path) -> list[Path]:
+    return [root for root, _, _ in policy_shards(preset, out)]
+
+
+def rollout_model(preset: Preset) -> tuple[str, int]:
+    """The model whose episodes φ_motion pretrains on, trained even where the preset's recipes leave it out."""
+    return ROLLOUT_RECIPE, preset.seeds[0]
+
+
+def rollout(preset: Preset, out: Path, device: str) -> None:
+    """Trains the rollout model (beside as many other models that need no φ_motion as run side by side), then
+    records its `policy_episodes` closed-loop episodes, tiers in turn, shards side by side."""
+    from reproduction.policy_frames import complete
+
+    if not preset.policy_episodes:
+        return
+    model = rollout_model(preset)
+    no_motion = [job for job in train_jobs(preset) if preset.motion_of(job[0]) is None and job != model]
+    train(preset, out, device, jobs=[model, *no_motion][:preset.side_by_side])
+    jobs = [([sys.executable, "-m", "reproduction.policy_frames", "--policy-path", str(checkpoint(out, *model)),
+              "--root", str(root), "--tiers", ",".join(preset.tiers), "--episodes", str(episodes),
+              "--first", str(first), "--image-size", str(preset.image_size),
+              *(["--episode-length", str(preset.episode_length)] if preset.episode_length else [])],
+             out / "logs" / f"rollout-{root.name}.log")
+            for root, first, episodes in policy_shards(preset, out) if not complete(root, episodes)]
+    run_side_by_side(jobs, preset.side_by_side, threads=1)
+
+
 def motion_weights(out: Path, motion_input: str) -> Path:
     return out / "motion" / f"{DATASET}-{motion_input}.safetensors"
 
@@ -99,12 +137,19 @@ def pretraining_report(weights: Path) -> dict:
 
 
 def pretrain_motion(preset: Preset, out: Path) -> None:
+    from reproduction.policy_frames import complete
+
+    extra_roots = ([wander_root(out)] if preset.motion_episodes else []) + policy_roots(preset, out)
+    missing = [root.name for root, _, episodes in policy_shards(preset, out) if not complete(root, episodes)]
+    if missing and not all(motion_weights(out, i).exists() for i in preset.motion_inputs()):
+        raise RuntimeError(f"motion: the policy episodes {missing} under {out / 'data'} are not recorded yet; run "
+                           "the rollout stage first (--stages rollout,motion,...).")
     jobs = [([sys.executable, "-m", "lerobot_policy_tidal.cli.pretrain_motion",
               "--dataset-root", str(dataset_root(out)), "--out", str(motion_weights(out, motion_input)),
               "--input", motion_input, "--steps", str(preset.motion_steps), "--batch-size", str(preset.motion_batch),
               "--image-size", str(preset.image_size), "--num-workers", str(preset.num_workers),
               "--horizon", str(preset.horizon_of(motion_input)),
-              *(["--extra-root", str(wander_root(out))] if preset.motion_episodes else [])],
+              *(["--extra-root", *map(str, extra_roots)] if extra_roots else [])],
              out / "logs" / f"motion-{motion_input}.log")
             for motion_input in preset.motion_inputs() if not motion_weights(out, motion_input).exists()]
     run_side_by_side(jobs, preset.side_by_side, threads=job_threads(preset))
@@ -143,17 +188,17 @@ def train_jobs(preset: Preset) -> list[tuple[str, int]]:
     return [(r, s) for r in preset.recipes for s in preset.seeds_of(r)]
 
 
-def train(preset: Preset, out: Path, device: str) -> None:
-    jobs = []
-    for recipe, seed in train_jobs(preset):
+def train(preset: Preset, out: Path, device: str, jobs: list[tuple[str, int]] | None = None) -> None:
+    """Trains `jobs` ((recipe, seed) pairs; default: all the preset's) that have no checkpoint yet."""
+    commands = []
+    for recipe, seed in train_jobs(preset) if jobs is None else jobs:
         ckpt = checkpoint(out, recipe, seed)
         if ckpt.exists():
             continue
         shutil.rmtree(ckpt.parents[2], ignore_errors=True)  # an interrupted run restarts: lerobot refuses a used dir
         argv = train_argv(preset, out, recipe, seed, device)
-        jobs.append(([str(BIN / argv[0]), *argv[1:]], out / "logs" / f"train_{recipe}-seed{seed}.log"))
-    run_side_by_side(jobs, preset.side_by_side, threads=job_threads(preset),
-                     desc="train")
+        commands.append(([str(BIN / argv[0]), *argv[1:]], out / "logs" / f"train_{recipe}-seed{seed}.log"))
+    run_side_by_side(commands, preset.side_by_side, threads=job_threads(preset), desc="train")
 
 
 def eval_root(out: Path, split: str) -> Path:

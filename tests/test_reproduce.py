@@ -28,7 +28,7 @@ def reproduce(*args: str) -> str:
 def tiny_run(tmp_path_factory):
     root = tmp_path_factory.mktemp("reproduce")
     out, publish = root / "run", root / "published"
-    reproduce("--preset", "tiny", "--out", str(out), "--publish", str(publish), "--stages", "collect,motion,train")
+    reproduce("--preset", "tiny", "--out", str(out), "--publish", str(publish), "--stages", "collect,rollout,motion,train")
     trained = {p: p.stat().st_mtime_ns for p in (out / "train").rglob("model.safetensors")}
     reproduce("--preset", "tiny", "--out", str(out), "--publish", str(publish))  # resumes after training
     return out, publish, trained
@@ -54,11 +54,13 @@ def test_every_cell_table_and_artifact_of_the_tiny_run(tiny_run):
     assert set(results["train_argv"]) == {f"{r}-seed0" for r in preset.recipes}
     assert set(results["motion_pretraining"]) == {"difference_and_frame"}  # tiny trains no embedding recipe
     assert results["motion_pretraining"]["difference_and_frame"]["steps"] == preset.motion_steps
-    # φ_motion also trained on the wandering-start episodes, which no policy's dataset holds
-    assert results["motion_pretraining"]["difference_and_frame"]["extra_episodes"] == preset.motion_episodes > 0
+    # φ_motion also trained on the wandering-start and the policy episodes, which no policy's dataset holds
+    assert results["motion_pretraining"]["difference_and_frame"]["extra_episodes"] == (
+        preset.motion_episodes + preset.policy_episodes) and preset.motion_episodes and preset.policy_episodes
     assert "--policy.motion_input=difference_and_frame" in results["train_argv"]["tidal-seed0"]
     assert {"cpu", "cores", "torch", "lerobot", "mujoco"} <= set(results["machine"])
-    assert {t["stage"] for t in results["stage_times"]} == {"collect", "motion", "train", "eval", "latency"}
+    assert {t["stage"] for t in results["stage_times"]} == {"collect", "rollout", "motion", "train", "eval",
+                                                                  "latency"}
     assert all(t["commit"] for t in results["stage_times"])  # each stage run names the code that ran it
     tables = (publish / "tables.md").read_text()
     for heading in ("Table I", "Table II", "The paper's claims", "Table III", "One-step generator", "Fig. 3",
@@ -77,6 +79,28 @@ def test_rerun_resumes_without_redoing_finished_stages(tiny_run):
     reproduce("--preset", "tiny", "--out", str(out), "--publish", str(publish))
     assert all(p.stat().st_mtime_ns == t for p, t in evals.items())
     assert all(p.stat().st_mtime_ns == t for p, t in trained.items())
+
+
+def test_policy_episodes_take_the_tiers_in_turn_on_their_own_seeds_and_keep_failures(tiny_run):
+    import gymnasium as gym
+    import numpy as np
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from gym_intercept.tiers import get_tier
+
+    out, _, _ = tiny_run
+    preset = PRESETS["tiny"]
+    (root,) = stages.policy_roots(preset, out)
+    dataset = LeRobotDataset("local/policy_frames", root=root)
+    assert dataset.meta.total_episodes == preset.policy_episodes  # tiny's model succeeds in none: all kept
+    for i in range(preset.policy_episodes):
+        env = gym.make(get_tier(preset.tiers[i % len(preset.tiers)]).gym_id, image_size=preset.image_size)
+        obs, _ = env.reset(seed=seeds.policy_seed(i))
+        first = dataset[int(dataset.meta.episodes["dataset_from_index"][i])]
+        assert np.allclose(first["observation.environment_state"].numpy(), obs["environment_state"], atol=1e-6)
+        assert np.array_equal((first["observation.image"] * 255).round().byte().permute(1, 2, 0).numpy(),
+                              obs["pixels"])
+        env.close()
 
 
 def test_report_only_regenerates_tables_and_figures_byte_for_byte(tmp_path):
@@ -104,12 +128,13 @@ def test_claim_rows_use_paired_seed_level_verdicts():
     assert report.claim_row("x", "greater", tidal, None, 0.0) == "| x | – | – | missing (no cell b) |"
 
 
-def test_validation_and_test_episode_seeds_are_disjoint():
+def test_validation_test_and_policy_episode_seeds_are_disjoint():
     preset = PRESETS["quick"]
     test = {e for s in range(10) for e in seeds.episode_seeds(seeds.test_seed_base(s), seeds.MAX_EPISODES)}
     validation = {e for s in range(10)
                   for e in seeds.episode_seeds(seeds.validation_seed_base(s), seeds.MAX_EPISODES)}
-    assert not test & validation
+    policy = {seeds.policy_seed(i) for i in range(preset.policy_episodes)}
+    assert not test & validation and not policy & (test | validation) and len(policy) == preset.policy_episodes > 0
     assert all(seeds.test_seed_base(s) >= seeds.TEST_BASE for s in preset.seeds)
     with pytest.raises(ValueError, match="MAX_EPISODES"):
         seeds.episode_seeds(0, seeds.MAX_EPISODES + 1)
