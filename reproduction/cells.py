@@ -59,11 +59,14 @@ class Cell:
         return "-".join(parts)
 
     def episodes(self, preset: Preset) -> int:
-        """Episodes per training seed: `preset.margin_episodes` in a cell that a margin claim pairs."""
+        """Episodes per training seed: `preset.margin_episodes` in a cell that a margin claim pairs,
+        `preset.claim_episodes` in a non-paused Table II cell (which the paper's ordering claims read)."""
         plain_paused = self.protocol == "paused" and self.refresh == NATIVE_REFRESH and self.flow_steps is None
         paired = any(self.tier == tier and (self.recipe, self.schedule) in (a, b) for _, tier, a, b, _ in MARGIN_CLAIMS)
         if plain_paused and paired and preset.margin_episodes is not None:
             return preset.margin_episodes
+        if self.table == "main" and self.protocol == "non_paused" and preset.claim_episodes is not None:
+            return preset.claim_episodes
         return preset.eval_episodes
 
     def seeds(self, preset: Preset) -> tuple[int, ...]:

@@ -11,7 +11,9 @@ oracle episodes. LeRobot records a policy only on a robot (`lerobot-record`), so
 `lerobot_eval.rollout` (the evaluation's own loop and processors) and writes what it returns.
 
 A dataset is written in one go and finalized at the end: a root that does not hold all its episodes is
-rewritten from its first (same seeds, same frames).
+rewritten from its first. The flow noise of the policy's calls comes from the process's torch generator, so
+the same (--first, --episodes) writes the same frames, and another split of the same episodes into
+processes draws other noise.
 """
 
 import argparse

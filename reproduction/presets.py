@@ -88,6 +88,9 @@ class Preset:
     stages_per_window: int = 1  # stages a misaligned recipe trains on per window (--policy.stages_per_window)
     aligned_batch_size: int | None = None  # windows per update of the aligned recipes; None = batch_size
     margin_episodes: int | None = None  # per training seed in the cells of cells.MARGIN_CLAIMS; None = eval_episodes
+    # Per training seed in the non-paused Table II cells the paper's ordering claims read (at least
+    # stats.CLAIM_EPISODES over the seeds for a verdict); None = eval_episodes.
+    claim_episodes: int | None = None
     extras_first_seed: bool = False  # compensation (skip) and lifespan cells on the first training seed only
 
     def motion_of(self, recipe: str) -> tuple[str, str] | None:
@@ -129,8 +132,9 @@ PRESETS = {
     # TIDAL window costs LeRobot's loader more than the update (docs/reproduction.md), so a TIDAL-trained model
     # reads 8 windows an update and trains on all 4 stages of each (32 targets); the aligned baseline has one
     # stage a window and reads 16. The compensation and lifespan cells run on the first training seed, and the
-    # rows no claim uses train one seed. The cells a claim with a margin pairs run 100 episodes a seed: at 30
-    # the interval of a paired difference is ~±0.16 (30, not 34, leaves room for the policy episodes).
+    # rows no claim uses train one seed. The cells a claim with a margin pairs run 100 episodes a seed: at 34
+    # the interval of a paired difference is ~±0.15; the other cells a claim reads run 34 (3 x 34 >= 100),
+    # the rest 30 (not 34: room for the policy episodes).
     "quick": Preset(tiers=("static", "easy", "hard"), episodes=200, steps=1000, batch_size=8, seeds=(0, 1, 2),
                     eval_episodes=30, learned_motion="decoded", motion_input="difference_and_frame",
                     motion_steps=6000, lifespan=(16, 32, 48), image_size=32, video=False,
@@ -138,7 +142,7 @@ PRESETS = {
                     recipes=("tidal", "baseline_motion", "tidal_privileged", "tidal_matched_orin",
                              "tidal_matched_heavy", "tidal_embedding", "tidal_nomotion", "baseline",
                              "tidal_nocontact", "baseline_motion_nocontact"),
-                    extras_first_seed=True, stages_per_window=4, aligned_batch_size=16, margin_episodes=100,
+                    extras_first_seed=True, stages_per_window=4, aligned_batch_size=16, margin_episodes=100, claim_episodes=34,
                     motion_episodes=200, policy_episodes=200, learned_horizon=0),
     # GPU machine: paper-sized data.
     "full": Preset(tiers=("static", "easy", "hard"), episodes=6000, steps=60_000, batch_size=64, seeds=(0, 1, 2),

@@ -103,6 +103,9 @@ def bootstrap_paired(a, b, *, scale_b: float = 1.0, resamples: int = 10_000, see
             "pairs": int(sum(d.size for d in diffs))}
 
 
+CLAIM_EPISODES = 100  # the fewest episodes, over all training seeds, of a cell a claim reads
+
+
 def _too_few(cell, name: str, min_seeds: int, min_episodes: int) -> list[str]:
     episodes = sum(len(record["successes"]) for record in cell)
     reasons = []
@@ -113,7 +116,7 @@ def _too_few(cell, name: str, min_seeds: int, min_episodes: int) -> list[str]:
     return reasons
 
 
-def verdict(kind: str, a, b, threshold: float, *, min_seeds: int = 3, min_episodes: int = 100,
+def verdict(kind: str, a, b, threshold: float, *, min_seeds: int = 3, min_episodes: int = CLAIM_EPISODES,
             resamples: int = 10_000, seed: int = 0) -> dict:
     """Verdict on a paired claim about cells a and b, read off the 95 % interval [lo, hi] of the difference.
 

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from reproduction import report, seeds, stages
+from reproduction import report, seeds, stages, stats
 from reproduction.cells import NATIVE_REFRESH, cells_for
 from reproduction.presets import PRESETS
 
@@ -160,6 +160,20 @@ def test_margin_claim_cells_run_margin_episodes_and_a_cell_of_another_count_is_r
     record(preset.margin_episodes)
     assert (cell, 0) not in stages.pending(preset, tmp_path)
     assert (cells["tidal-tidal-hard-paused"], 0) in stages.pending(preset, tmp_path)
+
+
+def test_every_cell_a_claim_reads_holds_enough_episodes_for_a_verdict():
+    from reproduction.cells import MAIN_ROWS, MARGIN_CLAIMS, MOVING_TIERS
+
+    preset = PRESETS["quick"]
+    cells = {(c.recipe, c.schedule, c.tier, c.protocol, c.profile): c for c in cells_for(preset)
+             if c.table in ("main", "cue") and c.source == "declared" and not c.skip}
+    read = [(recipe, schedule, tier, "non_paused", profile) for _, recipe, schedule in MAIN_ROWS
+            for tier in MOVING_TIERS for profile in preset.profiles]
+    read += [(*cell, tier, "paused", "orin") for _, tier, a, b, _ in MARGIN_CLAIMS for cell in (a, b)]
+    for key in read:
+        cell = cells[key]
+        assert cell.episodes(preset) * len(cell.seeds(preset)) >= stats.CLAIM_EPISODES, key
 
 
 def test_the_report_names_each_pretraining_horizon_when_they_differ(tmp_path):
