@@ -148,6 +148,7 @@ def test_reproduction_md_preset_table_matches_the_presets():
         batch = str(preset.batch_size) + (f" × {preset.stages_per_window}" if preset.stages_per_window > 1 else "")
         batch += f", aligned {preset.aligned_batch_size}" if preset.aligned_batch_size is not None else ""
         episodes = str(preset.eval_episodes)
+        episodes += f", claim cells {preset.claim_episodes}" if preset.claim_episodes is not None else ""
         episodes += f", margin cells {preset.margin_episodes}" if preset.margin_episodes is not None else ""
         want = [preset.episodes, preset.image_size, "video" if preset.video else "PNG", preset.steps,
                 int(batch) if batch.isdigit() else batch, len(preset.seeds), int(episodes) if episodes.isdigit()
