@@ -142,8 +142,8 @@ PRESETS = {
                     recipes=("tidal", "baseline_motion", "tidal_privileged", "tidal_matched_orin",
                              "tidal_matched_heavy", "tidal_embedding", "tidal_nomotion", "baseline",
                              "tidal_nocontact", "baseline_motion_nocontact"),
-                    extras_first_seed=True, stages_per_window=4, aligned_batch_size=16, margin_episodes=100, claim_episodes=34,
-                    motion_episodes=200, policy_episodes=200, learned_horizon=0),
+                    extras_first_seed=True, stages_per_window=4, aligned_batch_size=16, margin_episodes=100,
+                    claim_episodes=34, motion_episodes=200, policy_episodes=200, learned_horizon=0),
     # GPU machine: paper-sized data.
     "full": Preset(tiers=("static", "easy", "hard"), episodes=6000, steps=60_000, batch_size=64, seeds=(0, 1, 2),
                    eval_episodes=100, learned_motion="decoded", motion_input="difference_and_frame", motion_steps=20_000,
