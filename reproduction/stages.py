@@ -99,10 +99,6 @@ def policy_shards(preset: Preset, out: Path) -> list[tuple[Path, int, int]]:
             for k, first in enumerate(range(0, preset.policy_episodes, ROLLOUT_SHARD))]
 
 
-def policy_roots(preset: Preset, out: Path) -> list[Path]:
-    return [root for root, _, _ in policy_shards(preset, out)]
-
-
 def rollout_model(preset: Preset) -> tuple[str, int]:
     """The model whose episodes φ_motion pretrains on, trained even where the preset's recipes leave it out."""
     return ROLLOUT_RECIPE, preset.seeds[0]
@@ -139,8 +135,9 @@ def pretraining_report(weights: Path) -> dict:
 def pretrain_motion(preset: Preset, out: Path) -> None:
     from reproduction.policy_frames import complete
 
-    extra_roots = ([wander_root(out)] if preset.motion_episodes else []) + policy_roots(preset, out)
-    missing = [root.name for root, _, episodes in policy_shards(preset, out) if not complete(root, episodes)]
+    shards = policy_shards(preset, out)
+    extra_roots = ([wander_root(out)] if preset.motion_episodes else []) + [root for root, _, _ in shards]
+    missing = [root.name for root, _, episodes in shards if not complete(root, episodes)]
     if missing and not all(motion_weights(out, i).exists() for i in preset.motion_inputs()):
         raise RuntimeError(f"motion: the policy episodes {missing} under {out / 'data'} are not recorded yet; run "
                            "the rollout stage first (--stages rollout,motion,...).")

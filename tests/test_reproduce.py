@@ -90,7 +90,7 @@ def test_policy_episodes_take_the_tiers_in_turn_on_their_own_seeds_and_keep_fail
 
     out, _, _ = tiny_run
     preset = PRESETS["tiny"]
-    (root,) = stages.policy_roots(preset, out)
+    ((root, _, _),) = stages.policy_shards(preset, out)
     dataset = LeRobotDataset("local/policy_frames", root=root)
     assert dataset.meta.total_episodes == preset.policy_episodes  # tiny's model succeeds in none: all kept
     for i in range(preset.policy_episodes):
