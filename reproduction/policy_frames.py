@@ -11,9 +11,9 @@ oracle episodes. LeRobot records a policy only on a robot (`lerobot-record`), so
 `lerobot_eval.rollout` (the evaluation's own loop and processors) and writes what it returns.
 
 A dataset is written in one go and finalized at the end: a root that does not hold all its episodes is
-rewritten from its first. The flow noise of the policy's calls comes from the process's torch generator, so
-the same (--first, --episodes) writes the same frames, and another split of the same episodes into
-processes draws other noise.
+rewritten from its first. Each episode seeds Python, NumPy and torch with its env seed before it starts (the
+flow noise of the policy's calls is drawn from torch's generator, whose seed at start-up differs between
+processes), so episode i's frames are the same whichever process records it, alone or among others.
 """
 
 import argparse
@@ -40,6 +40,7 @@ def record(policy_path: Path, root: Path, tiers: list[str], episodes: int, first
     from lerobot.envs.factory import make_env, make_env_pre_post_processors
     from lerobot.policies.factory import make_pre_post_processors
     from lerobot.scripts.lerobot_eval import rollout
+    from lerobot.utils.random_utils import set_seed
     from tqdm import tqdm
 
     from gym_intercept.collect import READ_BACKEND, dataset_features
@@ -64,6 +65,7 @@ def record(policy_path: Path, root: Path, tiers: list[str], episodes: int, first
         for i in tqdm(range(first, first + episodes), desc=f"policy episodes {root.name}"):
             tier = tiers[i % len(tiers)]
             env, env_pre, env_post = envs[tier]
+            set_seed(policy_seed(i))
             data = rollout(env, policy, env_pre, env_post, pre, post, seeds=[policy_seed(i)],
                            return_observations=True)
             steps = int(data["done"][0].long().argmax()) + 1

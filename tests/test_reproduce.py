@@ -103,6 +103,29 @@ def test_policy_episodes_take_the_tiers_in_turn_on_their_own_seeds_and_keep_fail
         env.close()
 
 
+def test_a_policy_episode_is_the_same_recorded_alone_or_after_others(tiny_run, tmp_path):
+    import numpy as np
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from reproduction.policy_frames import REPO_ID, record
+
+    out, _, _ = tiny_run
+    preset = PRESETS["tiny"]
+    ((root, _, _),) = stages.policy_shards(preset, out)
+    last = preset.policy_episodes - 1  # the stage recorded it after the others, in their process
+    record(stages.checkpoint(out, *stages.rollout_model(preset)), tmp_path / "alone", list(preset.tiers),
+           episodes=1, first=last, image_size=preset.image_size, episode_length=preset.episode_length)
+
+    def frames(dataset, episode):
+        start, stop = (int(dataset.meta.episodes[k][episode]) for k in ("dataset_from_index", "dataset_to_index"))
+        return np.stack([dataset[t]["action"].numpy() for t in range(start, stop)])
+
+    among = frames(LeRobotDataset(REPO_ID, root=root), last)
+    alone = frames(LeRobotDataset(REPO_ID, root=tmp_path / "alone"), 0)
+    assert among.shape == alone.shape
+    assert np.allclose(among, alone, atol=1e-5)
+
+
 def test_report_only_regenerates_tables_and_figures_byte_for_byte(tmp_path):
     for name in ("results.json", "tables.md", "lifespan.png", "latency.png"):
         shutil.copy(FIXTURE / name, tmp_path / name)
