@@ -73,7 +73,7 @@ def collect_results(preset_name: str, preset: Preset, out: Path, device: str, sp
         cells.append({**asdict(cell), "name": cell.name, "seeds": seeds})
     motion_reports = {i: motion_weights(out, i) for i in preset.motion_inputs()}
     times = out / "stage_times.json"
-    return _relative_to_run({
+    return relative_to_run({
         "preset": preset_name,
         "split": split,
         "preset_config": asdict(preset),
@@ -93,14 +93,14 @@ def collect_results(preset_name: str, preset: Preset, out: Path, device: str, sp
     }, out)
 
 
-def _relative_to_run(value, out: Path):
+def relative_to_run(value, out: Path):
     """`value` with the run directory written as `<out>`, so results.json names no path of the machine it ran on."""
     if isinstance(value, str):
         return value.replace(str(out), "<out>")
     if isinstance(value, dict):
-        return {key: _relative_to_run(item, out) for key, item in value.items()}
+        return {key: relative_to_run(item, out) for key, item in value.items()}
     if isinstance(value, list):
-        return [_relative_to_run(item, out) for item in value]
+        return [relative_to_run(item, out) for item in value]
     return value
 
 

@@ -9,6 +9,8 @@ TEST_BASE = 1000
 VALIDATION_BASE = 500_000
 MAX_EPISODES = 1000  # per training seed and cell: keeps the ranges below disjoint
 POLICY_BASE = 2_000_000  # above the test and validation seeds of any training seed below 500
+# Training seeds whose test episodes stay below VALIDATION_BASE.
+TRAINING_SEEDS = range((VALIDATION_BASE - TEST_BASE) // MAX_EPISODES)
 
 
 def test_seed_base(training_seed: int) -> int:

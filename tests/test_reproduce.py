@@ -8,9 +8,10 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 from reproduction import report, seeds, stages, stats
-from reproduction.cells import NATIVE_REFRESH, cells_for
+from reproduction.cells import NATIVE_REFRESH, Cell, cells_for
 from reproduction.presets import PRESETS
 
 REPO = Path(__file__).resolve().parents[1]
@@ -124,6 +125,47 @@ def test_a_policy_episode_is_the_same_recorded_alone_or_after_others(tiny_run, t
     alone = frames(LeRobotDataset(REPO_ID, root=tmp_path / "alone"), 0)
     assert among.shape == alone.shape
     assert np.allclose(among, alone, atol=1e-5)
+
+
+def test_a_replication_trains_fresh_seeds_on_the_runs_data_and_pairs_their_test_episodes(tiny_run, tmp_path):
+    from safetensors.torch import load_file
+
+    from reproduction import replicate
+
+    run, publish = tmp_path / "run", tmp_path / "published"
+    shutil.copytree(tiny_run[0], run)  # the other tests read the run as the preset left it
+    preset, episodes = PRESETS["tiny"], 3
+    proc = subprocess.run([sys.executable, "-m", "reproduction.replicate", "--preset", "tiny", "--run", str(run),
+                           "--seeds", "1", "--episodes", str(episodes), "--publish", str(publish)],
+                          cwd=REPO, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    results = json.loads((publish / "results.json").read_text())
+    assert results["fresh_seeds"] == [1] and results["run_seeds"] == list(preset.seeds) == [0]
+    ran = [argv for w in range(preset.eval_workers) if (run / "logs" / f"replicate_todo{w}.json").exists()
+           for argv in json.loads((run / "logs" / f"replicate_todo{w}.json").read_text())]
+    assert len(ran) == 2 and all(f"--seed={seeds.test_seed_base(1)}" in argv for argv in ran)
+    for name in (results["claim"]["a"], results["claim"]["b"]):
+        by_seed = {r["seed"]: r for r in results["cells"][name]}
+        assert by_seed.keys() == {0, 1}
+        assert by_seed[1]["episode_seeds"] == seeds.episode_seeds(seeds.test_seed_base(1), episodes)
+        assert by_seed[0]["episode_seeds"] == seeds.episode_seeds(seeds.test_seed_base(0), preset.margin_episodes)
+        for seed, record in by_seed.items():
+            cell_dir = stages.eval_dir(run, Cell("", "", *name.split("-")[:3]), seed)
+            assert record["successes"] == stages.recorded_successes(cell_dir)
+            assert f"--eval.n_episodes={len(record['successes'])}" in record["argv"]
+    for recipe in ("tidal", "tidal_privileged"):
+        argv = results["train_argv"][f"{recipe}-seed1"]
+        assert "--seed=1" in argv and f"--dataset.root=<out>/{stages.dataset_root(run).relative_to(run)}" in argv
+        fresh, own = (load_file(stages.checkpoint(run, recipe, s) / "model.safetensors") for s in (1, 0))
+        assert any(not torch.equal(fresh[k], own[k]) for k in own)  # trained anew, not copied
+    tables = (publish / "tables.md").read_text()
+    assert "| fresh: 1 (the replication) |" in tables and "too few episodes" in tables  # 1 seed: no verdict
+    with pytest.raises(ValueError, match="run's own training seeds"):
+        replicate.parse_seeds("0,3", preset)
+    with pytest.raises(ValueError, match="repeats"):
+        replicate.parse_seeds("3,3", preset)
+    with pytest.raises(ValueError, match="outside 0..498"):
+        replicate.parse_seeds("499", preset)
 
 
 def test_report_only_regenerates_tables_and_figures_byte_for_byte(tmp_path):
