@@ -76,10 +76,19 @@ def records(preset: Preset, run: Path, cell: Cell, seeds: tuple[int, ...], devic
     return out
 
 
+def published_records(results_json: Path, name: str) -> list[dict]:
+    """A cell's per-seed records in a published report's results.json."""
+    cells = {c["name"]: c for c in json.loads(results_json.read_text())["cells"]}
+    if name not in cells:
+        raise ValueError(f"--reference {results_json}: no cell {name!r}")
+    return cells[name]["seeds"]
+
+
 def replicate(run: Path, preset_name: str, claim: str, seeds: tuple[int, ...], episodes: int,
-              device: str) -> dict:
+              device: str, reference: Path | None = None) -> dict:
     """Trains the claim's two recipes on `seeds`, evaluates each on `episodes` test episodes per seed, and
-    returns every episode of both cells: the fresh seeds' and, where evaluated, the run's own."""
+    returns every episode of both cells: the fresh seeds' and the run's own seeds', read from the run
+    directory where evaluated there, or from the published report `reference` (its results.json)."""
     if not 1 <= episodes <= MAX_EPISODES:
         raise ValueError(f"--episodes: {episodes} outside 1..{MAX_EPISODES} (reproduction/seeds.py)")
     text, tier, a, b, margin = CLAIMS[claim]
@@ -105,7 +114,10 @@ def replicate(run: Path, preset_name: str, claim: str, seeds: tuple[int, ...], e
         "motion_pretraining": {m[1]: stages.pretraining_report(stages.motion_weights(run, m[1]))
                                for m in map(preset.motion_of, recipes) if m is not None},
         "train_argv": {f"{r}-seed{s}": stages.train_argv(preset, run, r, s, device) for s in seeds for r in recipes},
-        "cells": {c.name: records(preset, run, c, (*base.seeds, *seeds), device) for c in cells},
+        "reference": None if reference is None else str(reference),
+        "cells": {c.name: (records(preset, run, c, base.seeds, device) if reference is None
+                           else published_records(reference, c.name)) + records(preset, run, c, seeds, device)
+                  for c in cells},
     }, run)
 
 
@@ -119,12 +131,12 @@ def render(results: dict, dest: Path) -> None:
     groups = [(f"fresh: {', '.join(map(str, fresh))} (the replication)", fresh),
               (f"the run's: {', '.join(map(str, own))} (reference)", own),
               ("all of them (reference)", own + fresh)]
+    own_source = f"of `{results['reference']}`" if results.get("reference") else "the run directory holds"
     lines = [f"# A margin claim on fresh training seeds — preset `{results['preset']}`", "",
              f"Commit `{results['commit']}`; {results['machine']}. Claim: {claim['tier']}, paused: **{claim['text']}** "
-             f"(`{claim['a']}` against `{claim['b']}`). Fresh training seeds {fresh}, "
-             f"{results['episodes']} test episodes each (the run's models: as many as its report ran); the run's "
-             f"data and φ_motion. Training {results['minutes']['train']} min, evaluation "
-             f"{results['minutes']['eval']} min.", "",
+             f"(`{claim['a']}` against `{claim['b']}`). Fresh training seeds {fresh}, {results['episodes']} test "
+             f"episodes each, on the run's data and φ_motion; the run's own seeds: the episodes {own_source}. "
+             f"Training {results['minutes']['train']} min, evaluation {results['minutes']['eval']} min.", "",
              "| training seeds | a | b | paired difference a − b [95 %] | within "
              f"±{claim['margin']} |", "|---|---|---|---|---|"]
     for label, seeds in groups:
@@ -159,6 +171,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seeds", help="fresh training seeds, comma-separated (none of the preset's)")
     parser.add_argument("--episodes", type=int, default=None, help="test episodes per cell and seed "
                         "(default: the preset's margin_episodes)")
+    parser.add_argument("--reference", type=Path, default=None,
+                        help="a published report's results.json to take the run's own seeds' episodes from "
+                             "(default: the run directory's evaluations)")
     parser.add_argument("--device", default="cpu", help="torch device of training and evaluation")
     parser.add_argument("--publish", type=Path, default=None,
                         help="default: docs/results/cue_seeds for the learned cue's claim, else docs/results/seeds_<claim>")
@@ -178,7 +193,7 @@ def main(argv: list[str] | None = None) -> None:
     for key, value in OFFLINE_ENV.items():
         os.environ.setdefault(key, value)
     episodes = args.episodes or preset.margin_episodes or preset.eval_episodes
-    results = replicate(args.run.resolve(), args.preset, args.claim, seeds, episodes, args.device)
+    results = replicate(args.run.resolve(), args.preset, args.claim, seeds, episodes, args.device, args.reference)
     publish.mkdir(parents=True, exist_ok=True)
     (publish / "results.json").write_text(json.dumps(results, indent=1) + "\n")
     rebuild(publish, render)

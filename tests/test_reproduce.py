@@ -135,11 +135,15 @@ def test_a_replication_trains_fresh_seeds_on_the_runs_data_and_pairs_their_test_
     run, publish = tmp_path / "run", tmp_path / "published"
     shutil.copytree(tiny_run[0], run)  # the other tests read the run as the preset left it
     preset, episodes = PRESETS["tiny"], 3
-    proc = subprocess.run([sys.executable, "-m", "reproduction.replicate", "--preset", "tiny", "--run", str(run),
-                           "--seeds", "1", "--episodes", str(episodes), "--publish", str(publish)],
-                          cwd=REPO, capture_output=True, text=True, timeout=900)
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    results = json.loads((publish / "results.json").read_text())
+
+    def replication(*args: str) -> dict:
+        proc = subprocess.run([sys.executable, "-m", "reproduction.replicate", "--preset", "tiny", "--run", str(run),
+                               "--seeds", "1", "--episodes", str(episodes), "--publish", str(publish), *args],
+                              cwd=REPO, capture_output=True, text=True, timeout=900)
+        assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+        return json.loads((publish / "results.json").read_text())
+
+    results = replication()
     assert results["fresh_seeds"] == [1] and results["run_seeds"] == list(preset.seeds) == [0]
     ran = [argv for w in range(preset.eval_workers) if (run / "logs" / f"replicate_todo{w}.json").exists()
            for argv in json.loads((run / "logs" / f"replicate_todo{w}.json").read_text())]
@@ -158,6 +162,13 @@ def test_a_replication_trains_fresh_seeds_on_the_runs_data_and_pairs_their_test_
         assert "--seed=1" in argv and f"--dataset.root=<out>/{stages.dataset_root(run).relative_to(run)}" in argv
         fresh, own = (load_file(stages.checkpoint(run, recipe, s) / "model.safetensors") for s in (1, 0))
         assert any(not torch.equal(fresh[k], own[k]) for k in own)  # trained anew, not copied
+    # Again, with the run's own seeds from its published report: nothing is trained or evaluated anew.
+    done = {p: p.stat().st_mtime_ns for p in [*run.rglob("model.safetensors"), *run.rglob("eval_info.json")]}
+    reference = tiny_run[1] / "results.json"
+    again = replication("--reference", str(reference))
+    assert all(p.stat().st_mtime_ns == t for p, t in done.items())
+    for name, cell in again["cells"].items():
+        assert cell[:1] == replicate.published_records(reference, name) and cell[1:] == results["cells"][name][1:]
     tables = (publish / "tables.md").read_text()
     assert "| fresh: 1 (the replication) |" in tables and "too few episodes" in tables  # 1 seed: no verdict
     with pytest.raises(ValueError, match="run's own training seeds"):
