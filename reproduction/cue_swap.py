@@ -1,12 +1,13 @@
 """Where the learned-cue model loses to the privileged-cue one: in the cue it is given, or in what it learned
 from its cue? Each model is evaluated with its own cue and with the other's.
 
-    python -m reproduction.cue_swap --run results/quick [--episodes 100] [--split validation]
+    python -m reproduction.cue_swap --run results/quick [--episodes 100] [--split validation] [--seeds 3,4]
         [--publish docs/results/cue_swap]
 
 On episodes of `easy`, paused (the column of the cue claim; `--split` picks the range of
 `reproduction/seeds.py`: validation for a diagnosis, test for a result), for every training seed of the
-run's `tidal` (learned cue) and `tidal_privileged` models:
+run's `tidal` (learned cue) and `tidal_privileged` models (`--seeds`: other seeds of them, such as those of
+`python -m reproduction.replicate`):
 
 - `tidal`, its own cue: φ_motion's decoded estimate of the target's position and velocity;
 - `tidal`, given the privileged cue (the true position and velocity);
@@ -230,6 +231,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--episodes", type=int, default=100, help="episodes per condition and seed")
     parser.add_argument("--split", choices=sorted(SPLITS), default="validation",
                         help="episode seeds (reproduction/seeds.py): validation for a diagnosis, test for a result")
+    parser.add_argument("--seeds", default=None, help="training seeds of the run's models, comma-separated "
+                        "(default: the preset's; e.g. the fresh seeds of `python -m reproduction.replicate`)")
     parser.add_argument("--trace-episodes", type=int, default=50,
                         help="episodes of the first seed's learned-cue model over which φ_motion's closed-loop error "
                              "is traced (0: none)")
@@ -246,7 +249,7 @@ def main(argv: list[str] | None = None) -> None:
         os.environ.setdefault(key, value)
     preset, run, out = PRESETS[args.preset], args.run.resolve(), args.out.resolve()
     out.mkdir(parents=True, exist_ok=True)
-    seeds = preset.seeds_of(PRIVILEGED)
+    seeds = preset.seeds_of(PRIVILEGED) if args.seeds is None else tuple(int(s) for s in args.seeds.split(","))
     planned = {(c, s): (model_of(run, c, s, args.preset, out), out / f"eval-{args.split}" / c.name / f"seed{s}")
                for c in CONDITIONS for s in seeds}
     # A condition evaluated on as many episodes as asked is kept: an interrupted run resumes.

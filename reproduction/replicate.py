@@ -101,9 +101,11 @@ def replicate(run: Path, preset_name: str, claim: str, seeds: tuple[int, ...], e
     began = time.time()
     stages.train(preset, run, device, jobs=[(r, s) for s in seeds for r in recipes])
     trained = time.time()
-    todo = [stages.eval_argv(preset, run, c, s, device) for s in seeds for c in cells
+    todo = [stages.eval_argv(preset, run, c, s, device) for c in cells for s in seeds
             if len(stages.recorded_successes(stages.eval_dir(run, c, s)) or ()) != episodes]
     if todo:
+        # Dealt out in turn from this order, each worker gets both cells' seeds: the cell with fewer successes
+        # runs longer episodes (a failure runs to the time limit).
         workers = min(preset.eval_workers, len(todo))
         stages.run_eval_workers([todo[w::workers] for w in range(workers)], run / "logs", "replicate_todo")
     return relative_to_run({
