@@ -98,7 +98,7 @@ def replicate(run: Path, preset_name: str, claim: str, seeds: tuple[int, ...], e
     cells = [_cell(tier, *a), _cell(tier, *b)]
     recipes = tuple(dict.fromkeys(c.recipe for c in cells))
     check_run(run, preset, recipes, preset_name)
-    began = time.time()
+    code, began = commit(), time.time()  # the code that trains and evaluates, not what is checked out at the end
     stages.train(preset, run, device, jobs=[(r, s) for s in seeds for r in recipes])
     trained = time.time()
     todo = [stages.eval_argv(preset, run, c, s, device) for c in cells for s in seeds
@@ -109,7 +109,7 @@ def replicate(run: Path, preset_name: str, claim: str, seeds: tuple[int, ...], e
         workers = min(preset.eval_workers, len(todo))
         stages.run_eval_workers([todo[w::workers] for w in range(workers)], run / "logs", "replicate_todo")
     return relative_to_run({
-        "commit": commit(), "machine": f"{cpu()}, {os.cpu_count()} cores", "preset": preset_name,
+        "commit": code, "machine": f"{cpu()}, {os.cpu_count()} cores", "preset": preset_name,
         "claim": {"name": claim, "text": text, "tier": tier, "margin": margin, "a": cells[0].name, "b": cells[1].name},
         "fresh_seeds": list(seeds), "run_seeds": list(base.seeds), "episodes": episodes,
         "minutes": {"train": round((trained - began) / 60, 1), "eval": round((time.time() - trained) / 60, 1)},
