@@ -24,8 +24,8 @@ from reproduction import stages, stats
 from reproduction.cells import MARGIN_CLAIMS, Cell
 from reproduction.presets import PRESETS, Preset
 from reproduction.processes import OFFLINE_ENV
-from reproduction.report import RESAMPLES, commit, cpu, fmt, rebuild, relative_to_run
-from reproduction.seeds import MAX_EPISODES, TRAINING_SEEDS, episode_seeds, seed_base
+from reproduction.report import RESAMPLES, commit, cpu, fmt, rebuild, relative_to_run, seed_record
+from reproduction.seeds import MAX_EPISODES, TRAINING_SEEDS
 
 
 def _cell(tier: str, recipe: str, schedule: str) -> Cell:
@@ -64,16 +64,8 @@ def check_run(run: Path, preset: Preset, recipes: tuple[str, ...], preset_name: 
 
 
 def records(preset: Preset, run: Path, cell: Cell, seeds: tuple[int, ...], device: str) -> list[dict]:
-    """The recorded episodes of `cell` for each of `seeds` that has them, as the report stores a cell's."""
-    out = []
-    for seed in seeds:
-        successes = stages.recorded_successes(stages.eval_dir(run, cell, seed))
-        if successes is not None:
-            ran = dataclasses.replace(preset, margin_episodes=len(successes))  # the run's own seeds ran its count
-            out.append({"seed": seed, "episode_seeds": episode_seeds(seed_base("test", seed), len(successes)),
-                        "successes": successes,
-                        "argv": ["lerobot-eval", *stages.eval_argv(ran, run, cell, seed, device)]})
-    return out
+    """The recorded episodes of `cell` for each of `seeds` that has them, run as `preset` asks."""
+    return [r for r in (seed_record(preset, run, cell, seed, device) for seed in seeds) if r is not None]
 
 
 def published_records(results_json: Path, name: str) -> list[dict]:
@@ -117,7 +109,7 @@ def replicate(run: Path, preset_name: str, claim: str, seeds: tuple[int, ...], e
                                for m in map(preset.motion_of, recipes) if m is not None},
         "train_argv": {f"{r}-seed{s}": stages.train_argv(preset, run, r, s, device) for s in seeds for r in recipes},
         "reference": None if reference is None else str(reference),
-        "cells": {c.name: (records(preset, run, c, base.seeds, device) if reference is None
+        "cells": {c.name: (records(base, run, c, base.seeds, device) if reference is None
                            else published_records(reference, c.name)) + records(preset, run, c, seeds, device)
                   for c in cells},
     }, run)
@@ -194,7 +186,7 @@ def main(argv: list[str] | None = None) -> None:
         parser.error(str(error))
     for key, value in OFFLINE_ENV.items():
         os.environ.setdefault(key, value)
-    episodes = args.episodes or preset.margin_episodes or preset.eval_episodes
+    episodes = args.episodes if args.episodes is not None else preset.margin_episodes or preset.eval_episodes
     results = replicate(args.run.resolve(), args.preset, args.claim, seeds, episodes, args.device, args.reference)
     publish.mkdir(parents=True, exist_ok=True)
     (publish / "results.json").write_text(json.dumps(results, indent=1) + "\n")

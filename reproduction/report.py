@@ -59,13 +59,9 @@ def collect_results(preset_name: str, preset: Preset, out: Path, device: str, sp
     for cell in cells_for(preset):
         seeds = []
         for seed in cell.seeds(preset):
-            successes = recorded_successes(eval_dir(out, cell, seed, split))
-            if successes is None:
+            record = seed_record(preset, out, cell, seed, device, split)
+            if record is None:
                 continue
-            # lerobot-eval runs episode i of a cell with seed --seed + i (one env per batch).
-            record = {"seed": seed, "episode_seeds": episode_seeds(seed_base(split, seed), len(successes)),
-                      "successes": successes,
-                      "argv": ["lerobot-eval", *eval_argv(preset, out, cell, seed, device, split)]}
             if cell.protocol == "non_paused":
                 log = held_log_file(out, cell, seed, split)
                 record["held_log"] = [json.loads(line) for line in log.read_text().splitlines()] if log.exists() else []
@@ -91,6 +87,16 @@ def collect_results(preset_name: str, preset: Preset, out: Path, device: str, sp
                        for r, s in train_jobs(preset)},
         "cells": cells,
     }, out)
+
+
+def seed_record(preset: Preset, out: Path, cell: Cell, seed: int, device: str, split: str = "test") -> dict | None:
+    """One training seed's episodes of `cell` as results.json stores them; None before they ran."""
+    successes = recorded_successes(eval_dir(out, cell, seed, split))
+    if successes is None:
+        return None
+    # lerobot-eval runs episode i of a cell with seed --seed + i (one env per batch).
+    return {"seed": seed, "episode_seeds": episode_seeds(seed_base(split, seed), len(successes)),
+            "successes": successes, "argv": ["lerobot-eval", *eval_argv(preset, out, cell, seed, device, split)]}
 
 
 def relative_to_run(value, out: Path):
