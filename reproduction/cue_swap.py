@@ -120,7 +120,8 @@ FRAME_KINDS = ("first call (ΔI = 0)", "before the first contact, in an episode 
 def trace_cue(run: Path, preset: Preset, seed: int, episodes: int, split: str = "validation") -> dict:
     """φ_motion's error on the frames the learned-cue model meets in closed loop (`easy`, paused, episodes of
     `split`): the mean squared error of its decoded estimate against the target's state `horizon` steps
-    later, in the units of its held-out error, by kind of frame (frames in contact are gated and left out).
+    later, in the units of its held-out error, by kind of frame (frames in contact are gated and left out),
+    over all label entries and for each (named as in the dataset: position, then velocity).
 
     The episodes (the split's episode seeds) run through LeRobot's own `rollout` with the observations
     returned; φ_motion is applied to the recorded frames after.
@@ -140,6 +141,8 @@ def trace_cue(run: Path, preset: Preset, seed: int, episodes: int, split: str = 
     lag, horizon = pretrained["lag"], pretrained["horizon"]
     stats = json.loads((dataset_root(run) / "meta" / "stats.json").read_text())["observation.environment_state"]
     labels = pretrained["label_indices"]
+    info = json.loads((dataset_root(run) / "meta" / "info.json").read_text())["features"]
+    names = [info["observation.environment_state"]["names"][i] for i in labels]
     mean, std = (torch.tensor(stats[k], dtype=torch.float32)[labels] for k in ("mean", "std"))
     env_cfg = InterceptEnvConfig(task=TIER, image_size=preset.image_size, protocol=PROTOCOL,
                                  **({} if preset.episode_length is None else {"episode_length": preset.episode_length}))
@@ -161,7 +164,7 @@ def trace_cue(run: Path, preset: Preset, seed: int, episodes: int, split: str = 
                 contact = data["observation"]["observation.contact"][0, :steps].reshape(-1) > 0.5
                 t = torch.arange(steps)
                 estimate = policy.motion.pretrain_head(policy.motion(frames[(t - lag).clamp(min=0)], frames))
-                error = ((estimate - target[(t + horizon).clamp(max=steps - 1)]) ** 2).mean(dim=1)
+                error = (estimate - target[(t + horizon).clamp(max=steps - 1)]) ** 2  # (steps, entries)
                 touched = bool(contact.any())
                 first = int(contact.long().argmax()) if touched else steps
                 for i in range(steps):
@@ -169,11 +172,19 @@ def trace_cue(run: Path, preset: Preset, seed: int, episodes: int, split: str = 
                         continue
                     kind = (FRAME_KINDS[0] if i == 0 else FRAME_KINDS[1] if touched and i < first
                             else FRAME_KINDS[2] if not touched else FRAME_KINDS[3])
-                    squared[kind].append(float(error[i]))
+                    squared[kind].append(error[i])
     finally:
         env.close()
+
+    def summary(errors: list) -> dict:
+        if not errors:
+            return {"count": 0, "mse": None, "mse_by_entry": None}
+        by_entry = torch.stack(errors).mean(dim=0)
+        return {"count": len(errors), "mse": float(by_entry.mean()),
+                "mse_by_entry": dict(zip(names, map(float, by_entry)))}
+
     return {"seed": seed, "episodes": episodes, "successes": outcomes,
-            "frames": {k: {"count": len(v), "mse": (sum(v) / len(v)) if v else None} for k, v in squared.items()}}
+            "frames": {kind: summary(errors) for kind, errors in squared.items()}}
 
 
 def render(results: dict, dest: Path) -> None:
@@ -213,13 +224,21 @@ def render(results: dict, dest: Path) -> None:
         lines += ["", f"φ_motion's error in closed loop: the learned-cue model (training seed {trace['seed']}) on the "
                   f"first {trace['episodes']} of these episodes ({sum(trace['successes'])} successes), decoded estimate "
                   f"against the target's state {motion['args']['horizon']} steps later, frames in contact left out "
-                  "(the gate zeroes the cue there):", "", "| frames | count | MSE (normalised labels) |", "|---|---|---|"]
+                  "(the gate zeroes the cue there):", ""]
+        # Traces that name their label entries get a column per entry (earlier traces hold the mean only).
+        entries = next((list(f["mse_by_entry"]) for f in trace["frames"].values() if f.get("mse_by_entry")), [])
+        blank = " |" * len(entries)
+        lines += ["| frames | count | MSE (normalised labels) |" + "".join(f" {e} |" for e in entries),
+                  "|---|---|---|" + "---|" * len(entries)]
         for kind, frames in trace["frames"].items():
             mse = "–" if frames["mse"] is None else f"{frames['mse']:.3f}"
-            lines.append(f"| {kind} | {frames['count']} | {mse} |")
+            by_entry = frames.get("mse_by_entry") or {}
+            lines.append(f"| {kind} | {frames['count']} | {mse} |"
+                         + ("".join(f" {by_entry[e]:.3f} |" for e in entries) if by_entry else " – |" * len(entries)))
         lines += [f"| held-out frames of the oracle episodes (pretraining report) | {motion['val_frames']} | "
-                  f"{motion['motion_predictor']:.3f} |",
-                  f"| zero motion on those frames (the label mean) | {motion['val_frames']} | {motion['zero_motion']:.3f} |"]
+                  f"{motion['motion_predictor']:.3f} |" + blank,
+                  f"| zero motion on those frames (the label mean) | {motion['val_frames']} | "
+                  f"{motion['zero_motion']:.3f} |" + blank]
     dest.mkdir(parents=True, exist_ok=True)
     (dest / "tables.md").write_text("\n".join(lines) + "\n")
 
