@@ -3,14 +3,16 @@ the run's data and φ_motion with seeds the run did not use, each evaluated on i
 verdict read off the fresh seeds alone.
 
     python -m reproduction.replicate --run results/quick --seeds 3,4,5,6,7,8 --episodes 300
-        [--claim tidal_privileged-tidal-easy-paused] [--publish docs/results/cue_seeds]
+        [--claim tidal_privileged-tidal-easy-paused] [--recipe tidal_embedding] [--publish docs/results/cue_seeds]
 
 Fix the seeds and episodes before running and report what they give: choosing them after seeing a verdict
 is optional stopping. The run's collect, rollout and motion stages must have run. The new models train into
 the run's train/ and are evaluated into its eval/, beside the run's own, through the same argument builders
 (`stages.train_argv`, `stages.eval_argv`): an interrupted replication resumes, and the run's report, which
 reads its preset's seeds, is unchanged. The run's own seeds (where evaluated) and all seeds together are
-shown beside the fresh ones for reference. Writes results.json (every episode) and tables.md to --publish.
+shown beside the fresh ones for reference. `--recipe` puts another recipe in the claim's first place (e.g. the
+paper's motion cue against the privileged one), evaluated on the same cell. Writes results.json (every episode)
+and tables.md to --publish.
 """
 
 import argparse
@@ -22,7 +24,7 @@ from pathlib import Path
 
 from reproduction import stages, stats
 from reproduction.cells import MARGIN_CLAIMS, Cell
-from reproduction.presets import PRESETS, Preset
+from reproduction.presets import PRESETS, RECIPES, Preset
 from reproduction.processes import OFFLINE_ENV
 from reproduction.report import RESAMPLES, commit, cpu, fmt, rebuild, relative_to_run, seed_record
 from reproduction.seeds import MAX_EPISODES, TRAINING_SEEDS
@@ -60,7 +62,8 @@ def check_run(run: Path, preset: Preset, recipes: tuple[str, ...], preset_name: 
     needed += [stages.motion_weights(run, m[1]) for m in map(preset.motion_of, recipes) if m is not None]
     if missing := [str(p) for p in needed if not p.exists()]:
         raise FileNotFoundError(f"--run {run}: missing {missing}; make them with `python -m reproduction --preset "
-                                f"{preset_name} --out {run} --stages collect,rollout,motion`.")
+                                f"{preset_name} --out {run} --recipes {','.join(recipes)} "
+                                "--stages collect,rollout,motion`.")
 
 
 def records(preset: Preset, run: Path, cell: Cell, seeds: tuple[int, ...], device: str) -> list[dict]:
@@ -77,13 +80,19 @@ def published_records(results_json: Path, name: str) -> list[dict]:
 
 
 def replicate(run: Path, preset_name: str, claim: str, seeds: tuple[int, ...], episodes: int,
-              device: str, reference: Path | None = None) -> dict:
+              device: str, reference: Path | None = None, recipe: str | None = None) -> dict:
     """Trains the claim's two recipes on `seeds`, evaluates each on `episodes` test episodes per seed, and
     returns every episode of both cells: the fresh seeds' and the run's own seeds', read from the run
-    directory where evaluated there, or from the published report `reference` (its results.json)."""
+    directory where evaluated there, or from the published report `reference` (its results.json).
+    `recipe` takes the place of the claim's first recipe."""
     if not 1 <= episodes <= MAX_EPISODES:
         raise ValueError(f"--episodes: {episodes} outside 1..{MAX_EPISODES} (reproduction/seeds.py)")
     text, tier, a, b, margin = CLAIMS[claim]
+    if recipe is not None:
+        if recipe not in RECIPES or recipe == b[0]:
+            raise ValueError(f"recipe {recipe!r}: expected one of {sorted(set(RECIPES) - {b[0]})} (not the recipe "
+                             "the claim compares against)")
+        text, a = f"{text}, with `{recipe}` in place of `{a[0]}`", (recipe, a[1])
     base = PRESETS[preset_name]
     # The fresh seeds, and the claim's cells at `episodes` a seed (Cell.episodes reads margin_episodes).
     preset = dataclasses.replace(base, seeds=seeds, margin_episodes=episodes)
@@ -163,6 +172,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--claim", choices=sorted(CLAIMS), default=CUE_CLAIM,
                         help="the margin claim, by the cell TIDAL is compared against (default: the learned cue's)")
     parser.add_argument("--seeds", help="fresh training seeds, comma-separated (none of the preset's)")
+    parser.add_argument("--recipe", choices=sorted(RECIPES), default=None,
+                        help="a recipe in place of the claim's first one (e.g. tidal_embedding: the paper's cue)")
     parser.add_argument("--episodes", type=int, default=None, help="test episodes per cell and seed "
                         "(default: the preset's margin_episodes)")
     parser.add_argument("--reference", type=Path, default=None,
@@ -170,10 +181,14 @@ def main(argv: list[str] | None = None) -> None:
                              "(default: the run directory's evaluations)")
     parser.add_argument("--device", default="cpu", help="torch device of training and evaluation")
     parser.add_argument("--publish", type=Path, default=None,
-                        help="default: docs/results/cue_seeds for the learned cue's claim, else docs/results/seeds_<claim>")
+                        help="default: docs/results/cue_seeds for the learned cue's claim, else docs/results/seeds_<claim>; "
+                             "with --recipe, _<recipe> appended")
     parser.add_argument("--report-only", action="store_true", help="rebuild tables.md from --publish's results.json")
     args = parser.parse_args(argv)
+    if args.recipe is not None and args.recipe == CLAIMS[args.claim][3][0]:
+        parser.error(f"--recipe: {args.recipe} is the recipe the claim compares against")
     default = "cue_seeds" if args.claim == CUE_CLAIM else f"seeds_{args.claim}"
+    default += f"_{args.recipe}" if args.recipe else ""
     publish = (args.publish or Path("docs") / "results" / default).resolve()
     if args.report_only:
         return rebuild(publish, render)
@@ -187,7 +202,8 @@ def main(argv: list[str] | None = None) -> None:
     for key, value in OFFLINE_ENV.items():
         os.environ.setdefault(key, value)
     episodes = args.episodes if args.episodes is not None else preset.margin_episodes or preset.eval_episodes
-    results = replicate(args.run.resolve(), args.preset, args.claim, seeds, episodes, args.device, args.reference)
+    results = replicate(args.run.resolve(), args.preset, args.claim, seeds, episodes, args.device, args.reference,
+                        args.recipe)
     publish.mkdir(parents=True, exist_ok=True)
     (publish / "results.json").write_text(json.dumps(results, indent=1) + "\n")
     rebuild(publish, render)

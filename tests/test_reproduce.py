@@ -171,6 +171,18 @@ def test_a_replication_trains_fresh_seeds_on_the_runs_data_and_pairs_their_test_
         assert cell[:1] == replicate.published_records(reference, name) and cell[1:] == results["cells"][name][1:]
     tables = (publish / "tables.md").read_text()
     assert "| fresh: 1 (the replication) |" in tables and "too few episodes" in tables  # 1 seed: no verdict
+    # Another recipe in the claim's first place: trained and evaluated on the claim's cell, the other model kept.
+    other = replication("--recipe", "tidal_matched_orin")
+    assert other["claim"]["a"] == "tidal_matched_orin-tidal-easy-paused" and other["claim"]["b"] == results["claim"]["b"]
+    assert "--policy.latency_matched_training=true" in other["train_argv"]["tidal_matched_orin-seed1"]
+    assert other["cells"][other["claim"]["b"]] == results["cells"][results["claim"]["b"]]
+    a_dir = stages.eval_dir(run, Cell("", "", "tidal_matched_orin", "tidal", "easy"), 1)
+    assert [r["successes"] for r in other["cells"][other["claim"]["a"]] if r["seed"] == 1] == [
+        stages.recorded_successes(a_dir)]
+    with pytest.raises(FileNotFoundError, match="--recipes tidal_embedding,tidal_privileged"):
+        replicate.replicate(run, "tiny", replicate.CUE_CLAIM, (2,), 1, "cpu", recipe="tidal_embedding")
+    with pytest.raises(ValueError, match="not the recipe the claim compares against"):
+        replicate.replicate(run, "tiny", replicate.CUE_CLAIM, (2,), 1, "cpu", recipe="tidal_privileged")
     with pytest.raises(ValueError, match="run's own training seeds"):
         replicate.parse_seeds("0,3", preset)
     with pytest.raises(ValueError, match="repeats"):
