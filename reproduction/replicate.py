@@ -94,8 +94,9 @@ def replicate(run: Path, preset_name: str, claim: str, seeds: tuple[int, ...], e
                              "the claim compares against)")
         text, a = f"{text}, with `{recipe}` in place of `{a[0]}`", (recipe, a[1])
     base = PRESETS[preset_name]
-    # The fresh seeds, and the claim's cells at `episodes` a seed (Cell.episodes reads margin_episodes).
-    preset = dataclasses.replace(base, seeds=seeds, margin_episodes=episodes)
+    # The fresh seeds, and both cells at `episodes` a seed: Cell.episodes reads margin_episodes for the cells of a
+    # claim, eval_episodes for any other (a --recipe's).
+    preset = dataclasses.replace(base, seeds=seeds, margin_episodes=episodes, eval_episodes=episodes)
     cells = [_cell(tier, *a), _cell(tier, *b)]
     recipes = tuple(dict.fromkeys(c.recipe for c in cells))
     check_run(run, preset, recipes, preset_name)
@@ -128,6 +129,15 @@ def _only(cell: list[dict], seeds: list[int]) -> dict:
     return {"seeds": [record for record in cell if record["seed"] in seeds]}
 
 
+def _same_episodes(a: list[dict], b: list[dict]) -> bool:
+    """Both cells hold the same training seeds, each on the same episode seeds: what a paired difference needs."""
+    return [(r["seed"], r["episode_seeds"]) for r in a] == [(r["seed"], r["episode_seeds"]) for r in b]
+
+
+def rate(record: dict) -> float:
+    return sum(record["successes"]) / len(record["successes"])
+
+
 def render(results: dict, dest: Path) -> None:
     claim, cells = results["claim"], results["cells"]
     fresh, own = results["fresh_seeds"], results["run_seeds"]
@@ -144,8 +154,11 @@ def render(results: dict, dest: Path) -> None:
              f"±{claim['margin']} |", "|---|---|---|---|---|"]
     for label, seeds in groups:
         a, b = _only(cells[claim["a"]], seeds), _only(cells[claim["b"]], seeds)
-        if not a["seeds"] or len(a["seeds"]) != len(b["seeds"]):
+        if not a["seeds"] or not b["seeds"]:
             lines.append(f"| {label} | – | – | – | not evaluated |")
+            continue
+        if not _same_episodes(a["seeds"], b["seeds"]):  # e.g. a --recipe the run evaluated on fewer seeds or episodes
+            lines.append(f"| {label} | {fmt(a)} | {fmt(b)} | – | not on the same episodes |")
             continue
         v = stats.verdict("within", a["seeds"], b["seeds"], claim["margin"], resamples=RESAMPLES)
         if v["difference"] is None:
@@ -155,7 +168,8 @@ def render(results: dict, dest: Path) -> None:
         lines.append(f"| {label} | {fmt(a)} | {fmt(b)} | {v['difference']['mean']:+.2f} [{lo:+.2f}, {hi:+.2f}] | "
                      f"**{v['verdict']}** |")
     b_of = {record["seed"]: record for record in cells[claim["b"]]}
-    per_seed = [f"{ra['seed']}: {stats.bootstrap_paired([ra], [b_of[ra['seed']]], resamples=1)['mean']:+.2f}"
+    per_seed = [f"{ra['seed']}: " + (f"{rate(ra) - rate(b_of[ra['seed']]):+.2f}" if _same_episodes([ra], [b_of[ra['seed']]])
+                                     else "other episodes than b's")
                 for ra in cells[claim["a"]] if ra["seed"] in b_of]
     lines += ["", "Cells: mean over training seeds of the per-seed success rate, its 95 % two-level bootstrap interval "
               "(training seeds, then episodes within a seed), the episodes behind it and each seed's successes. "
