@@ -79,6 +79,17 @@ def published_records(results_json: Path, name: str) -> list[dict]:
     return cells[name]["seeds"]
 
 
+def claim_with(claim: str, recipe: str | None) -> tuple:
+    """The claim (text, tier, a, b, margin), with `recipe` in the place of its first recipe where given."""
+    text, tier, a, b, margin = CLAIMS[claim]
+    if recipe is None:
+        return text, tier, a, b, margin
+    if recipe not in RECIPES or recipe == b[0]:
+        raise ValueError(f"recipe {recipe!r}: expected one of {sorted(set(RECIPES) - {b[0]})} (not the recipe "
+                         "the claim compares against)")
+    return f"{text}, with `{recipe}` in place of `{a[0]}`", tier, (recipe, a[1]), b, margin
+
+
 def replicate(run: Path, preset_name: str, claim: str, seeds: tuple[int, ...], episodes: int,
               device: str, reference: Path | None = None, recipe: str | None = None) -> dict:
     """Trains the claim's two recipes on `seeds`, evaluates each on `episodes` test episodes per seed, and
@@ -87,12 +98,7 @@ def replicate(run: Path, preset_name: str, claim: str, seeds: tuple[int, ...], e
     `recipe` takes the place of the claim's first recipe."""
     if not 1 <= episodes <= MAX_EPISODES:
         raise ValueError(f"--episodes: {episodes} outside 1..{MAX_EPISODES} (reproduction/seeds.py)")
-    text, tier, a, b, margin = CLAIMS[claim]
-    if recipe is not None:
-        if recipe not in RECIPES or recipe == b[0]:
-            raise ValueError(f"recipe {recipe!r}: expected one of {sorted(set(RECIPES) - {b[0]})} (not the recipe "
-                             "the claim compares against)")
-        text, a = f"{text}, with `{recipe}` in place of `{a[0]}`", (recipe, a[1])
+    text, tier, a, b, margin = claim_with(claim, recipe)
     base = PRESETS[preset_name]
     # The fresh seeds, and both cells at `episodes` a seed: Cell.episodes reads margin_episodes for the cells of a
     # claim, eval_episodes for any other (a --recipe's).
@@ -134,10 +140,6 @@ def _same_episodes(a: list[dict], b: list[dict]) -> bool:
     return [(r["seed"], r["episode_seeds"]) for r in a] == [(r["seed"], r["episode_seeds"]) for r in b]
 
 
-def rate(record: dict) -> float:
-    return sum(record["successes"]) / len(record["successes"])
-
-
 def render(results: dict, dest: Path) -> None:
     claim, cells = results["claim"], results["cells"]
     fresh, own = results["fresh_seeds"], results["run_seeds"]
@@ -168,9 +170,14 @@ def render(results: dict, dest: Path) -> None:
         lines.append(f"| {label} | {fmt(a)} | {fmt(b)} | {v['difference']['mean']:+.2f} [{lo:+.2f}, {hi:+.2f}] | "
                      f"**{v['verdict']}** |")
     b_of = {record["seed"]: record for record in cells[claim["b"]]}
-    per_seed = [f"{ra['seed']}: " + (f"{rate(ra) - rate(b_of[ra['seed']]):+.2f}" if _same_episodes([ra], [b_of[ra['seed']]])
-                                     else "other episodes than b's")
-                for ra in cells[claim["a"]] if ra["seed"] in b_of]
+    per_seed = []
+    for ra in (record for record in cells[claim["a"]] if record["seed"] in b_of):
+        rb = b_of[ra["seed"]]
+        if _same_episodes([ra], [rb]):
+            rate_a, rate_b = stats.seed_rates([ra, rb])
+            per_seed.append(f"{ra['seed']}: {rate_a - rate_b:+.2f}")
+        else:
+            per_seed.append(f"{ra['seed']}: other episodes than b's")
     lines += ["", "Cells: mean over training seeds of the per-seed success rate, its 95 % two-level bootstrap interval "
               "(training seeds, then episodes within a seed), the episodes behind it and each seed's successes. "
               "The verdict is read off the interval as in the report: *holds* when all of it lies within the margin.",
@@ -199,8 +206,10 @@ def main(argv: list[str] | None = None) -> None:
                              "with --recipe, _<recipe> appended")
     parser.add_argument("--report-only", action="store_true", help="rebuild tables.md from --publish's results.json")
     args = parser.parse_args(argv)
-    if args.recipe is not None and args.recipe == CLAIMS[args.claim][3][0]:
-        parser.error(f"--recipe: {args.recipe} is the recipe the claim compares against")
+    try:
+        claim_with(args.claim, args.recipe)
+    except ValueError as error:
+        parser.error(f"--recipe: {error}")
     default = "cue_seeds" if args.claim == CUE_CLAIM else f"seeds_{args.claim}"
     default += f"_{args.recipe}" if args.recipe else ""
     publish = (args.publish or Path("docs") / "results" / default).resolve()
