@@ -14,8 +14,7 @@ run's `tidal` (learned cue) and `tidal_privileged` models (`--seeds`: other seed
 - `tidal_privileged`, its own cue;
 - `tidal_privileged`, given the decoded estimate of the run's pretrained φ_motion (the one `tidal` uses).
 
-A model given the other cue is a derived checkpoint: its config names the other motion source and its weights
-gain (or lose) φ_motion's, so stock lerobot-eval runs it. φ_motion estimates the target `horizon` steps ahead
+A model given the other cue is a derived checkpoint (`stages.cue_checkpoint`). φ_motion estimates the target `horizon` steps ahead
 (its pretraining report names it) and the privileged cue is the current state, so a swap also moves the cue
 by that horizon. Then φ_motion's error is traced over the first seed's learned-cue episodes (`trace_cue`).
 Writes `results.json` (every episode) and `tables.md` to `--publish`.
@@ -24,11 +23,8 @@ Writes `results.json` (every episode) and `tables.md` to `--publish`.
 import argparse
 import json
 import os
-import shutil
 from dataclasses import dataclass
 from pathlib import Path
-
-from safetensors.torch import load_file, save_file
 
 from reproduction import stats
 from reproduction.cells import MARGIN_CLAIMS
@@ -36,8 +32,8 @@ from reproduction.presets import PRESETS, Preset
 from reproduction.report import commit, cpu, rebuild
 from reproduction.seeds import SPLITS, episode_seeds, seed_base
 from reproduction.processes import OFFLINE_ENV
-from reproduction.stages import (checkpoint, dataset_root, motion_weights, pretraining_report, recorded_successes,
-                                 run_eval_workers)
+from reproduction.stages import (checkpoint, dataset_root, cue_checkpoint, motion_weights, pretraining_report,
+                                 recorded_successes, run_eval_workers)
 
 TIER, PROTOCOL = "easy", "paused"
 LEARNED, PRIVILEGED = "tidal", "tidal_privileged"
@@ -70,28 +66,6 @@ CONTRASTS = (("the learned cue's error, for the learned-cue model", CONDITIONS[1
              ("training on the learned cue, both models given the decoded cue", CONDITIONS[0], CONDITIONS[3]))
 
 
-def swapped_checkpoint(source: Path, cue: str, motion: Path, target: Path) -> Path:
-    """`source` with the motion slot fed by `cue` (privileged | decoded, φ_motion's weights from `motion`)."""
-    shutil.rmtree(target, ignore_errors=True)
-    shutil.copytree(source, target)
-    config = json.loads((target / "config.json").read_text())
-    weights = load_file(target / "model.safetensors")
-    if cue == "privileged":
-        config.update(motion_source="privileged")
-        weights = {k: v for k, v in weights.items() if not k.startswith("motion.")}
-    elif cue == "decoded":
-        pretrained = pretraining_report(motion)["args"]
-        config.update(motion_source="predicted", motion_representation="decoded", motion_input=pretrained["input"],
-                      motion_dim=pretrained["motion_dim"], motion_image_size=pretrained["image_size"],
-                      motion_trainable=False)
-        weights |= {f"motion.{k}": v for k, v in load_file(motion).items()}
-    else:
-        raise ValueError(f"cue must be 'privileged' or 'decoded', got {cue!r}")
-    save_file(weights, target / "model.safetensors")
-    (target / "config.json").write_text(json.dumps(config, indent=4))
-    return target
-
-
 def model_of(run: Path, condition: Condition, seed: int, preset_name: str, out: Path) -> Path:
     source = checkpoint(run, condition.recipe, seed)
     if not source.is_dir():
@@ -100,7 +74,7 @@ def model_of(run: Path, condition: Condition, seed: int, preset_name: str, out: 
     if condition.cue == "own":
         return source
     motion = motion_weights(run, PRESETS[preset_name].motion_input)
-    return swapped_checkpoint(source, condition.cue, motion, out / "checkpoints" / f"{condition.name}-seed{seed}")
+    return cue_checkpoint(source, condition.cue, motion, out / "checkpoints" / f"{condition.name}-seed{seed}")
 
 
 def eval_argv(preset: Preset, model: Path, seed: int, episodes: int, output_dir: Path, split: str) -> list[str]:

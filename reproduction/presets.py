@@ -16,12 +16,18 @@ NO_CONTACT = ("--policy.contact_key=null",)
 
 @dataclass(frozen=True)
 class Recipe:
-    """One trained model: the paper recipe it follows, its motion cue and its deployment-latency matching."""
+    """One evaluated model: the paper recipe it follows, its motion cue and its deployment-latency matching,
+    or another recipe's trained model deployed with another cue."""
 
     flags: tuple[str, ...]
     motion: str = "none"  # none | learned (the preset's φ_motion variant) | embedding (the paper's) | privileged
     matched_latency: str | None = None  # latency profile the misaligned offsets are matched to
     all_seeds: bool = True  # False: the first training seed only (rows that no claim uses)
+    # A recipe with no training of its own: `trained_as`'s model (same flags and cue), its motion slot fed at
+    # evaluation by the preset's learned cue (φ_motion's decoded estimate, in the units and normalisation of the
+    # privileged cue it was trained on) through a derived checkpoint (stages.derive). Evaluated by
+    # `python -m reproduction.replicate --recipe`, in no report table.
+    trained_as: str | None = None
 
     @property
     def aligned(self) -> bool:
@@ -32,6 +38,7 @@ RECIPES = {
     "tidal": Recipe(TIDAL, "learned"),
     "baseline_motion": Recipe(BASELINE, "learned"),
     "tidal_privileged": Recipe(TIDAL, "privileged"),
+    "tidal_privileged_decoded": Recipe(TIDAL, "privileged", all_seeds=False, trained_as="tidal_privileged"),
     "tidal_embedding": Recipe(TIDAL, "embedding", all_seeds=False),
     "tidal_matched_orin": Recipe(TIDAL, "learned", matched_latency="orin", all_seeds=False),
     "tidal_matched_heavy": Recipe(TIDAL, "learned", matched_latency="heavy", all_seeds=False),
@@ -84,7 +91,8 @@ class Preset:
     side_by_side: int = 1
     eval_workers: int = 1  # parallel evaluation processes; with eval_batch=1 each steps its env itself
     eval_batch: int = 1
-    recipes: tuple[str, ...] = field(default=tuple(RECIPES))
+    # Default: every recipe with a model of its own (one trained as another runs through reproduction.replicate).
+    recipes: tuple[str, ...] = field(default=tuple(r for r, spec in RECIPES.items() if spec.trained_as is None))
     stages_per_window: int = 1  # stages a misaligned recipe trains on per window (--policy.stages_per_window)
     aligned_batch_size: int | None = None  # windows per update of the aligned recipes; None = batch_size
     margin_episodes: int | None = None  # per training seed in the cells of cells.MARGIN_CLAIMS; None = eval_episodes
@@ -102,13 +110,23 @@ class Preset:
             return self.learned_motion, self.motion_input
         return ("embedding", "difference") if motion == "embedding" else None
 
+    def deployed_motion_of(self, recipe: str) -> tuple[str, str] | None:
+        """The φ_motion a recipe runs on at evaluation: its training cue's, or the learned cue a recipe
+        trained as another is deployed with."""
+        if RECIPES[recipe].trained_as is None:
+            return self.motion_of(recipe)
+        if self.learned_motion != "decoded":  # an embedding is not in the privileged cue's units
+            raise ValueError(f"recipe {recipe!r} is deployed with the learned cue in place of the privileged one, "
+                             f"which needs learned_motion='decoded' (the preset has {self.learned_motion!r})")
+        return self.learned_motion, self.motion_input
+
     def horizon_of(self, motion_input: str) -> int:
         """Pretraining horizon of the φ_motion that sees `motion_input` (one pretraining per input)."""
         return self.learned_horizon if motion_input == self.motion_input else PAPER_HORIZON
 
     def motion_inputs(self) -> list[str]:
         """The φ_motion inputs the preset's recipes need, one pretraining each."""
-        return sorted({m[1] for m in map(self.motion_of, self.recipes) if m is not None})
+        return sorted({m[1] for m in map(self.deployed_motion_of, self.recipes) if m is not None})
 
     def batch_of(self, recipe: str) -> tuple[int, int]:
         """(windows per update, stages per window) of a recipe: an aligned recipe has one stage per window."""

@@ -59,7 +59,7 @@ def parse_seeds(text: str, preset: Preset) -> tuple[int, ...]:
 def check_run(run: Path, preset: Preset, recipes: tuple[str, ...], preset_name: str) -> None:
     """The run's data and the φ_motion each recipe reads exist, or say which stages make them."""
     needed = [stages.dataset_root(run) / "meta" / "info.json"]
-    needed += [stages.motion_weights(run, m[1]) for m in map(preset.motion_of, recipes) if m is not None]
+    needed += [stages.motion_weights(run, m[1]) for m in map(preset.deployed_motion_of, recipes) if m is not None]
     if missing := [str(p) for p in needed if not p.exists()]:
         raise FileNotFoundError(f"--run {run}: missing {missing}; make them with `python -m reproduction --preset "
                                 f"{preset_name} --out {run} --recipes {','.join(recipes)} "
@@ -122,8 +122,9 @@ def replicate(run: Path, preset_name: str, claim: str, seeds: tuple[int, ...], e
         "fresh_seeds": list(seeds), "run_seeds": list(base.seeds), "episodes": episodes,
         "minutes": {"train": round((trained - began) / 60, 1), "eval": round((time.time() - trained) / 60, 1)},
         "motion_pretraining": {m[1]: stages.pretraining_report(stages.motion_weights(run, m[1]))
-                               for m in map(preset.motion_of, recipes) if m is not None},
-        "train_argv": {f"{r}-seed{s}": stages.train_argv(preset, run, r, s, device) for s in seeds for r in recipes},
+                               for m in map(preset.deployed_motion_of, recipes) if m is not None},
+        "train_argv": {f"{r}-seed{s}": stages.train_argv(preset, run, r, s, device)
+                       for r, s in dict.fromkeys(stages.trained((r, s)) for s in seeds for r in recipes)},
         "reference": None if reference is None else str(reference),
         "cells": {c.name: (records(base, run, c, base.seeds, device) if reference is None
                            else published_records(reference, c.name)) + records(preset, run, c, seeds, device)

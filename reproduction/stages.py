@@ -1,6 +1,7 @@
 """The pipeline's stages, each skipped where its output exists, so an interrupted run resumes:
 collect (one mixed-tier oracle dataset), rollout (the closed-loop episodes of a model that needs no φ_motion,
-trained first), motion (φ_motion pretraining), train (lerobot-train per recipe and seed), eval (lerobot-eval's
+trained first), motion (φ_motion pretraining), train (lerobot-train per recipe and seed; a recipe trained as
+another gets a derived checkpoint of that one's model), eval (lerobot-eval's
 entry point in long-lived worker processes), latency (bench table).
 """
 
@@ -12,6 +13,7 @@ import sys
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
 
+from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
 from reproduction.cells import Cell, cells_for
@@ -182,13 +184,22 @@ def train_argv(preset: Preset, out: Path, recipe: str, seed: int, device: str) -
 
 
 def train_jobs(preset: Preset) -> list[tuple[str, int]]:
-    return [(r, s) for r in preset.recipes for s in preset.seeds_of(r)]
+    """(recipe, seed) of every model the preset trains: a recipe trained as another adds none of its own."""
+    return list(dict.fromkeys(trained(job) for r in preset.recipes for job in ((r, s) for s in preset.seeds_of(r))))
+
+
+def trained(job: tuple[str, int]) -> tuple[str, int]:
+    """The (recipe, seed) whose lerobot-train run gives `job`'s model."""
+    recipe, seed = job
+    return RECIPES[recipe].trained_as or recipe, seed
 
 
 def train(preset: Preset, out: Path, device: str, jobs: list[tuple[str, int]] | None = None) -> None:
-    """Trains `jobs` ((recipe, seed) pairs; default: all the preset's) that have no checkpoint yet."""
+    """Trains `jobs` ((recipe, seed) pairs; default: all the preset's) that have no checkpoint yet, then derives
+    the checkpoints of those trained as another recipe."""
+    jobs = [(r, s) for r in preset.recipes for s in preset.seeds_of(r)] if jobs is None else jobs
     commands = []
-    for recipe, seed in train_jobs(preset) if jobs is None else jobs:
+    for recipe, seed in dict.fromkeys(map(trained, jobs)):
         ckpt = checkpoint(out, recipe, seed)
         if ckpt.exists():
             continue
@@ -196,6 +207,45 @@ def train(preset: Preset, out: Path, device: str, jobs: list[tuple[str, int]] | 
         argv = train_argv(preset, out, recipe, seed, device)
         commands.append(([str(BIN / argv[0]), *argv[1:]], out / "logs" / f"train_{recipe}-seed{seed}.log"))
     run_side_by_side(commands, preset.side_by_side, threads=job_threads(preset), desc="train")
+    for recipe, seed in jobs:
+        if RECIPES[recipe].trained_as is not None and not checkpoint(out, recipe, seed).exists():
+            derive(preset, out, recipe, seed)
+
+
+def derive(preset: Preset, out: Path, recipe: str, seed: int) -> Path:
+    """`recipe`'s checkpoint: its `trained_as` model with the motion slot fed by the preset's learned cue."""
+    motion = preset.deployed_motion_of(recipe)
+    weights = motion_weights(out, motion[1])
+    if not weights.exists():
+        raise FileNotFoundError(f"{weights}: {recipe} is deployed with this φ_motion; run the motion stage first")
+    ckpt = checkpoint(out, recipe, seed)
+    cue_checkpoint(checkpoint(out, *trained((recipe, seed))), "decoded", weights, ckpt.with_name("deriving"))
+    ckpt.parent.mkdir(parents=True, exist_ok=True)
+    ckpt.with_name("deriving").rename(ckpt)  # complete or absent: an interrupted derivation is redone
+    return ckpt
+
+
+def cue_checkpoint(source: Path, cue: str, motion: Path, target: Path) -> Path:
+    """`source` with the motion slot fed by `cue` (privileged | decoded, φ_motion's weights from `motion`): its
+    config names the other motion source and its weights gain (or lose) φ_motion's, so stock lerobot-eval runs it."""
+    shutil.rmtree(target, ignore_errors=True)
+    shutil.copytree(source, target)
+    config = json.loads((target / "config.json").read_text())
+    weights = load_file(target / "model.safetensors")
+    if cue == "privileged":
+        config.update(motion_source="privileged")
+        weights = {k: v for k, v in weights.items() if not k.startswith("motion.")}
+    elif cue == "decoded":
+        pretrained = pretraining_report(motion)["args"]
+        config.update(motion_source="predicted", motion_representation="decoded", motion_input=pretrained["input"],
+                      motion_dim=pretrained["motion_dim"], motion_image_size=pretrained["image_size"],
+                      motion_trainable=False)
+        weights |= {f"motion.{k}": v for k, v in load_file(motion).items()}
+    else:
+        raise ValueError(f"cue must be 'privileged' or 'decoded', got {cue!r}")
+    save_file(weights, target / "model.safetensors")
+    (target / "config.json").write_text(json.dumps(config, indent=4))
+    return target
 
 
 def eval_root(out: Path, split: str) -> Path:

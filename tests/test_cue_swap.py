@@ -10,7 +10,7 @@ from safetensors.torch import save_file
 from conftest import perturb_weights
 from lerobot_policy_tidal import TidalConfig, TidalPolicy
 from lerobot_policy_tidal.motion import MotionPredictor
-from reproduction.cue_swap import swapped_checkpoint
+from reproduction.stages import cue_checkpoint
 
 FEATURES = {"observation.image": PolicyFeature(FeatureType.VISUAL, (3, 32, 32)),
             "observation.state": PolicyFeature(FeatureType.STATE, (7,)),
@@ -34,7 +34,7 @@ def test_a_swapped_model_keeps_its_weights_and_reads_the_other_cue(tmp_path):
     (tmp_path / "motion.json").write_text(json.dumps({"args": {"input": "difference_and_frame", "motion_dim": 64,
                                                                "image_size": 32}}))
 
-    decoded = TidalPolicy.from_pretrained(swapped_checkpoint(
+    decoded = TidalPolicy.from_pretrained(cue_checkpoint(
         tmp_path / "privileged", "decoded", tmp_path / "motion.safetensors", tmp_path / "decoded"))
     assert decoded.config.motion_source == "predicted" and decoded.config.motion_representation == "decoded"
     own = {k: v for k, v in decoded.state_dict().items() if not k.startswith("motion.")}
@@ -47,7 +47,7 @@ def test_a_swapped_model_keeps_its_weights_and_reads_the_other_cue(tmp_path):
         assert torch.allclose(decoded.fuse_state(observation(env_state, frame))[:, 7:], want)
         assert torch.allclose(decoded.fuse_state(observation(-env_state, frame))[:, 7:], want)
 
-    back = TidalPolicy.from_pretrained(swapped_checkpoint(
+    back = TidalPolicy.from_pretrained(cue_checkpoint(
         tmp_path / "decoded", "privileged", tmp_path / "motion.safetensors", tmp_path / "back"))
     assert back.motion is None and back.config.motion_source == "privileged"
     assert back.state_dict().keys() == privileged.state_dict().keys()

@@ -1,6 +1,7 @@
 """The reproduction package: the `tiny` preset end to end and resumed, report regeneration from a
 committed results.json byte for byte, the claim rows, and the episode-seed ranges."""
 
+import dataclasses
 import json
 import shutil
 import subprocess
@@ -179,6 +180,20 @@ def test_a_replication_trains_fresh_seeds_on_the_runs_data_and_pairs_their_test_
     a_dir = stages.eval_dir(run, Cell("", "", "tidal_matched_orin", "tidal", "easy"), 1)
     assert [r["successes"] for r in other["cells"][other["claim"]["a"]] if r["seed"] == 1] == [
         stages.recorded_successes(a_dir)]
+    # A recipe trained as another: no training of its own, the other's model deployed with the learned cue.
+    deployed = replication("--recipe", "tidal_privileged_decoded")
+    assert deployed["train_argv"].keys() == {"tidal_privileged-seed1"}
+    assert deployed["cells"][deployed["claim"]["b"]] == results["cells"][results["claim"]["b"]]
+    derived = stages.checkpoint(run, "tidal_privileged_decoded", 1)
+    config = json.loads((derived / "config.json").read_text())
+    assert (config["motion_source"], config["motion_representation"]) == ("predicted", "decoded")
+    weights, source = (load_file(stages.checkpoint(run, r, 1) / "model.safetensors")
+                       for r in ("tidal_privileged_decoded", "tidal_privileged"))
+    assert all(torch.equal(weights[k], v) for k, v in source.items())
+    motion = load_file(stages.motion_weights(run, preset.motion_input))
+    assert weights.keys() - source.keys() == {f"motion.{k}" for k in motion}
+    assert any(f"--policy.path={derived}".replace(str(run), "<out>") in r["argv"]
+               for r in deployed["cells"][deployed["claim"]["a"]])
     with pytest.raises(FileNotFoundError, match="--recipes tidal_embedding,tidal_privileged"):
         replicate.replicate(run, "tiny", replicate.CUE_CLAIM, (2,), 1, "cpu", recipe="tidal_embedding")
     with pytest.raises(ValueError, match="not the recipe the claim compares against"):
@@ -189,6 +204,16 @@ def test_a_replication_trains_fresh_seeds_on_the_runs_data_and_pairs_their_test_
         replicate.parse_seeds("3,3", preset)
     with pytest.raises(ValueError, match="outside 0..498"):
         replicate.parse_seeds("499", preset)
+
+
+def test_a_recipe_trained_as_another_trains_nothing_of_its_own_and_needs_the_learned_cue():
+    preset = dataclasses.replace(PRESETS["tiny"], recipes=("tidal_privileged_decoded",))
+    assert stages.train_jobs(preset) == [("tidal_privileged", 0)]
+    assert preset.motion_of("tidal_privileged_decoded") is None  # trained on the privileged cue
+    assert preset.motion_inputs() == [preset.motion_input]  # deployed with the learned one
+    with pytest.raises(ValueError, match="learned_motion='decoded'"):
+        dataclasses.replace(preset, learned_motion="embedding").deployed_motion_of("tidal_privileged_decoded")
+    assert "tidal_privileged_decoded" not in PRESETS["full"].recipes  # evaluated through replicate --recipe only
 
 
 def test_report_only_regenerates_tables_and_figures_byte_for_byte(tmp_path):
