@@ -72,11 +72,10 @@ def records(preset: Preset, run: Path, cell: Cell, seeds: tuple[int, ...], devic
 
 
 def published_records(results_json: Path, name: str) -> list[dict]:
-    """A cell's per-seed records in a published report's results.json."""
+    """A cell's per-seed records in a published report's results.json; none where the report has no such cell
+    (a recipe outside its preset's)."""
     cells = {c["name"]: c for c in json.loads(results_json.read_text())["cells"]}
-    if name not in cells:
-        raise ValueError(f"--reference {results_json}: no cell {name!r}")
-    return cells[name]["seeds"]
+    return cells[name]["seeds"] if name in cells else []
 
 
 def claim_with(claim: str, recipe: str | None) -> tuple:

@@ -181,9 +181,10 @@ def test_a_replication_trains_fresh_seeds_on_the_runs_data_and_pairs_their_test_
     assert [r["successes"] for r in other["cells"][other["claim"]["a"]] if r["seed"] == 1] == [
         stages.recorded_successes(a_dir)]
     # A recipe trained as another: no training of its own, the other's model deployed with the learned cue.
-    deployed = replication("--recipe", "tidal_privileged_decoded")
+    deployed = replication("--recipe", "tidal_privileged_decoded", "--reference", str(reference))
     assert deployed["train_argv"].keys() == {"tidal_privileged-seed1"}
-    assert deployed["cells"][deployed["claim"]["b"]] == results["cells"][results["claim"]["b"]]
+    assert deployed["cells"][deployed["claim"]["b"]] == again["cells"][again["claim"]["b"]]
+    assert [r["seed"] for r in deployed["cells"][deployed["claim"]["a"]]] == [1]  # not a cell of the reference
     derived = stages.checkpoint(run, "tidal_privileged_decoded", 1)
     config = json.loads((derived / "config.json").read_text())
     assert (config["motion_source"], config["motion_representation"]) == ("predicted", "decoded")
