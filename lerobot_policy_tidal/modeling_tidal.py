@@ -288,6 +288,10 @@ class TidalPolicy(PreTrainedPolicy):
 
         state = load_file(model_file, device=str(map_location))
         expected = model.state_dict()
+        if model.config.motion_pretrained_path and not any(k.startswith("motion.") for k in state):
+            # A checkpoint without φ_motion (trained on the privileged cue, or on none) deployed with a pretrained
+            # one: φ_motion's weights are those motion_pretrained_path gave it when the policy was built.
+            state |= {k: v for k, v in expected.items() if k.startswith("motion.")}
         missing = sorted(set(expected) - set(state))
         unexpected = sorted(set(state) - set(expected))
         wrong = sorted(k for k in set(state) & set(expected) if state[k].shape != expected[k].shape)

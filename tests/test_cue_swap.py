@@ -3,6 +3,7 @@ its motion slot from the other source."""
 
 import json
 
+import pytest
 import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
 from safetensors.torch import save_file
@@ -53,3 +54,36 @@ def test_a_swapped_model_keeps_its_weights_and_reads_the_other_cue(tmp_path):
     assert back.state_dict().keys() == privileged.state_dict().keys()
     with torch.no_grad():
         assert torch.equal(back.fuse_state(observation(env_state, frame))[:, 7:], env_state[:, :6])
+
+
+def test_a_checkpoint_without_motion_weights_loads_with_a_pretrained_motion_predictor(tmp_path):
+    """`lerobot-eval --policy.path=<privileged-cue checkpoint> --policy.motion_source=predicted
+    --policy.motion_pretrained_path=...`: the checkpoint's weights, φ_motion's from the pretraining file."""
+    from lerobot.configs.policies import PreTrainedConfig
+
+    config = TidalConfig(device="cpu", input_features=FEATURES,
+                         output_features={"action": PolicyFeature(FeatureType.ACTION, (4,))},
+                         motion_source="privileged", motion_image_size=32, backbone_dim=32, dim_model=32)
+    privileged = perturb_weights(TidalPolicy(config), seed=0)
+    privileged.save_pretrained(tmp_path / "privileged")
+    motion = perturb_weights(MotionPredictor(64, 32, 6, with_frame=True), seed=1)
+    save_file(motion.state_dict(), tmp_path / "motion.safetensors")
+
+    def load(**overrides) -> TidalPolicy:
+        loaded = PreTrainedConfig.from_pretrained(tmp_path / "privileged")
+        for name, value in {"motion_source": "predicted", "motion_representation": "decoded",
+                            "motion_input": "difference_and_frame", **overrides}.items():
+            setattr(loaded, name, value)
+        return TidalPolicy.from_pretrained(tmp_path / "privileged", config=loaded)
+
+    decoded = load(motion_pretrained_path=str(tmp_path / "motion.safetensors"))
+    assert all(torch.equal(decoded.state_dict()[k], v) for k, v in privileged.state_dict().items())
+    assert all(torch.equal(decoded.motion.state_dict()[k], v) for k, v in motion.state_dict().items())
+    frame = torch.rand(1, 3, 32, 32)
+    with torch.no_grad():
+        want = motion.pretrain_head(motion(torch.zeros(1, 3, 32, 32), frame))
+        assert torch.allclose(decoded.fuse_state(observation(torch.randn(1, 7), frame))[:, 7:], want)
+    decoded.save_pretrained(tmp_path / "saved")  # self-contained: φ_motion's weights in model.safetensors
+    assert TidalPolicy.from_pretrained(tmp_path / "saved").motion.state_dict().keys() == motion.state_dict().keys()
+    with pytest.raises(RuntimeError, match=r"missing: \['motion\."):  # no φ_motion anywhere: refused
+        load()
