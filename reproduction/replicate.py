@@ -108,13 +108,14 @@ def replicate(run: Path, preset_name: str, claim: str, seeds: tuple[int, ...], e
     code, began = commit(), time.time()  # the code that trains and evaluates, not what is checked out at the end
     stages.train(preset, run, device, jobs=[(r, s) for s in seeds for r in recipes])
     trained = time.time()
-    todo = [stages.eval_argv(preset, run, c, s, device) for c in cells for s in seeds
-            if len(stages.recorded_successes(stages.eval_dir(run, c, s)) or ()) != episodes]
-    if todo:
-        # Dealt out in turn from this order, each worker gets both cells' seeds: the cell with fewer successes
-        # runs longer episodes (a failure runs to the time limit).
-        workers = min(preset.eval_workers, len(todo))
-        stages.run_eval_workers([todo[w::workers] for w in range(workers)], run / "logs", "replicate_todo")
+    # Each worker takes every `workers`-th seed, both cells of a seed one after the other: the cell with fewer
+    # successes runs longer episodes (a failure runs to the time limit), and an interrupted replication leaves
+    # whole pairs.
+    workers = preset.eval_workers
+    todo = [[stages.eval_argv(preset, run, c, s, device) for s in seeds[w::workers] for c in cells
+             if len(stages.recorded_successes(stages.eval_dir(run, c, s)) or ()) != episodes] for w in range(workers)]
+    if todo := [argvs for argvs in todo if argvs]:
+        stages.run_eval_workers(todo, run / "logs", "replicate_todo")
     return relative_to_run({
         "commit": code, "machine": f"{cpu()}, {os.cpu_count()} cores", "preset": preset_name,
         "claim": {"name": claim, "text": text, "tier": tier, "margin": margin, "a": cells[0].name, "b": cells[1].name},
