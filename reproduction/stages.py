@@ -185,7 +185,12 @@ def train_argv(preset: Preset, out: Path, recipe: str, seed: int, device: str) -
 
 def train_jobs(preset: Preset) -> list[tuple[str, int]]:
     """(recipe, seed) of every model the preset trains: a recipe trained as another adds none of its own."""
-    return list(dict.fromkeys(trained(job) for r in preset.recipes for job in ((r, s) for s in preset.seeds_of(r))))
+    return list(dict.fromkeys(map(trained, recipe_jobs(preset))))
+
+
+def recipe_jobs(preset: Preset) -> list[tuple[str, int]]:
+    """(recipe, seed) of every model the preset evaluates, trained or derived."""
+    return [(r, s) for r in preset.recipes for s in preset.seeds_of(r)]
 
 
 def trained(job: tuple[str, int]) -> tuple[str, int]:
@@ -197,7 +202,7 @@ def trained(job: tuple[str, int]) -> tuple[str, int]:
 def train(preset: Preset, out: Path, device: str, jobs: list[tuple[str, int]] | None = None) -> None:
     """Trains `jobs` ((recipe, seed) pairs; default: all the preset's) that have no checkpoint yet, then derives
     the checkpoints of those trained as another recipe."""
-    jobs = [(r, s) for r in preset.recipes for s in preset.seeds_of(r)] if jobs is None else jobs
+    jobs = recipe_jobs(preset) if jobs is None else jobs
     commands = []
     for recipe, seed in dict.fromkeys(map(trained, jobs)):
         ckpt = checkpoint(out, recipe, seed)

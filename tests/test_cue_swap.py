@@ -24,7 +24,9 @@ def observation(env_state: torch.Tensor, frame: torch.Tensor) -> dict:
             "observation.environment_state": env_state, "motion.previous_frame": torch.zeros(1, 3, 32, 32)}
 
 
-def test_a_swapped_model_keeps_its_weights_and_reads_the_other_cue(tmp_path):
+def privileged_model_and_motion(tmp_path) -> tuple[TidalPolicy, MotionPredictor]:
+    """A privileged-cue policy saved to tmp_path/privileged and a φ_motion saved to tmp_path/motion.safetensors,
+    both with perturbed weights."""
     config = TidalConfig(device="cpu", input_features=FEATURES,
                          output_features={"action": PolicyFeature(FeatureType.ACTION, (4,))},
                          motion_source="privileged", motion_image_size=32, backbone_dim=32, dim_model=32)
@@ -32,6 +34,11 @@ def test_a_swapped_model_keeps_its_weights_and_reads_the_other_cue(tmp_path):
     privileged.save_pretrained(tmp_path / "privileged")
     motion = perturb_weights(MotionPredictor(64, 32, 6, with_frame=True), seed=1)
     save_file(motion.state_dict(), tmp_path / "motion.safetensors")
+    return privileged, motion
+
+
+def test_a_swapped_model_keeps_its_weights_and_reads_the_other_cue(tmp_path):
+    privileged, motion = privileged_model_and_motion(tmp_path)
     (tmp_path / "motion.json").write_text(json.dumps({"args": {"input": "difference_and_frame", "motion_dim": 64,
                                                                "image_size": 32}}))
 
@@ -61,13 +68,7 @@ def test_a_checkpoint_without_motion_weights_loads_with_a_pretrained_motion_pred
     --policy.motion_pretrained_path=...`: the checkpoint's weights, φ_motion's from the pretraining file."""
     from lerobot.configs.policies import PreTrainedConfig
 
-    config = TidalConfig(device="cpu", input_features=FEATURES,
-                         output_features={"action": PolicyFeature(FeatureType.ACTION, (4,))},
-                         motion_source="privileged", motion_image_size=32, backbone_dim=32, dim_model=32)
-    privileged = perturb_weights(TidalPolicy(config), seed=0)
-    privileged.save_pretrained(tmp_path / "privileged")
-    motion = perturb_weights(MotionPredictor(64, 32, 6, with_frame=True), seed=1)
-    save_file(motion.state_dict(), tmp_path / "motion.safetensors")
+    privileged, motion = privileged_model_and_motion(tmp_path)
 
     def load(**overrides) -> TidalPolicy:
         loaded = PreTrainedConfig.from_pretrained(tmp_path / "privileged")
