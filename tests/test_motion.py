@@ -151,6 +151,7 @@ def test_motion_none_keeps_state_only():
 
 
 def test_pretraining_beats_the_zero_motion_baseline_on_held_out_episodes(tmp_path, intercept_dataset):
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
     from safetensors.torch import load_file
 
     from lerobot_policy_tidal.cli import pretrain_motion
@@ -160,6 +161,13 @@ def test_pretraining_beats_the_zero_motion_baseline_on_held_out_episodes(tmp_pat
                           "--batch-size", "32", "--image-size", "32", "--val-fraction", "0.5"])
     assert report["val_episodes"] == 1 and report["val_frames"] > 100
     assert report["motion_predictor"] < 0.7 * report["zero_motion"], report
+    # Each entry's error in the dataset's units (m, m/s), named as in the dataset; in units of the label's std
+    # they average to the normalised error above.
+    rmse = report["motion_predictor_rmse_by_entry"]
+    assert list(rmse) == ["cube_x", "cube_y", "cube_z", "cube_vx", "cube_vy", "cube_vz"]
+    std = LeRobotDatasetMetadata("local/motion", root=intercept_dataset).stats["observation.environment_state"]["std"]
+    normalised = [(value / max(float(s), 1e-6)) ** 2 for value, s in zip(rmse.values(), std)]
+    assert sum(normalised) / len(normalised) == pytest.approx(report["motion_predictor"], rel=1e-3)
     weights = load_file(str(out))
     net = MotionPredictor(64, 32)
     net.load_state_dict(weights)  # the file is what TidalConfig.motion_pretrained_path loads

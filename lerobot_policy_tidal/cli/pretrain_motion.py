@@ -135,6 +135,7 @@ def pretrain(args: argparse.Namespace) -> dict:
     model.eval()
     dt = args.horizon / meta.fps
     errors = {"motion_predictor": 0.0, "zero_motion": 0.0, "constant_velocity": 0.0}
+    squared_by_entry = torch.zeros(len(args.label_indices))  # φ_motion's, in the label's own units
     val = splits["val"]
     count = val["frames"].shape[0]
     with torch.no_grad():
@@ -142,6 +143,7 @@ def pretrain(args: argparse.Namespace) -> dict:
             prev, curr, now, future = pairs(val, rows)
             target = (future - mean) / std
             pred = model.pretrain_head(model(prev, curr))
+            squared_by_entry += ((pred * std + mean - future) ** 2).sum(dim=0)
             # Zero motion: no motion information, so the best constant guess (the label mean, 0 here).
             zero = torch.zeros_like(target)
             # Constant velocity from the true current state (a privileged reference, not a competitor).
@@ -152,6 +154,12 @@ def pretrain(args: argparse.Namespace) -> dict:
             for name, p in (("motion_predictor", pred), ("zero_motion", zero), ("constant_velocity", cv)):
                 errors[name] += F.mse_loss(p, target, reduction="sum").item() / target.shape[1]
     report = {name: err / count for name, err in errors.items()}
+    names = meta.features["observation.environment_state"].get("names") or []
+    names = next(iter(names.values())) if isinstance(names, dict) else names  # {"axes": [...]} in some datasets
+    names = [names[i] if i < len(names) else f"entry {i}" for i in args.label_indices]
+    # Root mean squared error of each entry in the dataset's units (m, m/s), the velocity's next to the speeds
+    # the target moves at: what the normalised mean above averages away.
+    report["motion_predictor_rmse_by_entry"] = dict(zip(names, (squared_by_entry / count).sqrt().tolist()))
     report.update(val_frames=count, train_episodes=len(train_eps), val_episodes=len(val_eps), steps=args.steps,
                   extra_episodes=sum(m.total_episodes for _, m in extras), train_frames=train["frames"].shape[0])
 
