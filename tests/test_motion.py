@@ -151,7 +151,7 @@ def test_motion_none_keeps_state_only():
 
 
 def test_pretraining_beats_the_zero_motion_baseline_on_held_out_episodes(tmp_path, intercept_dataset):
-    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
     from safetensors.torch import load_file
 
     from lerobot_policy_tidal.cli import pretrain_motion
@@ -168,10 +168,24 @@ def test_pretraining_beats_the_zero_motion_baseline_on_held_out_episodes(tmp_pat
     std = LeRobotDatasetMetadata("local/motion", root=intercept_dataset).stats["observation.environment_state"]["std"]
     normalised = [(value / max(float(s), 1e-6)) ** 2 for value, s in zip(rmse.values(), std)]
     assert sum(normalised) / len(normalised) == pytest.approx(report["motion_predictor"], rel=1e-3)
+    # The same over the held-out episode's frames before the gripper first touches the cube.
+    held_out = LeRobotDataset("local/motion", root=intercept_dataset, episodes=[1]).hf_dataset.with_format(None)
+    contact = [float(c[0] if isinstance(c, list) else c) > 0.5 for c in held_out["observation.contact"]]
+    assert 0 < contact.index(True) == report["before_contact_frames"] < report["val_frames"]
+    assert list(report["motion_predictor_rmse_before_contact"]) == list(rmse)
     weights = load_file(str(out))
     net = MotionPredictor(64, 32)
     net.load_state_dict(weights)  # the file is what TidalConfig.motion_pretrained_path loads
     assert (tmp_path / "motion.json").exists()
+
+
+def test_frames_before_the_first_contact_are_found_per_episode():
+    from lerobot_policy_tidal.cli.pretrain_motion import _before_first_contact
+
+    episode = torch.tensor([0, 0, 0, 0, 1, 1, 1, 2, 2])
+    contact = torch.tensor([False, False, True, False, True, False, False, False, False])
+    assert _before_first_contact(episode, contact).tolist() == [True, True, False, False, False, False, False,
+                                                                True, True]
 
 
 def test_frame_input_weights_load_only_into_a_policy_that_declares_them(tmp_path, intercept_dataset):

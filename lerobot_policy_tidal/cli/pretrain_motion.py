@@ -19,7 +19,8 @@ from lerobot_policy_tidal.motion import MotionPredictor
 
 
 def _load_frames(root: Path, camera: str, episodes: list[int], num_workers: int) -> dict[str, torch.Tensor]:
-    """Every frame of `episodes` decoded once, as uint8 (N, C, H, W), with its env state and episode index.
+    """Every frame of `episodes` decoded once, as uint8 (N, C, H, W), with its env state, episode index and, where
+    the dataset records it, the gripper contact.
 
     φ_motion's steps cost far less than LeRobotDataset's per-sample decoding (two frames and two labels per
     sample, through delta_timestamps), so the frames are decoded once into memory and pairs are indexed there.
@@ -28,14 +29,26 @@ def _load_frames(root: Path, camera: str, episodes: list[int], num_workers: int)
     from tqdm import tqdm
 
     dataset = LeRobotDataset("local/motion", root=root, episodes=episodes)
-    frames, env, episode = [], [], []
+    frames, env, episode, contact = [], [], [], []
     loader = torch.utils.data.DataLoader(dataset, batch_size=256, num_workers=num_workers)
     for batch in tqdm(loader, desc=f"decode {len(dataset)} frames"):
         image = batch[camera]  # float in [0, 1] (PNG or video frames alike): k / 255 exactly
         frames.append((image * 255).round().to(torch.uint8) if image.is_floating_point() else image)
         env.append(batch["observation.environment_state"].float())
         episode.append(batch["episode_index"])
-    return {"frames": torch.cat(frames), "env": torch.cat(env), "episode": torch.cat(episode)}
+        if "observation.contact" in batch:
+            contact.append(batch["observation.contact"].reshape(-1) > 0.5)
+    loaded = {"frames": torch.cat(frames), "env": torch.cat(env), "episode": torch.cat(episode)}
+    return loaded | ({"contact": torch.cat(contact)} if contact else {})
+
+
+def _before_first_contact(episode: torch.Tensor, contact: torch.Tensor) -> torch.Tensor:
+    """Frames before their episode's first contact (every frame of an episode without one): where the policy's
+    cue steers the interception, before the contact gate zeroes it."""
+    touched = torch.cumsum(contact.long(), 0)
+    _, counts = torch.unique_consecutive(episode, return_counts=True)
+    first = torch.repeat_interleave(torch.cumsum(counts, 0) - counts, counts)
+    return touched - (touched[first] - contact[first].long()) == 0
 
 
 def _pair_indices(episode: torch.Tensor, lag: int, horizon: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -135,15 +148,21 @@ def pretrain(args: argparse.Namespace) -> dict:
     model.eval()
     dt = args.horizon / meta.fps
     errors = {"motion_predictor": 0.0, "zero_motion": 0.0, "constant_velocity": 0.0}
-    squared_by_entry = torch.zeros(len(args.label_indices))  # φ_motion's, in the label's own units
     val = splits["val"]
     count = val["frames"].shape[0]
+    # φ_motion's squared error of each entry in the label's own units, over all held-out frames and over those
+    # before a contact
+    squared = {"all": torch.zeros(len(args.label_indices)), "before_contact": torch.zeros(len(args.label_indices))}
+    before = _before_first_contact(val["episode"], val["contact"]) if "contact" in val else None
     with torch.no_grad():
         for rows in torch.arange(count).split(1024):
             prev, curr, now, future = pairs(val, rows)
             target = (future - mean) / std
             pred = model.pretrain_head(model(prev, curr))
-            squared_by_entry += ((pred * std + mean - future) ** 2).sum(dim=0)
+            error = (pred * std + mean - future) ** 2
+            squared["all"] += error.sum(dim=0)
+            if before is not None:
+                squared["before_contact"] += error[before[rows]].sum(dim=0)
             # Zero motion: no motion information, so the best constant guess (the label mean, 0 here).
             zero = torch.zeros_like(target)
             # Constant velocity from the true current state (a privileged reference, not a competitor).
@@ -158,8 +177,13 @@ def pretrain(args: argparse.Namespace) -> dict:
     names = next(iter(names.values())) if isinstance(names, dict) else names  # {"axes": [...]} in some datasets
     names = [names[i] if i < len(names) else f"entry {i}" for i in args.label_indices]
     # Root mean squared error of each entry in the dataset's units (m, m/s), the velocity's next to the speeds
-    # the target moves at: what the normalised mean above averages away.
-    report["motion_predictor_rmse_by_entry"] = dict(zip(names, (squared_by_entry / count).sqrt().tolist()))
+    # the target moves at: what the normalised mean above averages away. In contact the cue is gated to 0, so the
+    # frames before a contact are the ones whose cue steers the policy.
+    report["motion_predictor_rmse_by_entry"] = dict(zip(names, (squared["all"] / count).sqrt().tolist()))
+    if before is not None and before.any():
+        report["before_contact_frames"] = int(before.sum())
+        report["motion_predictor_rmse_before_contact"] = dict(
+            zip(names, (squared["before_contact"] / before.sum()).sqrt().tolist()))
     report.update(val_frames=count, train_episodes=len(train_eps), val_episodes=len(val_eps), steps=args.steps,
                   extra_episodes=sum(m.total_episodes for _, m in extras), train_frames=train["frames"].shape[0])
 
