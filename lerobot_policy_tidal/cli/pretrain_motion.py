@@ -151,7 +151,7 @@ def pretrain(args: argparse.Namespace) -> dict:
     val = splits["val"]
     count = val["frames"].shape[0]
     # φ_motion's squared error of each entry in the label's own units, over all held-out frames and over those
-    # before a contact
+    # before a contact.
     squared = {"all": torch.zeros(len(args.label_indices)), "before_contact": torch.zeros(len(args.label_indices))}
     before = _before_first_contact(val["episode"], val["contact"]) if "contact" in val else None
     with torch.no_grad():
@@ -177,8 +177,7 @@ def pretrain(args: argparse.Namespace) -> dict:
     names = next(iter(names.values())) if isinstance(names, dict) else names  # {"axes": [...]} in some datasets
     names = [names[i] if i < len(names) else f"entry {i}" for i in args.label_indices]
     # Root mean squared error of each entry in the dataset's units (m, m/s), the velocity's next to the speeds
-    # the target moves at: what the normalised mean above averages away. In contact the cue is gated to 0, so the
-    # frames before a contact are the ones whose cue steers the policy.
+    # the target moves at: what the normalised mean above averages away.
     report["motion_predictor_rmse_by_entry"] = dict(zip(names, (squared["all"] / count).sqrt().tolist()))
     if before is not None and before.any():
         report["before_contact_frames"] = int(before.sum())
