@@ -12,7 +12,7 @@ demo: setup
 	$(PY) examples/demo.py
 
 test: setup
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n auto --dist loadfile  # one worker a core; a module's tests share its worker and fixtures
 
 bench: setup
 	$(PY) examples/bench_latency.py

@@ -144,7 +144,8 @@ PRESETS = {
                    eval_episodes=1, learned_motion="decoded", motion_input="difference_and_frame", motion_steps=5,
                    motion_batch=16, lifespan=(16, 32), image_size=32, episode_length=40, eval_workers=2,
                    recipes=("tidal", "baseline_motion", "tidal_privileged", "tidal_matched_orin"), stages_per_window=2,
-                   margin_episodes=2, motion_episodes=2, policy_episodes=3, learned_horizon=0, side_by_side=2),
+                   margin_episodes=2, motion_episodes=2, policy_episodes=3, learned_horizon=0, side_by_side=2,
+                   num_workers=0),  # a spawned loader worker imports lerobot again (~20 s) for 10 updates
     # CPU, 2 cores, within 90 minutes (docs/results/quick/tables.md has the measured wall time): 32 px
     # frames, a 0.4 M parameter model, 1,000 updates, two processes at a time where the stages allow. Reading a
     # TIDAL window costs LeRobot's loader more than the update (docs/reproduction.md), so a TIDAL-trained model

@@ -7,6 +7,12 @@ import subprocess
 import sys
 from pathlib import Path
 
+# Under `pytest -n W` each worker gets its share of the cores: a torch op's threads beyond it spin against the other
+# workers' processes (test_training_lowers_the_loss: 51 s alone, 379 s with 2 threads beside a busy worker).
+if "PYTEST_XDIST_WORKER_COUNT" in os.environ:
+    os.environ.setdefault("OMP_NUM_THREADS",
+                          str(max(1, (os.cpu_count() or 1) // int(os.environ["PYTEST_XDIST_WORKER_COUNT"]))))
+
 import numpy as np
 import pytest
 
@@ -91,3 +97,9 @@ def intercept_dataset(tmp_path_factory) -> Path:
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-4000:]
     return root
+
+
+def pytest_collection_modifyitems(items):
+    """The tiny reproduction run is the suite's longest chain of dependent tests (one module-scoped run): it is
+    queued first, so that `pytest -n 2 --dist loadfile` runs every other module beside it."""
+    items.sort(key=lambda item: item.path.name != "test_reproduce.py")

@@ -6,8 +6,8 @@ import pytest
 
 from conftest import run_cli
 
-TRAIN_FLAGS = ["--steps=20", "--batch_size=4", "--num_workers=0", "--save_freq=20", "--log_freq=10",
-               "--policy.device=cpu", "--policy.push_to_hub=false", "--wandb.enable=false"]
+TRAIN_FLAGS = ["--steps=20", "--batch_size=4", "--save_freq=20", "--log_freq=10", "--policy.device=cpu",
+               "--policy.push_to_hub=false", "--wandb.enable=false"]
 
 
 @pytest.fixture(scope="module")
@@ -15,7 +15,7 @@ def motion_checkpoint(tmp_path_factory, intercept_dataset):
     out = tmp_path_factory.mktemp("train") / "tidal_motion"
     proc = run_cli("lerobot-train", "--policy.type=tidal", "--policy.motion_source=predicted",
                    "--dataset.repo_id=local/intercept_easy", f"--dataset.root={intercept_dataset}",
-                   *TRAIN_FLAGS, f"--output_dir={out}")
+                   *TRAIN_FLAGS, "--num_workers=1", f"--output_dir={out}")  # the windows reach a spawned loader worker
     assert "stage_mean" in proc.stdout + proc.stderr  # our forward's log dict reached lerobot's logger
     return out / "checkpoints" / "last" / "pretrained_model"
 
@@ -53,6 +53,6 @@ def test_privileged_motion_without_environment_state_is_refused_at_startup(tmp_p
     with pytest.raises(AssertionError) as err:
         run_cli("lerobot-train", "--policy.type=tidal", "--policy.motion_source=privileged",
                 "--dataset.repo_id=local/synthetic", f"--dataset.root={synthetic_dataset}",
-                *TRAIN_FLAGS, f"--output_dir={tmp_path / 'out'}")
+                *TRAIN_FLAGS, "--num_workers=0", f"--output_dir={tmp_path / 'out'}")
     assert "motion_source='privileged' reads `observation.environment_state`" in str(err.value)
     assert "step:" not in str(err.value)  # refused before the first training step
