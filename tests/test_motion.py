@@ -206,13 +206,9 @@ def test_frame_input_weights_load_only_into_a_policy_that_declares_them(tmp_path
         policy("difference")
 
 
-def test_pretraining_refuses_a_training_split_smaller_than_one_batch(tmp_path):
-    root = tmp_path / "tiny"
-    collect = subprocess.run([sys.executable, "-m", "gym_intercept.collect", "--task", "easy", "--episodes", "3",
-                              "--root", str(root), "--image-size", "32", "--no-video"],
-                             capture_output=True, text=True, timeout=300)
-    assert collect.returncode == 0, collect.stderr[-4000:]
-    proc = subprocess.run([sys.executable, "-m", "lerobot_policy_tidal.cli.pretrain_motion", "--dataset-root", str(root),
+def test_pretraining_refuses_a_training_split_smaller_than_one_batch(tmp_path, intercept_dataset):
+    proc = subprocess.run([sys.executable, "-m", "lerobot_policy_tidal.cli.pretrain_motion",
+                           "--dataset-root", str(intercept_dataset),
                            "--out", str(tmp_path / "m.safetensors"), "--batch-size", "4096", "--image-size", "32",
                            "--steps", "5"],
                           capture_output=True, text=True, timeout=120)

@@ -137,14 +137,18 @@ def test_a_replication_trains_fresh_seeds_on_the_runs_data_and_pairs_their_test_
     shutil.copytree(tiny_run[0], run)  # the other tests read the run as the preset left it
     preset, episodes = PRESETS["tiny"], 3
 
-    def replication(*args: str) -> dict:
-        proc = subprocess.run([sys.executable, "-m", "reproduction.replicate", "--preset", "tiny", "--run", str(run),
-                               "--seeds", "1", "--episodes", str(episodes), "--publish", str(publish), *args],
-                              cwd=REPO, capture_output=True, text=True, timeout=900)
-        assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    def replication(*args: str, cli: bool = False) -> dict:
+        argv = ["--preset", "tiny", "--run", str(run), "--seeds", "1", "--episodes", str(episodes),
+                "--publish", str(publish), *args]
+        if cli:
+            proc = subprocess.run([sys.executable, "-m", "reproduction.replicate", *argv], cwd=REPO,
+                                  capture_output=True, text=True, timeout=900)
+            assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+        else:  # the same entry point in this process: the CLI's startup (lerobot's imports, ~15 s) once is enough
+            replicate.main(argv)
         return json.loads((publish / "results.json").read_text())
 
-    results = replication()
+    results = replication(cli=True)
     assert results["fresh_seeds"] == [1] and results["run_seeds"] == list(preset.seeds) == [0]
     ran = [argv for w in range(preset.eval_workers) if (run / "logs" / f"replicate_todo{w}.json").exists()
            for argv in json.loads((run / "logs" / f"replicate_todo{w}.json").read_text())]
