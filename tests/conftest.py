@@ -101,5 +101,5 @@ def intercept_dataset(tmp_path_factory) -> Path:
 
 def pytest_collection_modifyitems(items):
     """The tiny reproduction run is the suite's longest chain of dependent tests (one module-scoped run): it is
-    queued first, so that `pytest -n 2 --dist loadfile` runs every other module beside it."""
+    queued first, so that `pytest -n W --dist loadfile` (make test) runs every other module beside it."""
     items.sort(key=lambda item: item.path.name != "test_reproduce.py")
