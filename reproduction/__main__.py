@@ -9,11 +9,13 @@ from functools import partial
 from pathlib import Path
 
 import reproduction
-from reproduction import report, stages
+from reproduction import league, report, stages
 from reproduction.processes import OFFLINE_ENV
 from reproduction.presets import PRESETS
 
 STAGES = ("collect", "rollout", "motion", "train", "eval", "latency", "report")
+# The league's (reproduction.league): the same first four, then validation tuning, the test episodes, the report.
+LEAGUE_STAGES = ("collect", "rollout", "motion", "train", "tune", "eval", "report")
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -25,7 +27,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--publish", type=Path, default=None, help="where the report stage writes results.json, "
                         "tables, figures and eval summaries (default docs/results/<preset>)")
     parser.add_argument("--device", default=None, help="torch device; default: cuda when available, else cpu")
-    parser.add_argument("--stages", default=",".join(STAGES), help=f"comma-separated subset of {','.join(STAGES)}")
+    parser.add_argument("--stages", default=None, help=f"comma-separated subset of {','.join(STAGES)} (preset "
+                        f"league: {','.join(LEAGUE_STAGES)}); default: all of them")
     parser.add_argument("--split", choices=("test", "validation"), default="test",
                         help="episodes to evaluate on: test (reported) or validation (tuning; never reported as results)")
     parser.add_argument("--recipes", default=None, help="comma-separated subset of the preset's recipes to train "
@@ -37,10 +40,12 @@ def main(argv: list[str] | None = None) -> None:
         if args.out is None or not (args.out / "results.json").is_file():
             parser.error("--report-only needs --out DIR holding a results.json (e.g. docs/results/quick)")
         return report.rebuild(args.out, report.render)
-    chosen = args.stages.split(",")
-    unknown = set(chosen) - set(STAGES)
+    stages_of_preset = LEAGUE_STAGES if args.preset == "league" else STAGES
+    chosen = stages_of_preset if args.stages is None else args.stages.split(",")
+    unknown = set(chosen) - set(stages_of_preset)
     if unknown:
-        parser.error(f"--stages: unknown {sorted(unknown)}; choose from {list(STAGES)}")
+        parser.error(f"--stages: unknown {sorted(unknown)} for preset {args.preset!r}; choose from "
+                     f"{list(stages_of_preset)}")
     preset = PRESETS[args.preset]
     if args.recipes is not None:
         recipes = tuple(args.recipes.split(","))
@@ -61,8 +66,11 @@ def main(argv: list[str] | None = None) -> None:
     run = {"collect": stages.collect, "rollout": partial(stages.rollout, device=device),
            "motion": stages.pretrain_motion, "train": partial(stages.train, device=device),
            "eval": partial(stages.evaluate, device=device, split=args.split), "latency": stages.latency}
+    if args.preset == "league":
+        run |= {"tune": partial(league.tune, device=device),
+                "eval": partial(league.evaluate, device=device, split="test")}
     times = out / "stage_times.json"
-    for stage in STAGES[:-1]:
+    for stage in stages_of_preset[:-1]:
         if stage in chosen:
             began = time.time()
             run[stage](preset, out)
@@ -70,7 +78,10 @@ def main(argv: list[str] | None = None) -> None:
             log.append({"stage": stage, "seconds": round(time.time() - began, 1), "ended": time.strftime("%FT%T"),
                         "commit": report.commit()})
             times.write_text(json.dumps(log, indent=1))
-    if "report" in chosen:
+    if "report" in chosen and args.preset == "league":
+        league.publish(league.collect_results(args.preset, preset, out, device), out, publish)
+        print((publish / "tables.md").read_text())
+    elif "report" in chosen:
         report.publish(report.collect_results(args.preset, preset, out, device, args.split), out, publish)
         print((publish / "tables.md").read_text())
 

@@ -27,6 +27,8 @@ def main(spec: Path) -> None:
             Path(held).parent.mkdir(parents=True, exist_ok=True)
         sys.argv = ["lerobot-eval", *argv]
         lerobot_eval.main()
+        # The argv this process ran the cell with, for the report (not rebuilt from the preset afterwards).
+        (Path(flag(argv, "output_dir")) / "argv.json").write_text(json.dumps(sys.argv) + "\n")
 
 
 if __name__ == "__main__":

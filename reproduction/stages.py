@@ -178,9 +178,14 @@ def train_argv(preset: Preset, out: Path, recipe: str, seed: int, device: str) -
     return ["lerobot-train", "--policy.type=tidal", *preset.model, *spec.flags, *flags,
             f"--dataset.repo_id=local/intercept_{DATASET}", f"--dataset.root={dataset_root(out)}",
             f"--steps={preset.steps}", f"--batch_size={batch_size}", f"--num_workers={preset.num_workers}",
-            f"--save_freq={preset.steps}", f"--log_freq={max(1, preset.steps // 10)}", f"--seed={seed}",
+            f"--save_freq={preset.save_freq or preset.steps}", f"--log_freq={max(1, preset.steps // 10)}", f"--seed={seed}",
             f"--policy.device={device}", "--policy.push_to_hub=false", "--trackio.enable=false",
             f"--output_dir={run_dir}"]
+
+
+def launched_argv_file(out: Path, recipe: str, seed: int) -> Path:
+    """Where the train stage records the argv it launched lerobot-train with (beside that run's log)."""
+    return out / "logs" / f"train_{recipe}-seed{seed}.argv.json"
 
 
 def train_jobs(preset: Preset) -> list[tuple[str, int]]:
@@ -210,6 +215,9 @@ def train(preset: Preset, out: Path, device: str, jobs: list[tuple[str, int]] | 
             continue
         shutil.rmtree(ckpt.parents[2], ignore_errors=True)  # an interrupted run restarts: lerobot refuses a used dir
         argv = train_argv(preset, out, recipe, seed, device)
+        launched = launched_argv_file(out, recipe, seed)
+        launched.parent.mkdir(parents=True, exist_ok=True)
+        launched.write_text(json.dumps(argv) + "\n")
         commands.append(([str(BIN / argv[0]), *argv[1:]], out / "logs" / f"train_{recipe}-seed{seed}.log"))
     run_side_by_side(commands, preset.side_by_side, threads=job_threads(preset), desc="train")
     for recipe, seed in jobs:

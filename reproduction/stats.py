@@ -119,6 +119,18 @@ def t_paired(a, b, *, scale_b: float = 1.0, level: float = 0.95) -> dict:
             "seeds": int(per_seed.size), "interval": "t"}
 
 
+def t_rate(cell, *, level: float = 0.95) -> dict:
+    """Mean over training seeds of their success rates, with a Student t interval over seeds."""
+    rates = np.array(seed_rates(cell))
+    if rates.size < 2:
+        return {"mean": float(rates.mean()), "ci95": None, "per_seed": rates.tolist(), "seeds": int(rates.size),
+                "episodes": int(sum(len(r["successes"]) for r in cell))}
+    half = float(scipy_stats.t.ppf(0.5 + level / 2, rates.size - 1)) * float(rates.std(ddof=1) / np.sqrt(rates.size))
+    mean = float(rates.mean())
+    return {"mean": mean, "ci95": [mean - half, mean + half], "per_seed": rates.tolist(), "seeds": int(rates.size),
+            "episodes": int(sum(len(r["successes"]) for r in cell))}
+
+
 CLAIM_EPISODES = 100  # the fewest episodes, over all training seeds, of a cell a claim reads
 
 
@@ -133,7 +145,7 @@ def _too_few(cell, name: str, min_seeds: int, min_episodes: int) -> list[str]:
 
 
 def verdict(kind: str, a, b, threshold: float, *, min_seeds: int = 3, min_episodes: int = CLAIM_EPISODES,
-            resamples: int = 10_000, seed: int = 0) -> dict:
+            resamples: int = 10_000, seed: int = 0, interval: str = "bootstrap") -> dict:
     """Verdict on a paired claim about cells a and b, read off the 95 % interval [lo, hi] of the difference.
 
     greater:         claim a - b > threshold
@@ -142,8 +154,10 @@ def verdict(kind: str, a, b, threshold: float, *, min_seeds: int = 3, min_episod
 
     "holds" when every point of the interval satisfies the claim, "fails" when none does, else "not shown".
     "missing" when a cell is None; then "too few episodes" when a cell has fewer than min_seeds training seeds
-    or min_episodes episodes in total.
+    or min_episodes episodes in total. `interval`: bootstrap (two-level, `bootstrap_paired`) or t (`t_paired`).
     """
+    if interval not in ("bootstrap", "t"):
+        raise ValueError(f"interval must be 'bootstrap' or 't', got {interval!r}")
     if kind not in KINDS:
         raise ValueError(f"unknown kind {kind!r}; expected one of {KINDS}")
     result = {"verdict": None, "difference": None, "a": None, "b": None, "kind": kind, "threshold": threshold}
@@ -161,7 +175,8 @@ def verdict(kind: str, a, b, threshold: float, *, min_seeds: int = 3, min_episod
         result.update(verdict="not defined", reason="b's success rate is 0")
         return result
     scale_b = threshold if kind == "ratio_at_least" else 1.0
-    difference = bootstrap_paired(a, b, scale_b=scale_b, resamples=resamples, seed=seed)
+    difference = (t_paired(a, b, scale_b=scale_b) if interval == "t"
+                  else bootstrap_paired(a, b, scale_b=scale_b, resamples=resamples, seed=seed))
     lo, hi = difference["ci95"]
     if kind == "greater":
         holds, fails = lo > threshold, hi <= threshold

@@ -25,9 +25,9 @@ PARK = np.array([0.40, 0.0, 0.25, -1.0])
 class ScriptedPolicy:
     """The inference loop over chunks whose action j of chunk c is (c, j): what ran is read off the actions."""
 
-    def __init__(self, schedule: str, guided: bool = False):
+    def __init__(self, schedule: str, guided: bool = False, n_action_steps: int = 4):
         config = TidalConfig(device="cpu", inference_schedule=schedule, deployment_latency=PROFILE,
-                             skip_elapsed_actions=True)
+                             skip_elapsed_actions=True, n_action_steps=n_action_steps)
         self.loop = InferenceLoop(lambda obs: "intent", self.generate, schedule=schedule, **config.plan_kwargs)
         self.loop.guided = guided
         self.config, self.chunks, self.guidance = config, [], []
@@ -44,9 +44,9 @@ class ScriptedPolicy:
         return int(c), int(j)
 
 
-def run(schedule: str, protocol: str, calls: int = 40, guided: bool = False):
+def run(schedule: str, protocol: str, calls: int = 40, guided: bool = False, n_action_steps: int = 4):
     """Per call: (chunk, action index, control step its action ran in, observation step of that chunk)."""
-    policy = ScriptedPolicy(schedule, guided)
+    policy = ScriptedPolicy(schedule, guided, n_action_steps)
     env = InterceptEnv(task="easy", pixels=False, protocol=protocol, latency_profile=PROFILE,
                        call_pattern=policy.config.call_pattern, episode_steps=400)
     env.reset(seed=0)
@@ -85,14 +85,28 @@ def test_under_async_delay_a_chunk_takes_over_d_steps_after_its_observation_and_
     assert [ran for *_, ran, _ in timeline] == list(range(4, 4 + 32))  # one control step per call after the first
 
 
-def test_rtc_is_given_the_previous_chunks_actions_from_the_new_observation_on():
+def test_async_chunking_with_an_execution_horizon_of_8_plays_each_chunk_from_d_for_8_steps():
+    """The league's asynchronous chunking: replan with N = s = 8 under `async_delay`, a full call taking d = 5
+    steps. Every chunk after the first takes over 5 steps after its observation at action 5 and plays 8 actions."""
+    policy, timeline = run("replan", "async_delay", calls=40, n_action_steps=8)
+    assert policy.config.call_pattern == "full,queued*7"
+    for c in range(1, 5):
+        played = [(j, ran_in, t) for k, j, ran_in, t in timeline if k == c]
+        assert [j for j, _, _ in played] == list(range(5, 13))
+        j, ran_in, t = played[0]
+        assert ran_in - 1 - t == 5
+
+
+@pytest.mark.parametrize("schedule,n_action_steps", [("tidal", 4), ("replan", 8)])
+def test_rtc_is_given_the_previous_chunks_actions_from_the_new_observation_on(schedule, n_action_steps):
     """The frozen prefix of chunk c+1 is what ran while it computed: chunk c's actions in the d control steps after
-    c+1's observation; the rest of chunk c is what the guidance blends towards."""
-    policy, timeline = run("tidal", "async_delay", calls=32, guided=True)
+    c+1's observation; the rest of chunk c is what the guidance blends towards (TIDAL, and the league's RTC:
+    replan with an execution horizon of 8)."""
+    policy, timeline = run(schedule, "async_delay", calls=40, guided=True, n_action_steps=n_action_steps)
     ran = {ran_in: (c, j) for c, j, ran_in, _ in timeline}
     observed = {c: t for c, _, _, t in timeline}
     assert policy.guidance[0] == {}  # nothing before the first chunk
-    for c in range(1, 8):
+    for c in range(1, 5):
         rtc = policy.guidance[c]
         d, prefix = rtc["inference_delay"], rtc["prev_chunk_left_over"][0]
         t = observed[c]

@@ -1,0 +1,541 @@
+"""The latency league: TIDAL against what a LeRobot user would run a slow policy with instead, on the same
+episodes, models trained on one budget.
+
+Methods (`METHODS`) are execution options of two trained recipes, so that the execution method is what differs:
+the paper's baseline recipe (aligned samples, uniform flow time, flat loss weights) run open-loop, as replan,
+with asynchronous chunking and with LeRobot's real-time chunking (RTC, guided); TIDAL's recipe run as published,
+with stale-action skipping, with RTC, with latency-matched training (the training-time delay row: trained on the
+offsets the sync deployment presents) and, as schedule-only controls, as replan and as open-loop on one Euler step.
+
+Protocols (gym_intercept's, all declared latency, replayable from seeds):
+- `paused`: the world waits for every call;
+- `sync`: `non_paused`, the arm holds while a call computes (profiles `orin`, `heavy`);
+- `async`: `async_delay`, the arm plays queued actions while the next chunk computes, and a chunk computed from
+  the observation at step t is executable from step t + d (`DELAYS`, `delay_profile`).
+
+Asynchronous chunking and RTC run the baseline with an execution horizon of s = H / 2 = 8 actions a chunk
+(LeRobot's async client asks for the next chunk when half the queue is left; RTC needs d <= s <= H - d), so the
+sweep stays at d <= 8 and no two chunks of one method compute at once. TIDAL's backbone runs once per H = 16
+steps and its head (one control step, the profiles' 19 ms) every N = 4.
+
+Stages: `tune` (validation episodes: each recipe at half and all of its updates, and RTC's guidance weight),
+`eval` (test episodes, a range no earlier run used), `report`. The claims (`CLAIMS`) are fixed here before the
+test episodes run; their verdicts come from a Student t interval on per-seed mean differences.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+from reproduction.cells import NATIVE_REFRESH
+from reproduction.presets import Preset
+from reproduction.seeds import MAX_EPISODES, episode_seeds, validation_seed_base
+
+CONTROL_MS = 20  # one control step at 50 Hz
+HEAD_MS = 19  # one action-head call (the orin and heavy profiles' micro): one control step
+DELAYS = (0, 2, 4, 6, 8)  # control steps a backbone call takes under the async protocol
+ASYNC_HORIZON = 8  # s: actions of a chunk executed before the next one takes over (asynchronous chunking, RTC)
+SYNC_PROFILES = ("orin", "heavy")
+TIERS = ("hard", "easy")
+CLAIM_DELAY = 4  # the delay the async claims read on both tiers (orin's backbone, 63-93 ms, is 3-5 steps)
+# The league's test episodes: training seed s runs LEAGUE_TEST_BASE + 1000 s + i, above every range an earlier
+# committed run used (reproduction.seeds: test 1000.., validation 500000.., policy episodes 2000000..).
+LEAGUE_TEST_BASE = 3_000_000
+RTC_WEIGHTS = (1.0, 10.0)  # max_guidance_weight tuned on validation: 1 reproduces the frozen prefix, 10 is LeRobot's
+
+
+def delay_profile(d: int) -> str:
+    """Declared latency of the async sweep: a backbone call (full or macro) takes d control steps, an
+    action-head call one (none at d = 0)."""
+    return f"full={CONTROL_MS * d},macro={CONTROL_MS * d},micro={min(CONTROL_MS * d, HEAD_MS)},queued=0"
+
+
+@dataclass(frozen=True)
+class Method:
+    row: str
+    recipe: str
+    schedule: str
+    protocols: tuple[str, ...]  # paused | sync | async
+    skip: bool = False  # skip_elapsed_actions at the cell's latency
+    rtc: bool = False  # LeRobot's guided RTC on the actions still to come (needs skip: the frozen prefix is d long)
+    flow_steps: int | None = None
+    n_action_steps: int | None = None  # the replan stride; None: the model's N
+    tiers: tuple[str, ...] = TIERS
+
+
+METHODS = {
+    "open_loop": Method("Open-loop", "baseline_motion", "open_loop", ("paused", "sync")),
+    "replan": Method("Replan", "baseline_motion", "replan", ("paused", "sync")),
+    "async_chunking": Method("Async chunking (s = 8)", "baseline_motion", "replan", ("async",), skip=True,
+                             n_action_steps=ASYNC_HORIZON),
+    "rtc": Method("RTC (s = 8)", "baseline_motion", "replan", ("async",), skip=True, rtc=True,
+                  n_action_steps=ASYNC_HORIZON),
+    "tidal": Method("TIDAL", "tidal", "tidal", ("paused", "sync", "async")),
+    "tidal_skip": Method("TIDAL + skip", "tidal", "tidal", ("sync", "async"), skip=True),
+    "tidal_rtc": Method("TIDAL + RTC", "tidal", "tidal", ("async",), skip=True, rtc=True),
+    "tidal_matched": Method("TIDAL, latency-matched training + skip", "tidal_matched_orin", "tidal", ("sync",),
+                            skip=True),
+    "tidal_as_replan": Method("TIDAL's weights as replan (1 step)", "tidal", "replan", ("paused", "sync"),
+                              flow_steps=1, tiers=("hard",)),
+    "tidal_as_open_loop": Method("TIDAL's weights as open-loop (1 step)", "tidal", "open_loop", ("paused", "sync"),
+                                 flow_steps=1, tiers=("hard",)),
+    "tidal_privileged": Method("TIDAL, privileged cue (upper bound)", "tidal_privileged", "tidal",
+                               ("paused", "sync", "async"), tiers=("hard",)),
+}
+ENV_PROTOCOL = {"paused": "paused", "sync": "non_paused", "async": "async_delay"}
+
+
+@dataclass(frozen=True)
+class LeagueCell:
+    method: str
+    tier: str
+    protocol: str  # paused | sync | async
+    profile: str | None = None  # sync: orin | heavy
+    delay: int | None = None  # async: control steps of a backbone call
+    checkpoint: str = "last"  # lerobot-train's checkpoint directory: last | 000500 (the budget check)
+    rtc_weight: float | None = None  # RTC's max_guidance_weight; None: the tuned one
+
+    @property
+    def name(self) -> str:
+        parts = [self.method, self.tier, self.protocol]
+        if self.profile:
+            parts.append(self.profile)
+        if self.delay is not None:
+            parts.append(f"d{self.delay}")
+        if self.checkpoint != "last":
+            parts.append(f"step{self.checkpoint}")
+        if self.rtc_weight is not None:
+            parts.append(f"w{self.rtc_weight:g}")
+        return "-".join(parts)
+
+    @property
+    def spec(self) -> Method:
+        return METHODS[self.method]
+
+    @property
+    def latency(self) -> str:
+        """The declared latency profile of the cell (paused: none passes)."""
+        if self.protocol == "sync":
+            return self.profile
+        return delay_profile(self.delay) if self.protocol == "async" else "zero"
+
+
+@dataclass(frozen=True)
+class Claim:
+    """"a beats b by more than `threshold`" (greater) or "|a - b| <= threshold" (within), on paired episodes."""
+
+    text: str
+    a: LeagueCell
+    b: LeagueCell
+    kind: str = "greater"
+    threshold: float = 0.0
+
+
+def _async(method: str, tier: str = "hard", delay: int = CLAIM_DELAY) -> LeagueCell:
+    return LeagueCell(method, tier, "async", delay=delay)
+
+
+# Written before the test episodes ran (the commit that adds them precedes the run's); verdicts are read off the
+# t interval of a - b over the training seeds: holds when all of it satisfies the claim, fails when none does.
+CLAIMS = (
+    Claim("async d=4, hard: TIDAL + skip beats async chunking", _async("tidal_skip"), _async("async_chunking")),
+    Claim("async d=4, hard: TIDAL + skip beats RTC", _async("tidal_skip"), _async("rtc")),
+    Claim("async d=8, hard: TIDAL + skip beats RTC", _async("tidal_skip", delay=8), _async("rtc", delay=8)),
+    Claim("async d=4, easy: TIDAL + skip beats RTC", _async("tidal_skip", "easy"), _async("rtc", "easy")),
+    Claim("async d=4, hard: RTC beats async chunking (RTC's own claim)", _async("rtc"), _async("async_chunking")),
+    Claim("async d=4, hard: RTC on TIDAL beats TIDAL + skip", _async("tidal_rtc"), _async("tidal_skip")),
+    Claim("sync orin, hard: TIDAL beats replan", LeagueCell("tidal", "hard", "sync", "orin"),
+          LeagueCell("replan", "hard", "sync", "orin")),
+    Claim("sync heavy, hard: TIDAL beats replan", LeagueCell("tidal", "hard", "sync", "heavy"),
+          LeagueCell("replan", "hard", "sync", "heavy")),
+    Claim("paused, hard: TIDAL within 0.1 of replan", LeagueCell("tidal", "hard", "paused"),
+          LeagueCell("replan", "hard", "paused"), "within", 0.1),
+    Claim("paused, hard: TIDAL's weights as replan beat the baseline's replan (the recipe, schedule fixed)",
+          LeagueCell("tidal_as_replan", "hard", "paused"), LeagueCell("replan", "hard", "paused")),
+)
+
+
+def test_cells() -> list[LeagueCell]:
+    """Every cell of the test run, claim cells first."""
+    cells = []
+    for name, method in METHODS.items():
+        for tier in method.tiers:
+            if "paused" in method.protocols:
+                cells.append(LeagueCell(name, tier, "paused"))
+            if "sync" in method.protocols:
+                profiles = ("orin",) if method.recipe == "tidal_matched_orin" else SYNC_PROFILES
+                cells += [LeagueCell(name, tier, "sync", p) for p in profiles]
+            if "async" in method.protocols:
+                delays = DELAYS if tier == "hard" else (CLAIM_DELAY,)
+                cells += [LeagueCell(name, tier, "async", delay=d) for d in delays]
+    claimed = [c for claim in CLAIMS for c in (claim.a, claim.b)]
+    return list(dict.fromkeys(claimed + cells))
+
+
+def claim_cells() -> set[LeagueCell]:
+    return {c for claim in CLAIMS for c in (claim.a, claim.b)}
+
+
+# Validation (tuning) cells: each recipe at half and all of its updates, on the paused and the async protocol,
+# and RTC's guidance weight on each model RTC runs on.
+BUDGET_METHODS = ("open_loop", "async_chunking", "tidal", "tidal_skip")
+BUDGET_CHECKPOINTS = ("000500", "last")
+
+
+def tuning_cells() -> list[LeagueCell]:
+    cells = []
+    for method in BUDGET_METHODS:
+        protocol = "paused" if "paused" in METHODS[method].protocols else "async"
+        for checkpoint in BUDGET_CHECKPOINTS:
+            cells.append(LeagueCell(method, "hard", protocol, delay=CLAIM_DELAY if protocol == "async" else None,
+                                    checkpoint=checkpoint))
+    for method in ("rtc", "tidal_rtc"):
+        cells += [LeagueCell(method, "hard", "async", delay=CLAIM_DELAY, rtc_weight=w) for w in RTC_WEIGHTS]
+    return cells
+
+
+TEST_EPISODES = 20  # per training seed in a cell a claim reads (5 seeds: 100)
+OTHER_EPISODES = 10  # per training seed in the other cells
+TUNING_EPISODES = 10
+
+
+def episodes(cell: LeagueCell, split: str) -> int:
+    if split == "validation":
+        return TUNING_EPISODES
+    return TEST_EPISODES if cell in claim_cells() else OTHER_EPISODES
+
+
+def league_seed_base(split: str, training_seed: int) -> int:
+    if split == "validation":
+        return validation_seed_base(training_seed)
+    return LEAGUE_TEST_BASE + MAX_EPISODES * training_seed
+
+
+# ------------------------------------------------------------------------------------------------ running
+
+
+def eval_root(out: Path, split: str) -> Path:
+    return out / ("league-eval" if split == "test" else f"league-eval-{split}")
+
+
+def eval_dir(out: Path, cell: LeagueCell, seed: int, split: str) -> Path:
+    return eval_root(out, split) / cell.name / f"seed{seed}"
+
+
+def held_log_file(out: Path, cell: LeagueCell, seed: int, split: str) -> Path:
+    return eval_root(out, split) / f"{cell.name}.held" / f"seed{seed}.jsonl"
+
+
+def model_path(out: Path, recipe: str, seed: int, checkpoint: str = "last") -> Path:
+    from reproduction.stages import checkpoint as last_checkpoint
+
+    return last_checkpoint(out, recipe, seed).parents[1] / checkpoint / "pretrained_model"
+
+
+def call_pattern(cell: LeagueCell) -> str:
+    """What the evaluated policy computes per call, from the policy's own definition of its schedule."""
+    from lerobot_policy_tidal import TidalConfig
+
+    spec = cell.spec
+    extra = {} if spec.n_action_steps is None else {"n_action_steps": spec.n_action_steps}
+    cfg = TidalConfig(device="cpu", inference_schedule=spec.schedule, intent_refresh_steps=NATIVE_REFRESH,
+                      num_flow_steps=spec.flow_steps, deployment_latency=cell.latency if spec.skip else None,
+                      skip_elapsed_actions=spec.skip, **extra)
+    return cfg.call_pattern
+
+
+def eval_argv(preset: Preset, out: Path, cell: LeagueCell, seed: int, device: str, split: str,
+              rtc_weights: dict[str, float] | None = None) -> list[str]:
+    spec = cell.spec
+    argv = [f"--policy.path={model_path(out, spec.recipe, seed, cell.checkpoint)}", f"--policy.device={device}",
+            f"--policy.inference_schedule={spec.schedule}", f"--policy.intent_refresh_steps={NATIVE_REFRESH}"]
+    if spec.n_action_steps is not None:
+        argv.append(f"--policy.n_action_steps={spec.n_action_steps}")
+    if spec.flow_steps is not None:
+        argv.append(f"--policy.num_flow_steps={spec.flow_steps}")
+    if spec.skip:
+        argv += [f"--policy.deployment_latency={cell.latency}", "--policy.skip_elapsed_actions=true"]
+    if spec.rtc:
+        weight = cell.rtc_weight if cell.rtc_weight is not None else (rtc_weights or {})[cell.method]
+        argv += ["--policy.rtc_config.enabled=true", f"--policy.rtc_config.execution_horizon={NATIVE_REFRESH}",
+                 f"--policy.rtc_config.max_guidance_weight={weight:g}"]
+    argv += ["--env.type=intercept", f"--env.task={cell.tier}", f"--env.image_size={preset.image_size}",
+             f"--env.protocol={ENV_PROTOCOL[cell.protocol]}", "--env.latency_source=declared",
+             f"--env.latency_profile={cell.latency}", f"--env.call_pattern={call_pattern(cell)}",
+             f"--eval.n_episodes={episodes(cell, split)}", f"--eval.batch_size={preset.eval_batch}",
+             f"--seed={league_seed_base(split, seed)}", f"--output_dir={eval_dir(out, cell, seed, split)}"]
+    if cell.protocol != "paused":
+        argv.append(f"--env.held_log_path={held_log_file(out, cell, seed, split)}")
+    if preset.episode_length is not None:
+        argv.append(f"--env.episode_length={preset.episode_length}")
+    return argv
+
+
+def seeds_of(preset: Preset, cell: LeagueCell) -> tuple[int, ...]:
+    return preset.seeds_of(cell.spec.recipe)
+
+
+def cells_of(split: str) -> list[LeagueCell]:
+    return tuning_cells() if split == "validation" else test_cells()
+
+
+def tuning_file(out: Path) -> Path:
+    return out / "league-tuning.json"
+
+
+def pending(preset: Preset, out: Path, split: str, cells: list[LeagueCell] | None = None) -> list[tuple[LeagueCell, int]]:
+    from reproduction.stages import recorded_successes
+
+    return [(c, s) for c in (cells_of(split) if cells is None else cells) for s in seeds_of(preset, c)
+            if len(recorded_successes(eval_dir(out, c, s, split)) or ()) != episodes(c, split)]
+
+
+def evaluate(preset: Preset, out: Path, device: str, split: str, cells: list[LeagueCell] | None = None) -> None:
+    """The split's cells (or `cells`) through lerobot-eval in `eval_workers` long-lived processes
+    (reproduction.eval_worker); the test split needs the tuned RTC weights."""
+    from reproduction.stages import run_eval_workers
+
+    rtc_weights = None
+    if split == "test":
+        if not tuning_file(out).exists():
+            raise RuntimeError(f"eval: {tuning_file(out)} is missing; run the tune stage first (validation episodes)")
+        rtc_weights = json.loads(tuning_file(out).read_text())["rtc_weights"]
+    todo = pending(preset, out, split, cells)
+    missing = sorted({str(model_path(out, c.spec.recipe, s, c.checkpoint)) for c, s in todo
+                      if not model_path(out, c.spec.recipe, s, c.checkpoint).exists()})
+    if missing:
+        raise RuntimeError(f"eval: models not trained yet: {missing}; run the train stage first")
+    if todo:
+        queues = [todo[w::preset.eval_workers] for w in range(min(preset.eval_workers, len(todo)))]
+        run_eval_workers([[eval_argv(preset, out, c, s, device, split, rtc_weights) for c, s in q] for q in queues],
+                         out / "logs", f"league_{split}_todo")
+
+
+def tune(preset: Preset, out: Path, device: str) -> None:
+    """Validation episodes: the budget check's cells and RTC's guidance weights; writes the weight with the higher
+    validation success (mean over training seeds; ties: 1, the exact prefix) for each RTC method."""
+    evaluate(preset, out, device, "validation")
+    results = collect_cells(preset, out, "validation")
+    weights = {}
+    for method in ("rtc", "tidal_rtc"):
+        means = {w: _mean(results[LeagueCell(method, "hard", "async", delay=CLAIM_DELAY, rtc_weight=w).name])
+                 for w in RTC_WEIGHTS}
+        weights[method] = max(RTC_WEIGHTS, key=lambda w: (means[w], -w))
+    tuning_file(out).write_text(json.dumps({"rtc_weights": weights}, indent=1) + "\n")
+
+
+# ------------------------------------------------------------------------------------------------ results
+
+
+def seed_record(out: Path, cell: LeagueCell, seed: int, split: str) -> dict | None:
+    """One training seed's episodes of `cell`, with the argv the eval worker ran (written by that process)."""
+    from reproduction.stages import recorded_successes
+
+    directory = eval_dir(out, cell, seed, split)
+    successes = recorded_successes(directory)
+    if successes is None:
+        return None
+    record = {"seed": seed, "episode_seeds": episode_seeds(league_seed_base(split, seed), len(successes)),
+              "successes": successes, "argv": json.loads((directory / "argv.json").read_text())}
+    log = held_log_file(out, cell, seed, split)
+    if log.exists():
+        record["held_log"] = [json.loads(line) for line in log.read_text().splitlines()]
+    return record
+
+
+def collect_cells(preset: Preset, out: Path, split: str) -> dict[str, list[dict]]:
+    return {c.name: [r for s in seeds_of(preset, c) if (r := seed_record(out, c, s, split)) is not None]
+            for c in cells_of(split)}
+
+
+def _mean(cell: list[dict]) -> float | None:
+    from reproduction import stats
+
+    return sum(stats.seed_rates(cell)) / len(cell) if cell else None
+
+
+def collect_results(preset_name: str, preset: Preset, out: Path, device: str) -> dict:
+    from reproduction import report
+    from reproduction.stages import train_argv, train_jobs
+
+    def run_cells(split: str) -> list[dict]:
+        found = collect_cells(preset, out, split)
+        return [{**asdict(c), "name": c.name, "row": c.spec.row, "seeds": found[c.name]} for c in cells_of(split)]
+
+    times = out / "stage_times.json"
+    tuning = json.loads(tuning_file(out).read_text()) if tuning_file(out).exists() else None
+    return report.relative_to_run({
+        "preset": preset_name, "preset_config": asdict(preset), "commit": report.commit(),
+        "machine": {"cpu": report.cpu(), "cores": os.cpu_count(), "device": device,
+                    "python": platform.python_version(), **report._versions()},
+        "stage_times": json.loads(times.read_text()) if times.exists() else [],
+        "delays": list(DELAYS), "delay_profiles": {d: delay_profile(d) for d in DELAYS},
+        "tuning": tuning,
+        # As launched by the train stage; "rebuilt" marks a model trained before the stage recorded its argv.
+        "train_argv": {f"{r}-seed{s}": _launched_argv(out, r, s) or {"rebuilt": train_argv(preset, out, r, s, device)}
+                       for r, s in train_jobs(preset)},
+        "claims": [{"text": c.text, "a": c.a.name, "b": c.b.name, "kind": c.kind, "threshold": c.threshold}
+                   for c in CLAIMS],
+        "validation_cells": run_cells("validation"),
+        "cells": run_cells("test"),
+    }, out)
+
+
+def _launched_argv(out: Path, recipe: str, seed: int) -> list[str] | None:
+    """The argv the train stage launched lerobot-train with (reproduction.stages.train writes it)."""
+    from reproduction.stages import launched_argv_file
+
+    path = launched_argv_file(out, recipe, seed)
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+# ------------------------------------------------------------------------------------------------- report
+
+MIN_CLAIM_SEEDS = 5
+
+
+def publish(results: dict, out: Path, dest: Path) -> None:
+    dest.mkdir(parents=True, exist_ok=True)
+    (dest / "results.json").write_text(json.dumps(results, indent=1) + "\n")
+    render(json.loads((dest / "results.json").read_text()), dest)
+
+
+def _fmt_rate(cell: list[dict] | None) -> str:
+    from reproduction import stats
+
+    if not cell:
+        return "–"
+    rate = stats.t_rate(cell)
+    interval = "" if rate["ci95"] is None else f" [{rate['ci95'][0]:.2f}, {rate['ci95'][1]:.2f}]"
+    return f"{rate['mean']:.2f}{interval} ({rate['seeds']}×{rate['episodes'] // rate['seeds']})"
+
+
+def _fmt_difference(d: dict | None) -> str:
+    return "–" if d is None else f"{d['mean']:+.2f} [{d['ci95'][0]:+.2f}, {d['ci95'][1]:+.2f}]"
+
+
+def claim_verdicts(results: dict) -> list[dict]:
+    from reproduction import stats
+
+    cells = {c["name"]: c["seeds"] or None for c in results["cells"]}
+    rows = []
+    for claim in results["claims"]:
+        v = stats.verdict(claim["kind"], cells.get(claim["a"]), cells.get(claim["b"]), claim["threshold"],
+                          min_seeds=MIN_CLAIM_SEEDS, interval="t")
+        rows.append({**claim, **{k: value for k, value in v.items() if k not in ("a", "b")},
+                     "rate_a": v["a"], "rate_b": v["b"]})
+    return rows
+
+
+def budget_rows(results: dict) -> list[tuple[str, str, str, str]]:
+    from reproduction import stats
+
+    cells = {c["name"]: c for c in results["validation_cells"]}
+    rows = []
+    for method in BUDGET_METHODS:
+        protocol = "paused" if "paused" in METHODS[method].protocols else "async"
+        delay = CLAIM_DELAY if protocol == "async" else None
+        half, full = (cells[LeagueCell(method, "hard", protocol, delay=delay, checkpoint=c).name]["seeds"]
+                      for c in BUDGET_CHECKPOINTS)
+        difference = stats.t_paired(full, half) if len(full) >= 2 and len(half) == len(full) else None
+        label = f"{METHODS[method].row}, {protocol}" + (f" d={delay}" if delay is not None else "")
+        rows.append((label, _fmt_rate(half), _fmt_rate(full), _fmt_difference(difference)))
+    return rows
+
+
+def render(results: dict, dest: Path) -> None:
+    """tables.md and success_vs_delay.png from results.json alone."""
+    cells = {c["name"]: c for c in results["cells"]}
+    preset = results["preset_config"]
+    lines = [f"# The latency league ({results['preset']})", "",
+             f"Commit {results['commit']}; {results['machine']['cpu']}, {results['machine']['cores']} cores; "
+             f"LeRobot {results['machine']['lerobot']}, torch {results['machine']['torch']}, "
+             f"MuJoCo {results['machine']['mujoco']}. Training seeds {list(preset['seeds'])}; "
+             f"{preset['steps']} updates of 32 (window, stage) samples per model. A cell reads "
+             "`mean [95 % t interval over training seeds] (seeds × episodes per seed)`.", "",
+             "## Claims (fixed before the test episodes ran)", "",
+             "| claim | a | b | a − b [t interval] | verdict |", "|---|---|---|---|---|"]
+    for row in claim_verdicts(results):
+        lines.append(f"| {row['text']} | {_fmt_rate(cells[row['a']]['seeds'])} | {_fmt_rate(cells[row['b']]['seeds'])} "
+                     f"| {_fmt_difference(row.get('difference'))} | **{row['verdict']}** |")
+    lines += ["", "## Budget check (validation episodes, hard)", "",
+              "Each recipe's model after half and after all of its updates; a difference near 0 says the recipe "
+              "is at its plateau for this budget.", "",
+              "| method | 500 updates | 1000 updates | 1000 − 500 |", "|---|---|---|---|"]
+    lines += [f"| {' | '.join(row)} |" for row in budget_rows(results)]
+    if results.get("tuning"):
+        weights = ", ".join(f"{METHODS[m].row}: {w:g}" for m, w in results["tuning"]["rtc_weights"].items())
+        val = {c["name"]: c["seeds"] for c in results["validation_cells"]}
+        lines += ["", "## RTC's guidance weight (validation episodes, hard, async d=4)", "",
+                  "| method | " + " | ".join(f"max_guidance_weight {w:g}" for w in RTC_WEIGHTS) + " |",
+                  "|---|" + "---|" * len(RTC_WEIGHTS)]
+        for method in ("rtc", "tidal_rtc"):
+            lines.append(f"| {METHODS[method].row} | " + " | ".join(
+                _fmt_rate(val[LeagueCell(method, 'hard', 'async', delay=CLAIM_DELAY, rtc_weight=w).name])
+                for w in RTC_WEIGHTS) + " |")
+        lines += ["", f"Used on the test episodes: {weights}."]
+    for tier in TIERS:
+        lines += ["", f"## Paused and sync latency, {tier}", "",
+                  "| method | paused | sync orin | sync heavy |", "|---|---|---|---|"]
+        for name, method in METHODS.items():
+            if tier not in method.tiers or not ({"paused", "sync"} & set(method.protocols)):
+                continue
+            row = [cells.get(LeagueCell(name, tier, "paused").name), cells.get(LeagueCell(name, tier, "sync", "orin").name),
+                   cells.get(LeagueCell(name, tier, "sync", "heavy").name)]
+            lines.append(f"| {method.row} | " + " | ".join(_fmt_rate(c["seeds"] if c else None) for c in row) + " |")
+    lines += ["", "## Async delay (success against delay d, control steps of a backbone call)", ""]
+    for tier in TIERS:
+        delays = [d for d in DELAYS if any(cells.get(LeagueCell(m, tier, "async", delay=d).name) for m in METHODS)]
+        lines += [f"{tier}:", "", "| method | " + " | ".join(f"d={d}" for d in delays) + " |",
+                  "|---|" + "---|" * len(delays)]
+        for name, method in METHODS.items():
+            if "async" in method.protocols and tier in method.tiers:
+                lines.append(f"| {method.row} | " + " | ".join(
+                    _fmt_rate((cells.get(LeagueCell(name, tier, "async", delay=d).name) or {}).get("seeds"))
+                    for d in delays) + " |")
+        lines.append("")
+    times = results.get("stage_times") or []
+    if times:
+        lines += ["## Wall time by stage", "", "| stage | minutes |", "|---|---|"]
+        lines += [f"| {t['stage']} | {t['seconds'] / 60:.1f} |" for t in times]
+        lines += [f"| total | {sum(t['seconds'] for t in times) / 60:.1f} |", ""]
+    lines += ["![success against delay](success_vs_delay.png)", ""]
+    (dest / "tables.md").write_text("\n".join(lines))
+    _plot(cells, dest / "success_vs_delay.png")
+
+
+def _plot(cells: dict, target: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from reproduction import stats
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    for name, method in METHODS.items():
+        if "async" not in method.protocols or method.recipe == "tidal_privileged":
+            continue
+        points = [(d, stats.t_rate(c["seeds"])) for d in DELAYS
+                  if (c := cells.get(LeagueCell(name, "hard", "async", delay=d).name)) and c["seeds"]]
+        if not points:
+            continue
+        xs = [d for d, _ in points]
+        means = [r["mean"] for _, r in points]
+        low = [r["mean"] - r["ci95"][0] if r["ci95"] else 0 for _, r in points]
+        high = [r["ci95"][1] - r["mean"] if r["ci95"] else 0 for _, r in points]
+        ax.errorbar(xs, means, yerr=[low, high], marker="o", capsize=3, label=method.row)
+    ax.set_xlabel("delay d (control steps of a backbone call, 20 ms each)")
+    ax.set_ylabel("success rate (hard)")
+    ax.set_xticks(list(DELAYS))
+    ax.set_ylim(0, 1)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title("async delay: mean over training seeds, 95 % t interval")
+    fig.tight_layout()
+    fig.savefig(target, dpi=120, metadata={"Software": None})
+    plt.close(fig)

@@ -1,0 +1,131 @@
+"""reproduction/league.py: its cells, seeds and claims, a few cells run through the real lerobot-eval on the replay
+fixture's checkpoint and read back into results.json, and the claims' verdicts rendered from synthetic outcomes."""
+
+import dataclasses
+import json
+from pathlib import Path
+
+import pytest
+
+from reproduction import league
+from reproduction.presets import PRESETS
+from reproduction.seeds import MAX_EPISODES, POLICY_BASE, TEST_BASE, VALIDATION_BASE
+
+FIXTURE = Path(__file__).parent / "fixtures" / "replay" / "checkpoint"
+PRESET = PRESETS["league"]
+
+
+def test_every_claim_reads_cells_of_the_test_run_with_five_seeds_and_100_episodes():
+    cells = league.test_cells()
+    for claim in league.CLAIMS:
+        for cell in (claim.a, claim.b):
+            assert cell in cells
+            seeds = league.seeds_of(PRESET, cell)
+            assert len(seeds) >= league.MIN_CLAIM_SEEDS
+            assert len(seeds) * league.episodes(cell, "test") >= 100
+
+
+def test_the_league_test_episodes_are_a_range_no_earlier_split_uses():
+    league_range = {league.league_seed_base("test", s) + i for s in PRESET.seeds for i in range(MAX_EPISODES)}
+    earlier = [TEST_BASE, VALIDATION_BASE + MAX_EPISODES * max(PRESET.seeds) + MAX_EPISODES, POLICY_BASE + 10_000]
+    assert min(league_range) > max(earlier)
+    assert league.league_seed_base("validation", 3) == VALIDATION_BASE + 3 * MAX_EPISODES
+
+
+def test_each_recipe_reads_32_samples_per_update():
+    for recipe in ("tidal", "baseline_motion", "tidal_matched_orin"):
+        windows, stages = PRESET.batch_of(recipe)
+        assert windows * stages == 32, recipe
+
+
+@pytest.mark.parametrize("method,delay,pattern,flags", [
+    ("async_chunking", 4, "full,queued*7", ["--policy.n_action_steps=8", "--policy.skip_elapsed_actions=true"]),
+    ("rtc", 6, "full,queued*7", ["--policy.rtc_config.enabled=true", "--policy.rtc_config.max_guidance_weight=10"]),
+    ("tidal_rtc", 2, "macro,queued*3,micro,queued*3,micro,queued*3,micro,queued*3",
+     ["--policy.skip_elapsed_actions=true", "--policy.rtc_config.max_guidance_weight=1"]),
+])
+def test_async_cells_declare_the_delay_to_the_env_and_the_policy_alike(method, delay, pattern, flags):
+    cell = league.LeagueCell(method, "hard", "async", delay=delay)
+    argv = league.eval_argv(PRESET, Path("/run"), cell, 2, "cpu", "test", {"rtc": 10.0, "tidal_rtc": 1.0})
+    profile = f"full={20 * delay},macro={20 * delay},micro=19,queued=0"
+    assert f"--env.call_pattern={pattern}" in argv
+    assert f"--env.latency_profile={profile}" in argv and f"--policy.deployment_latency={profile}" in argv
+    assert "--env.protocol=async_delay" in argv and f"--seed={league.LEAGUE_TEST_BASE + 2000}" in argv
+    assert set(flags) <= set(argv)
+
+
+def test_a_few_cells_run_through_lerobot_eval_and_the_report_reads_what_ran(tmp_path, monkeypatch):
+    """Real lerobot-eval in the eval workers: the argv each cell ran with is the one the report stores, and the
+    env's held-step log shows the declared delay on every backbone call."""
+    monkeypatch.setattr(league, "TEST_EPISODES", 1)
+    monkeypatch.setattr(league, "OTHER_EPISODES", 1)
+    out = tmp_path / "run"
+    for recipe in ("baseline_motion", "tidal"):
+        for seed in (0, 1):
+            path = league.model_path(out, recipe, seed)
+            path.parent.mkdir(parents=True)
+            path.symlink_to(FIXTURE.resolve())
+    preset = dataclasses.replace(PRESET, seeds=(0, 1), episode_length=40, recipes=("tidal", "baseline_motion"))
+    cells = [league.LeagueCell("rtc", "hard", "async", delay=4), league.LeagueCell("tidal_skip", "hard", "async",
+                                                                                       delay=4)]
+    with pytest.raises(RuntimeError, match="tune stage"):
+        league.evaluate(preset, out, "cpu", "test", cells)
+    league.tuning_file(out).write_text(json.dumps({"rtc_weights": {"rtc": 1.0, "tidal_rtc": 1.0}}))
+    league.evaluate(preset, out, "cpu", "test", cells)
+    found = league.collect_cells(preset, out, "test")
+    for cell in cells:
+        records = found[cell.name]
+        assert [r["seed"] for r in records] == [0, 1]
+        for r in records:
+            assert r["argv"] == ["lerobot-eval", *league.eval_argv(preset, out, cell, r["seed"], "cpu", "test",
+                                                                    {"rtc": 1.0})]
+            assert r["episode_seeds"] == [league.LEAGUE_TEST_BASE + 1000 * r["seed"]]
+            (episode,) = r["held_log"]
+            assert episode["seed"] == r["episode_seeds"][0]
+            period = 8 if cell.method == "rtc" else 16  # a backbone call every s = 8 calls, TIDAL's every 16
+            assert [episode["held"][i] for i in range(0, len(episode["held"]), period)] == [4] * len(
+                range(0, len(episode["held"]), period))
+    assert league.pending(preset, out, "test", cells) == []  # a second run has nothing left to do
+
+
+def _synthetic_results(rate_of) -> dict:
+    """results.json's shape with every cell filled: seed s of a cell succeeds in round(rate_of(cell, s) * 20)
+    of its 20 episodes."""
+    def seeds(cell, split):
+        out = []
+        for s in league.seeds_of(PRESET, cell):
+            n = league.episodes(cell, split)
+            k = round(rate_of(cell, s) * n)
+            base = league.league_seed_base(split, s)
+            out.append({"seed": s, "episode_seeds": list(range(base, base + n)), "successes": [1] * k + [0] * (n - k)})
+        return out
+
+    return {"preset": "league", "preset_config": dataclasses.asdict(PRESET), "commit": "abc",
+            "machine": {"cpu": "cpu", "cores": 2, "lerobot": "0.7.1", "torch": "2", "mujoco": "4"},
+            "stage_times": [], "tuning": {"rtc_weights": {"rtc": 10.0, "tidal_rtc": 1.0}},
+            "claims": [{"text": c.text, "a": c.a.name, "b": c.b.name, "kind": c.kind, "threshold": c.threshold}
+                       for c in league.CLAIMS],
+            "validation_cells": [{"name": c.name, "seeds": seeds(c, "validation")} for c in league.tuning_cells()],
+            "cells": [{"name": c.name, "seeds": seeds(c, "test")} for c in league.test_cells()]}
+
+
+def test_verdicts_follow_the_t_interval_and_the_report_renders(tmp_path):
+    first = league.CLAIMS[0]
+
+    def rate_of(cell, seed):  # claim 0's a well above its b, by a spread that differs between seeds
+        if cell == first.a:
+            return 0.6 + 0.05 * seed
+        return 0.2 + 0.05 * (seed % 2) if cell == first.b else 0.5
+
+    results = _synthetic_results(rate_of)
+    verdicts = {v["text"]: v for v in league.claim_verdicts(results)}
+    assert verdicts[first.text]["verdict"] == "holds"
+    assert verdicts[first.text]["difference"]["interval"] == "t"
+    assert verdicts[league.CLAIMS[6].text]["verdict"] == "fails"  # equal cells: "beats" fails
+    flipped = _synthetic_results(lambda cell, seed: rate_of(first.b if cell == first.a else
+                                                            first.a if cell == first.b else cell, seed))
+    assert league.claim_verdicts(flipped)[0]["verdict"] == "fails"
+    league.render(results, tmp_path)
+    tables = (tmp_path / "tables.md").read_text()
+    assert f"| {first.text} |" in tables and "**holds**" in tables
+    assert (tmp_path / "success_vs_delay.png").stat().st_size > 10_000
