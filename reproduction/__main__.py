@@ -38,8 +38,9 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     if args.report_only:
         if args.out is None or not (args.out / "results.json").is_file():
-            parser.error("--report-only needs --out DIR holding a results.json (e.g. docs/results/quick)")
-        return report.rebuild(args.out, report.render)
+            parser.error("--report-only needs --out DIR holding a results.json (e.g. docs/results/quick; with "
+                         "--preset league, docs/results/league)")
+        return report.rebuild(args.out, league.render if args.preset == "league" else report.render)
     stages_of_preset = LEAGUE_STAGES if args.preset == "league" else STAGES
     chosen = stages_of_preset if args.stages is None else args.stages.split(",")
     unknown = set(chosen) - set(stages_of_preset)

@@ -202,15 +202,15 @@ def tuning_cells() -> list[LeagueCell]:
     return cells
 
 
-TEST_EPISODES = 20  # per training seed in a cell a claim reads (5 seeds: 100)
-OTHER_EPISODES = 10  # per training seed in the other cells
-TUNING_EPISODES = 10
+TUNING_EPISODES = 10  # per training seed in a validation cell
 
 
-def episodes(cell: LeagueCell, split: str) -> int:
+def episodes(preset: Preset, cell: LeagueCell, split: str) -> int:
+    """Per training seed: `preset.claim_episodes` in a test cell a claim reads, `preset.eval_episodes` in the
+    other test cells."""
     if split == "validation":
         return TUNING_EPISODES
-    return TEST_EPISODES if cell in claim_cells() else OTHER_EPISODES
+    return preset.claim_episodes if cell in claim_cells() else preset.eval_episodes
 
 
 def league_seed_base(split: str, training_seed: int) -> int:
@@ -270,7 +270,7 @@ def eval_argv(preset: Preset, out: Path, cell: LeagueCell, seed: int, device: st
     argv += ["--env.type=intercept", f"--env.task={cell.tier}", f"--env.image_size={preset.image_size}",
              f"--env.protocol={ENV_PROTOCOL[cell.protocol]}", "--env.latency_source=declared",
              f"--env.latency_profile={cell.latency}", f"--env.call_pattern={call_pattern(cell)}",
-             f"--eval.n_episodes={episodes(cell, split)}", f"--eval.batch_size={preset.eval_batch}",
+             f"--eval.n_episodes={episodes(preset, cell, split)}", f"--eval.batch_size={preset.eval_batch}",
              f"--seed={league_seed_base(split, seed)}", f"--output_dir={eval_dir(out, cell, seed, split)}"]
     if cell.protocol != "paused":
         argv.append(f"--env.held_log_path={held_log_file(out, cell, seed, split)}")
@@ -295,7 +295,7 @@ def pending(preset: Preset, out: Path, split: str, cells: list[LeagueCell] | Non
     from reproduction.stages import recorded_successes
 
     return [(c, s) for c in (cells_of(split) if cells is None else cells) for s in seeds_of(preset, c)
-            if len(recorded_successes(eval_dir(out, c, s, split)) or ()) != episodes(c, split)]
+            if len(recorded_successes(eval_dir(out, c, s, split)) or ()) != episodes(preset, c, split)]
 
 
 def evaluate(preset: Preset, out: Path, device: str, split: str, cells: list[LeagueCell] | None = None) -> None:

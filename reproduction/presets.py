@@ -173,7 +173,7 @@ PRESETS = {
     # aligned baseline's 32 windows x 1 stage, for 1,000 updates, with the model at 500 kept for the budget check.
     # The privileged cue's model is the rollout model (first seed), the league's upper-bound row.
     "league": Preset(tiers=("static", "easy", "hard"), episodes=200, steps=1000, batch_size=8, seeds=(0, 1, 2, 3, 4),
-                     eval_episodes=20, learned_motion="decoded", motion_input="difference_and_frame",
+                     eval_episodes=10, claim_episodes=20, learned_motion="decoded", motion_input="difference_and_frame",
                      motion_steps=6000, lifespan=(16,), image_size=32, video=False, model=QUICK_MODEL, num_workers=1,
                      side_by_side=2, eval_workers=2,
                      recipes=("tidal", "baseline_motion", "tidal_matched_orin", "tidal_privileged"),

@@ -22,7 +22,7 @@ def test_every_claim_reads_cells_of_the_test_run_with_five_seeds_and_100_episode
             assert cell in cells
             seeds = league.seeds_of(PRESET, cell)
             assert len(seeds) >= league.MIN_CLAIM_SEEDS
-            assert len(seeds) * league.episodes(cell, "test") >= 100
+            assert len(seeds) * league.episodes(PRESET, cell, "test") >= 100
 
 
 def test_the_league_test_episodes_are_a_range_no_earlier_split_uses():
@@ -54,18 +54,17 @@ def test_async_cells_declare_the_delay_to_the_env_and_the_policy_alike(method, d
     assert set(flags) <= set(argv)
 
 
-def test_a_few_cells_run_through_lerobot_eval_and_the_report_reads_what_ran(tmp_path, monkeypatch):
+def test_a_few_cells_run_through_lerobot_eval_and_the_report_reads_what_ran(tmp_path):
     """Real lerobot-eval in the eval workers: the argv each cell ran with is the one the report stores, and the
     env's held-step log shows the declared delay on every backbone call."""
-    monkeypatch.setattr(league, "TEST_EPISODES", 1)
-    monkeypatch.setattr(league, "OTHER_EPISODES", 1)
     out = tmp_path / "run"
     for recipe in ("baseline_motion", "tidal"):
         for seed in (0, 1):
             path = league.model_path(out, recipe, seed)
             path.parent.mkdir(parents=True)
             path.symlink_to(FIXTURE.resolve())
-    preset = dataclasses.replace(PRESET, seeds=(0, 1), episode_length=40, recipes=("tidal", "baseline_motion"))
+    preset = dataclasses.replace(PRESET, seeds=(0, 1), episode_length=40, recipes=("tidal", "baseline_motion"),
+                                 eval_episodes=1, claim_episodes=1)
     cells = [league.LeagueCell("rtc", "hard", "async", delay=4), league.LeagueCell("tidal_skip", "hard", "async",
                                                                                        delay=4)]
     with pytest.raises(RuntimeError, match="tune stage"):
@@ -94,7 +93,7 @@ def _synthetic_results(rate_of) -> dict:
     def seeds(cell, split):
         out = []
         for s in league.seeds_of(PRESET, cell):
-            n = league.episodes(cell, split)
+            n = league.episodes(PRESET, cell, split)
             k = round(rate_of(cell, s) * n)
             base = league.league_seed_base(split, s)
             out.append({"seed": s, "episode_seeds": list(range(base, base + n)), "successes": [1] * k + [0] * (n - k)})
