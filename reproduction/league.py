@@ -382,6 +382,8 @@ def collect_results(preset_name: str, preset: Preset, out: Path, device: str) ->
         # As launched by the train stage; "rebuilt" marks a model trained before the stage recorded its argv.
         "train_argv": {f"{r}-seed{s}": _launched_argv(out, r, s) or {"rebuilt": train_argv(preset, out, r, s, device)}
                        for r, s in train_jobs(preset)},
+        "train_loss": {f"{r}-seed{s}": report._last_loss(out / "logs" / f"train_{r}-seed{s}.log")
+                       for r, s in train_jobs(preset)},
         "claims": [{"text": c.text, "a": c.a.name, "b": c.b.name, "kind": c.kind, "threshold": c.threshold}
                    for c in CLAIMS],
         "validation_cells": run_cells("validation"),
