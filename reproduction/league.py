@@ -291,7 +291,8 @@ def tuning_file(out: Path) -> Path:
     return out / "league-tuning.json"
 
 
-def pending(preset: Preset, out: Path, split: str, cells: list[LeagueCell] | None = None) -> list[tuple[LeagueCell, int]]:
+def pending(preset: Preset, out: Path, split: str,
+            cells: list[LeagueCell] | None = None) -> list[tuple[LeagueCell, int]]:
     from reproduction.stages import recorded_successes
 
     return [(c, s) for c in (cells_of(split) if cells is None else cells) for s in seeds_of(preset, c)
@@ -490,8 +491,8 @@ def render(results: dict, dest: Path) -> None:
         for name, method in METHODS.items():
             if tier not in method.tiers or not ({"paused", "sync"} & set(method.protocols)):
                 continue
-            row = [cells.get(LeagueCell(name, tier, "paused").name), cells.get(LeagueCell(name, tier, "sync", "orin").name),
-                   cells.get(LeagueCell(name, tier, "sync", "heavy").name)]
+            row = [cells.get(LeagueCell(name, tier, "paused").name)]
+            row += [cells.get(LeagueCell(name, tier, "sync", p).name) for p in SYNC_PROFILES]
             lines.append(f"| {method.row} | " + " | ".join(_fmt_rate(c["seeds"] if c else None) for c in row) + " |")
     lines += ["", "## Async delay (success against delay d, control steps of a backbone call)", ""]
     for tier in TIERS:

@@ -178,7 +178,8 @@ def train_argv(preset: Preset, out: Path, recipe: str, seed: int, device: str) -
     return ["lerobot-train", "--policy.type=tidal", *preset.model, *spec.flags, *flags,
             f"--dataset.repo_id=local/intercept_{DATASET}", f"--dataset.root={dataset_root(out)}",
             f"--steps={preset.steps}", f"--batch_size={batch_size}", f"--num_workers={preset.num_workers}",
-            f"--save_freq={preset.save_freq or preset.steps}", f"--log_freq={max(1, preset.steps // 10)}", f"--seed={seed}",
+            f"--save_freq={preset.save_freq or preset.steps}", f"--log_freq={max(1, preset.steps // 10)}",
+            f"--seed={seed}",
             f"--policy.device={device}", "--policy.push_to_hub=false", "--trackio.enable=false",
             f"--output_dir={run_dir}"]
 
