@@ -348,8 +348,28 @@ def seed_record(out: Path, cell: LeagueCell, seed: int, split: str) -> dict | No
               "successes": successes, "argv": json.loads((directory / "argv.json").read_text())}
     log = held_log_file(out, cell, seed, split)
     if log.exists():
-        record["held_log"] = [json.loads(line) for line in log.read_text().splitlines()]
+        record["held"] = held_summary([json.loads(line) for line in log.read_text().splitlines()], record["argv"])
     return record
+
+
+def held_summary(episodes: list[dict], argv: list[str]) -> dict:
+    """The env's held-step log of one seed's episodes, checked against the latency the cell declared: per episode
+    its seed, end and calls, and whether every call held (sync) or was delayed (async) the steps its kind declares
+    (a sync episode's last call may hold less: the episode ended during it)."""
+    from gym_intercept.latency import held_pattern, parse_call_pattern, parse_latency_profile
+
+    from reproduction.eval_worker import flag
+
+    declared = held_pattern(parse_call_pattern(flag(argv, "env.call_pattern")),
+                            parse_latency_profile(flag(argv, "env.latency_profile")))
+    exact = flag(argv, "env.protocol") == "async_delay"
+
+    def matches(held: list[int]) -> bool:
+        expected = [declared[i % len(declared)] for i in range(len(held))]
+        return held == expected if exact else held[:-1] == expected[:-1] and held[-1] <= expected[-1]
+
+    return {"episodes": [{"seed": e["seed"], "end": e["end"], "calls": len(e["held"])} for e in episodes],
+            "as_declared": all(matches(e["held"]) for e in episodes)}
 
 
 def collect_cells(preset: Preset, out: Path, split: str) -> dict[str, list[dict]]:

@@ -79,11 +79,12 @@ def test_a_few_cells_run_through_lerobot_eval_and_the_report_reads_what_ran(tmp_
             assert r["argv"] == ["lerobot-eval", *league.eval_argv(preset, out, cell, r["seed"], "cpu", "test",
                                                                     {"rtc": 1.0})]
             assert r["episode_seeds"] == [league.LEAGUE_TEST_BASE + 1000 * r["seed"]]
-            (episode,) = r["held_log"]
-            assert episode["seed"] == r["episode_seeds"][0]
-            period = 8 if cell.method == "rtc" else 16  # a backbone call every s = 8 calls, TIDAL's every 16
-            assert [episode["held"][i] for i in range(0, len(episode["held"]), period)] == [4] * len(
-                range(0, len(episode["held"]), period))
+            (episode,) = r["held"]["episodes"]
+            assert episode["seed"] == r["episode_seeds"][0] and r["held"]["as_declared"]
+        (log,) = [json.loads(line) for line in league.held_log_file(out, cell, 0, "test").read_text().splitlines()]
+        period = 8 if cell.method == "rtc" else 16  # a backbone call every s = 8 calls, TIDAL's every 16
+        assert log["held"][::period] == [4] * len(log["held"][::period])
+        assert not league.held_summary([{**log, "held": [3, *log["held"][1:]]}], records[0]["argv"])["as_declared"]
     assert league.pending(preset, out, "test", cells) == []  # a second run has nothing left to do
 
 
