@@ -529,7 +529,8 @@ def render(results: dict, dest: Path) -> None:
     if times:
         lines += ["## Wall time by stage", "", "| stage | minutes |", "|---|---|"]
         lines += [f"| {t['stage']} | {t['seconds'] / 60:.1f} |" for t in times]
-        lines += [f"| total | {sum(t['seconds'] for t in times) / 60:.1f} |", ""]
+        lines += [f"| total | {sum(t['seconds'] for t in times) / 60:.1f} |", "",
+                  f"Sum of {len(times)} stage runs (a resumed stage skips what exists).", ""]
     lines += ["![success against delay](success_vs_delay.png)", ""]
     (dest / "tables.md").write_text("\n".join(lines))
     _plot(cells, dest / "success_vs_delay.png")
@@ -544,22 +545,24 @@ def _plot(cells: dict, target: Path) -> None:
     from reproduction import stats
 
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
-    for name, method in METHODS.items():
-        if "async" not in method.protocols or method.recipe == "tidal_privileged":
-            continue
+    top = 0.0
+    plotted = [n for n, m in METHODS.items() if "async" in m.protocols and m.recipe != "tidal_privileged"]
+    for i, name in enumerate(plotted):
+        method = METHODS[name]
         points = [(d, stats.t_rate(c["seeds"])) for d in DELAYS
                   if (c := cells.get(LeagueCell(name, "hard", "async", delay=d).name)) and c["seeds"]]
         if not points:
             continue
-        xs = [d for d, _ in points]
+        xs = [d + 0.12 * (i - (len(plotted) - 1) / 2) for d, _ in points]  # side by side at each delay
         means = [r["mean"] for _, r in points]
         low = [r["mean"] - r["ci95"][0] if r["ci95"] else 0 for _, r in points]
         high = [r["ci95"][1] - r["mean"] if r["ci95"] else 0 for _, r in points]
         ax.errorbar(xs, means, yerr=[low, high], marker="o", capsize=3, label=method.row)
+        top = max(top, *(m + h for m, h in zip(means, high)))
     ax.set_xlabel("delay d (control steps of a backbone call, 20 ms each)")
     ax.set_ylabel("success rate (hard)")
     ax.set_xticks(list(DELAYS))
-    ax.set_ylim(0, 1)
+    ax.set_ylim(0, min(1.0, max(0.7, top + 0.05)))
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     ax.set_title("async delay: mean over training seeds, 95 % t interval")
