@@ -1,8 +1,10 @@
 """reproduction/league.py: its cells, seeds and claims, a few cells run through the real lerobot-eval on the replay
-fixture's checkpoint and read back into results.json, and the claims' verdicts rendered from synthetic outcomes."""
+fixture's checkpoint and read back into results.json, the claims' verdicts rendered from synthetic outcomes, and the
+committed run (docs/results/league) checked against the cells it claims to have run and rebuilt byte for byte."""
 
 import dataclasses
 import json
+import shutil
 from pathlib import Path
 
 import pytest
@@ -129,3 +131,34 @@ def test_verdicts_follow_the_t_interval_and_the_report_renders(tmp_path):
     tables = (tmp_path / "tables.md").read_text()
     assert f"| {first.text} |" in tables and "**holds**" in tables
     assert (tmp_path / "success_vs_delay.png").stat().st_size > 10_000
+
+
+COMMITTED = Path(__file__).parents[1] / "docs" / "results" / "league"
+
+
+def test_the_committed_run_rebuilds_byte_for_byte_through_report_only(tmp_path):
+    import subprocess
+    import sys
+
+    shutil.copy(COMMITTED / "results.json", tmp_path / "results.json")
+    subprocess.run([sys.executable, "-m", "reproduction", "--preset", "league", "--report-only", "--out", str(tmp_path)],
+                   check=True, capture_output=True, cwd=Path(__file__).parents[1])
+    for name in ("tables.md", "success_vs_delay.png"):
+        assert (tmp_path / name).read_bytes() == (COMMITTED / name).read_bytes(), name
+
+
+def test_the_committed_run_ran_each_cell_as_the_league_defines_it():
+    """Every test cell of the committed run with all of its seeds and episodes, run with the argv the league builds
+    for it (the run's own directory written as <out>) and the latency its cell declared."""
+    results = json.loads((COMMITTED / "results.json").read_text())
+    cells = {c["name"]: c for c in results["cells"]}
+    weights = results["tuning"]["rtc_weights"]
+    assert set(cells) == {c.name for c in league.test_cells()}
+    for cell in league.test_cells():
+        records = cells[cell.name]["seeds"]
+        assert [r["seed"] for r in records] == list(league.seeds_of(PRESET, cell))
+        for r in records:
+            argv = ["lerobot-eval", *league.eval_argv(PRESET, Path("<out>"), cell, r["seed"], "cpu", "test", weights)]
+            assert r["argv"] == argv, cell.name
+            assert len(r["successes"]) == league.episodes(PRESET, cell, "test")
+            assert cell.protocol == "paused" or r["held"]["as_declared"]
