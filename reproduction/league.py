@@ -14,7 +14,7 @@ Protocols (gym_intercept's, all declared latency, replayable from seeds):
   the observation at step t is executable from step t + d (`DELAYS`, `delay_profile`).
 
 Asynchronous chunking and RTC run the baseline with an execution horizon of s = H / 2 = 8 actions a chunk
-(LeRobot's async client asks for the next chunk when half the queue is left; RTC needs d <= s <= H - d), so the
+(LeRobot 0.6's async client asked for the next chunk when half its queue was left; RTC needs d <= s <= H - d), so the
 sweep stays at d <= 8 and no two chunks of one method compute at once. TIDAL's backbone runs once per H = 16
 steps and its head (one control step, the profiles' 19 ms) every N = 4.
 
@@ -163,7 +163,7 @@ CLAIMS = (
 )
 
 
-def test_cells() -> list[LeagueCell]:
+def league_cells() -> list[LeagueCell]:
     """Every cell of the test run, claim cells first."""
     cells = []
     for name, method in METHODS.items():
@@ -284,7 +284,7 @@ def seeds_of(preset: Preset, cell: LeagueCell) -> tuple[int, ...]:
 
 
 def cells_of(split: str) -> list[LeagueCell]:
-    return tuning_cells() if split == "validation" else test_cells()
+    return tuning_cells() if split == "validation" else league_cells()
 
 
 def tuning_file(out: Path) -> Path:

@@ -18,7 +18,7 @@ PRESET = PRESETS["league"]
 
 
 def test_every_claim_reads_cells_of_the_test_run_with_five_seeds_and_100_episodes():
-    cells = league.test_cells()
+    cells = league.league_cells()
     for claim in league.CLAIMS:
         for cell in (claim.a, claim.b):
             assert cell in cells
@@ -108,7 +108,7 @@ def _synthetic_results(rate_of) -> dict:
             "claims": [{"text": c.text, "a": c.a.name, "b": c.b.name, "kind": c.kind, "threshold": c.threshold}
                        for c in league.CLAIMS],
             "validation_cells": [{"name": c.name, "seeds": seeds(c, "validation")} for c in league.tuning_cells()],
-            "cells": [{"name": c.name, "seeds": seeds(c, "test")} for c in league.test_cells()]}
+            "cells": [{"name": c.name, "seeds": seeds(c, "test")} for c in league.league_cells()]}
 
 
 def test_verdicts_follow_the_t_interval_and_the_report_renders(tmp_path):
@@ -153,8 +153,8 @@ def test_the_committed_run_ran_each_cell_as_the_league_defines_it():
     results = json.loads((COMMITTED / "results.json").read_text())
     cells = {c["name"]: c for c in results["cells"]}
     weights = results["tuning"]["rtc_weights"]
-    assert set(cells) == {c.name for c in league.test_cells()}
-    for cell in league.test_cells():
+    assert set(cells) == {c.name for c in league.league_cells()}
+    for cell in league.league_cells():
         records = cells[cell.name]["seeds"]
         assert [r["seed"] for r in records] == list(league.seeds_of(PRESET, cell))
         for r in records:
