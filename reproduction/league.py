@@ -45,7 +45,8 @@ CLAIM_DELAY = 4  # the delay the async claims read on both tiers (orin's backbon
 # The league's test episodes: training seed s runs LEAGUE_TEST_BASE + 1000 s + i, above every range an earlier
 # committed run used (reproduction.seeds: test 1000.., validation 500000.., policy episodes 2000000..).
 LEAGUE_TEST_BASE = 3_000_000
-RTC_WEIGHTS = (1.0, 10.0)  # max_guidance_weight tuned on validation: 1 reproduces the frozen prefix, 10 is LeRobot's
+# max_guidance_weight, tuned on validation: 1 (TIDAL's one-step head then reproduces the frozen prefix), LeRobot's 10
+RTC_WEIGHTS = (1.0, 10.0)
 
 
 def delay_profile(d: int) -> str:
