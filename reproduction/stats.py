@@ -4,7 +4,8 @@ Success rates and paired claims (a vs b) get 95 % intervals from a two-level boo
 within each seed), so seed-to-seed variance is part of every interval; a claim's verdict is read off its interval.
 With few training seeds the percentile bootstrap covers less than it says (about 86 % at 3 seeds, checked by
 simulation in tests/test_stats.py); `t_paired` is a Student t interval on the per-seed mean differences, whose
-coverage holds at any seed count the claims read.
+coverage holds at any seed count the claims read (`verdict(..., interval="t")`), and `t_rate` the same interval on
+a cell's per-seed success rates.
 """
 
 from __future__ import annotations
