@@ -26,8 +26,6 @@ test episodes run; their verdicts come from a Student t interval on per-seed mea
 from __future__ import annotations
 
 import json
-import os
-import platform
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -396,8 +394,7 @@ def collect_results(preset_name: str, preset: Preset, out: Path, device: str) ->
     tuning = json.loads(tuning_file(out).read_text()) if tuning_file(out).exists() else None
     return report.relative_to_run({
         "preset": preset_name, "preset_config": asdict(preset), "commit": report.commit(),
-        "machine": {"cpu": report.cpu(), "cores": os.cpu_count(), "device": device,
-                    "python": platform.python_version(), **report._versions()},
+        "machine": report.machine(device),
         "stage_times": json.loads(times.read_text()) if times.exists() else [],
         "delays": list(DELAYS), "delay_profiles": {d: delay_profile(d) for d in DELAYS},
         "tuning": tuning,

@@ -41,6 +41,12 @@ def commit() -> str:
     return head.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
 
 
+def machine(device: str) -> dict:
+    """The machine a run ran on, as results.json records it: CPU, cores, torch device, Python and package versions."""
+    return {"cpu": cpu(), "cores": os.cpu_count(), "device": device, "python": platform.python_version(),
+            **_versions()}
+
+
 def cpu() -> str:
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -74,8 +80,7 @@ def collect_results(preset_name: str, preset: Preset, out: Path, device: str, sp
         "split": split,
         "preset_config": asdict(preset),
         "commit": commit(),
-        "machine": {"cpu": cpu(), "cores": os.cpu_count(), "device": device,
-                    "python": platform.python_version(), **_versions()},
+        "machine": machine(device),
         "stage_times": json.loads(times.read_text()) if times.exists() else [],
         "declared_profiles": {p: LATENCY_PROFILES[p] for p in preset.profiles},
         "motion_pretraining": {i: pretraining_report(w) for i, w in motion_reports.items()

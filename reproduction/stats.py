@@ -114,21 +114,22 @@ def t_paired(a, b, *, scale_b: float = 1.0, level: float = 0.95) -> dict:
     per_seed = np.array([d.mean() for d in _differences(a, b, float(scale_b))])
     if per_seed.size < 2:
         raise ValueError(f"a t interval needs at least 2 training seeds, got {per_seed.size}")
-    mean, se = float(per_seed.mean()), float(per_seed.std(ddof=1) / np.sqrt(per_seed.size))
-    half = float(scipy_stats.t.ppf(0.5 + level / 2, per_seed.size - 1)) * se
-    return {"mean": mean, "ci95": [mean - half, mean + half], "per_seed": per_seed.tolist(),
+    return {"mean": float(per_seed.mean()), "ci95": _t_interval(per_seed, level), "per_seed": per_seed.tolist(),
             "seeds": int(per_seed.size), "interval": "t"}
+
+
+def _t_interval(values: np.ndarray, level: float) -> list[float]:
+    """Student t interval of the mean of `values` (at least 2), n - 1 degrees of freedom."""
+    mean, se = float(values.mean()), float(values.std(ddof=1) / np.sqrt(values.size))
+    half = float(scipy_stats.t.ppf(0.5 + level / 2, values.size - 1)) * se
+    return [mean - half, mean + half]
 
 
 def t_rate(cell, *, level: float = 0.95) -> dict:
     """Mean over training seeds of their success rates, with a Student t interval over seeds."""
     rates = np.array(seed_rates(cell))
-    if rates.size < 2:
-        return {"mean": float(rates.mean()), "ci95": None, "per_seed": rates.tolist(), "seeds": int(rates.size),
-                "episodes": int(sum(len(r["successes"]) for r in cell))}
-    half = float(scipy_stats.t.ppf(0.5 + level / 2, rates.size - 1)) * float(rates.std(ddof=1) / np.sqrt(rates.size))
-    mean = float(rates.mean())
-    return {"mean": mean, "ci95": [mean - half, mean + half], "per_seed": rates.tolist(), "seeds": int(rates.size),
+    return {"mean": float(rates.mean()), "ci95": _t_interval(rates, level) if rates.size >= 2 else None,
+            "per_seed": rates.tolist(), "seeds": int(rates.size),
             "episodes": int(sum(len(r["successes"]) for r in cell))}
 
 
