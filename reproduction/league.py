@@ -24,8 +24,8 @@ steps and its head (one control step, the profiles' 19 ms) every N = 4.
 Stages: `tune` (validation episodes: each recipe at half and all of its updates, and RTC's guidance weight),
 `eval` (test episodes, a range no earlier run used), `report`. The claims (`CLAIMS`) are fixed here before the
 test episodes run; their verdicts come from a Student t interval on per-seed mean differences. A preset with
-`budget_of` (league_plateau) repeats the budget check at more updates, on validation episodes only (the plateau check,
-at the end of this module).
+`budget_of` (league_plateau) repeats the budget check at more updates and reads the claims across its recipes again,
+on validation episodes only (the plateau check, at the end of this module).
 """
 
 from __future__ import annotations
@@ -283,10 +283,12 @@ TUNING_EPISODES = 10  # per training seed in a validation cell
 
 
 def episodes(preset: Preset, cell: LeagueCell, split: str) -> int:
-    """Per training seed: `preset.claim_episodes` in a test cell a claim reads, `preset.eval_episodes` in the
-    other test cells."""
+    """Per training seed: `preset.claim_episodes` in a test cell a claim reads (and in a validation cell a plateau
+    check's claim reads), `preset.eval_episodes` in the other test cells, TUNING_EPISODES in the other validation
+    cells."""
     if split == "validation":
-        return TUNING_EPISODES
+        claimed = {c for claim in budget_claims(preset) for c in (claim.a, claim.b)}
+        return preset.claim_episodes if cell in claimed else TUNING_EPISODES
     return preset.claim_episodes if cell in claim_cells() else preset.eval_episodes
 
 
@@ -354,7 +356,10 @@ def seeds_of(preset: Preset, cell: LeagueCell) -> tuple[int, ...]:
 
 
 def cells_of(preset: Preset, split: str) -> list[LeagueCell]:
-    return tuning_cells(preset) if split == "validation" else league_cells()
+    if split == "test":
+        return league_cells()
+    claimed = [c for claim in budget_claims(preset) for c in (claim.a, claim.b)]
+    return list(dict.fromkeys(tuning_cells(preset) + claimed))
 
 
 def tuning_file(out: Path) -> Path:
@@ -436,6 +441,8 @@ def evaluate(preset: Preset, out: Path, device: str, split: str, cells: list[Lea
         if not tuning_file(out).exists():
             raise RuntimeError(f"eval: {tuning_file(out)} is missing; run the tune stage first (validation episodes)")
         rtc_weights = json.loads(tuning_file(out).read_text())["rtc_weights"]
+    elif preset.budget_of is not None:
+        rtc_weights = compared_run(preset)["tuning"]["rtc_weights"]
     todo = pending(preset, out, split, cells)
     missing = sorted({str(model_path(out, c.spec.recipe, s, c.checkpoint)) for c, s in todo
                       if not model_path(out, c.spec.recipe, s, c.checkpoint).exists()})
@@ -607,10 +614,11 @@ def _fmt_difference(d: dict | None) -> str:
     return "–" if d is None else f"{d['mean']:+.2f} [{d['ci95'][0]:+.2f}, {d['ci95'][1]:+.2f}]"
 
 
-def claim_verdicts(results: dict) -> list[dict]:
+def claim_verdicts(results: dict, split: str = "test") -> list[dict]:
+    """Each of `results`' claims read off its cells of `split` (a plateau check's: validation)."""
     from reproduction import stats
 
-    cells = {c["name"]: c["seeds"] or None for c in results["cells"]}
+    cells = {c["name"]: c["seeds"] or None for c in results["cells" if split == "test" else "validation_cells"]}
     rows = []
     for claim in results["claims"]:
         v = stats.verdict(claim["kind"], cells.get(claim["a"]), cells.get(claim["b"]), claim["threshold"],
@@ -762,16 +770,32 @@ def _plot(cells: dict, target: Path) -> None:
 # them beside the published league run's own (the same validation episodes, so each training seed pairs episode by
 # episode). A method's recipe is at its plateau at the league's budget when the t interval of (its success at all of
 # the longer budget − at the league's) lies within ±PLATEAU_MARGIN; it is not when the interval excludes 0.
+#
+# Beside it, the league's claims that set one recipe's model against another's (`budget_claims`) are read again with
+# both recipes at the longer budget, on validation episodes (the league's claim episode count a seed, RTC at the
+# league's tuned guidance weight): a claim whose verdict stands when both recipes get twice the updates is not one the
+# budget decides. Each verdict is read as the league reads its own (MIN_CLAIM_SEEDS, a t interval).
 PLATEAU_MARGIN = 0.1  # fixed before the plateau check's episodes ran
 PLATEAU_MIN_SEEDS = 3  # a t interval's coverage holds at any seed count; with 3 it is wide (t = 4.3)
 
 
-def _same_seeds(cell: list[dict] | None, like: list[dict] | None) -> list[dict] | None:
-    """`cell`'s records of the training seeds `like` has (a recipe the longer budget trains on fewer seeds)."""
+def budget_claims(preset: Preset) -> list[Claim]:
+    """A plateau check's claims: the league's claims whose two sides are models of two recipes `preset` trains
+    (none for a preset that repeats no budget check)."""
+    if preset.budget_of is None:
+        return []
+    return [c for c in CLAIMS if c.a.spec.recipe != c.b.spec.recipe
+            and {c.a.spec.recipe, c.b.spec.recipe} <= set(preset.recipes)]
+
+
+def _on_episodes_of(cell: list[dict] | None, like: list[dict] | None) -> list[dict] | None:
+    """`cell`'s records of the training seeds `like` has, each on the episodes `like`'s record of that seed ran (the
+    longer budget runs a claim's cells on more episodes than the league's budget cells, the league's first)."""
     if cell is None or like is None:
         return cell
-    seeds = {r["seed"] for r in like}
-    return [r for r in cell if r["seed"] in seeds]
+    ran = {r["seed"]: set(r["episode_seeds"]) for r in like}
+    return [{**r, **{key: [v for e, v in zip(r["episode_seeds"], r[key]) if e in ran[r["seed"]]]
+                     for key in ("episode_seeds", "successes")}} for r in cell if r["seed"] in ran]
 
 
 def published_results(preset_name: str) -> str:
@@ -779,20 +803,30 @@ def published_results(preset_name: str) -> str:
     return f"docs/results/{preset_name}/results.json"
 
 
+def compared_run(preset: Preset) -> dict:
+    """The published run of the league preset whose budget check `preset` repeats."""
+    return json.loads((Path(__file__).resolve().parents[1] / published_results(preset.budget_of)).read_text())
+
+
 def collect_plateau(preset_name: str, preset: Preset, out: Path, device: str) -> dict:
     from reproduction import report
 
-    base = json.loads((Path(__file__).resolve().parents[1] / published_results(preset.budget_of)).read_text())
-    ours = run_cells(preset, out, "validation")
+    base = compared_run(preset)
     names = {budget_cell(m, c).name for m in BUDGET_METHODS
              for c in (half_budget(PRESETS[preset.budget_of].save_freq), "last")}
+    claims = [{"text": c.text, "a": c.a.name, "b": c.b.name, "kind": c.kind, "threshold": c.threshold}
+              for c in budget_claims(preset)]
+    texts = {c["text"] for c in claims}
     return report.relative_to_run({
         **_run_record(preset_name, preset, out, device), **_training_record(preset, out, device),
-        "margin": PLATEAU_MARGIN, "validation_cells": ours,
+        "margin": PLATEAU_MARGIN, "claims": claims, "rtc_weights": base["tuning"]["rtc_weights"],
+        "validation_cells": run_cells(preset, out, "validation"),
         "compared_with": {"results": published_results(preset.budget_of),
                           "commit": base["commit"], "preset_config": base["preset_config"],
                           "train_loss": base["train_loss"],
-                          "validation_cells": [c for c in base["validation_cells"] if c["name"] in names]},
+                          "validation_cells": [c for c in base["validation_cells"] if c["name"] in names],
+                          "claims": [{k: row[k] for k in ("text", "verdict", "difference", "rate_a", "rate_b")}
+                                     for row in claim_verdicts(base) if row["text"] in texts]},
     }, out)
 
 
@@ -811,7 +845,8 @@ def plateau_rows(results: dict) -> list[dict]:
         if name not in ours:
             continue
         longer, league_full = ours[name] or None, theirs.get(name) or None
-        v = stats.verdict("within", longer, _same_seeds(league_full, longer), results["margin"],
+        longer = _on_episodes_of(longer, league_full)
+        v = stats.verdict("within", longer, _on_episodes_of(league_full, longer), results["margin"],
                           min_seeds=PLATEAU_MIN_SEEDS, min_episodes=PLATEAU_MIN_SEEDS * TUNING_EPISODES, interval="t")
         rows.append({"method": method, "league_half": theirs.get(budget_cell(method, base_half).name),
                      "league": league_full, "half": ours[budget_cell(method, half).name], "all": longer,
@@ -840,6 +875,21 @@ def render_plateau(results: dict, dest: Path) -> None:
         lines.append(f"| {budget_label(row['method'])} | {_fmt_rate(row['league_half'])} | {_fmt_rate(row['league'])} "
                      f"| {_fmt_rate(row['half'])} | {_fmt_rate(row['all'])} | {_fmt_difference(row['difference'])} "
                      f"| **{row['verdict']}**{'; the longer budget differs' if row['excludes_zero'] else ''} |")
+    if results.get("claims"):
+        ours = {c["name"]: c["seeds"] for c in results["validation_cells"]}
+        theirs = {c["text"]: c for c in base["claims"]}
+        lines += ["", f"## The league's claims across recipes, both at {steps} updates", "",
+                  f"The league's claims whose two sides are models of two recipes this check trains, read again on "
+                  f"validation episodes with both recipes at {steps} updates (RTC at the league's guidance weight), "
+                  f"as the league reads its claims; beside, the league's own reading at {base_steps} updates on its "
+                  "test episodes.", "",
+                  f"| claim | a, {steps} | b, {steps} | a − b [t interval] | verdict at {steps} | "
+                  f"league at {base_steps} (test) |", "|---|---|---|---|---|---|"]
+        for row in claim_verdicts(results, "validation"):
+            league_row = theirs[row["text"]]
+            lines.append(f"| {row['text']} | {_fmt_rate(ours[row['a']])} | {_fmt_rate(ours[row['b']])} "
+                         f"| {_fmt_difference(row.get('difference'))} | **{row['verdict']}** "
+                         f"| {_fmt_difference(league_row['difference'])}, {league_row['verdict']} |")
     losses = [(key, base["train_loss"].get(key), loss) for key, loss in results["train_loss"].items()]
     lines += ["", "## Last logged training loss", "", f"| model | {base_steps} updates | {steps} updates |",
               "|---|---|---|"]

@@ -105,7 +105,6 @@ class Preset:
     # Recipes trained on the first training seed only; None: those whose Recipe says so (all_seeds=False).
     first_seed_recipes: tuple[str, ...] | None = None
     save_freq: int | None = None  # lerobot-train's checkpoint interval; None: the last update only
-    fewer_seeds: tuple[tuple[str, int], ...] = ()  # (recipe, n): that recipe trains on the first n training seeds
     # The league preset whose budget check this one repeats with more updates (reproduction.league's plateau check):
     # its data, φ_motion and seeds, its budget cells on validation episodes only, compared with its published run.
     budget_of: str | None = None
@@ -144,8 +143,6 @@ class Preset:
         return self.batch_size, self.stages_per_window
 
     def seeds_of(self, recipe: str) -> tuple[int, ...]:
-        if recipe in dict(self.fewer_seeds):
-            return self.seeds[:dict(self.fewer_seeds)[recipe]]
         if self.first_seed_recipes is None:
             return self.seeds if RECIPES[recipe].all_seeds else self.seeds[:1]
         return self.seeds[:1] if recipe in self.first_seed_recipes else self.seeds
@@ -196,6 +193,6 @@ PRESETS = {
 # The league's budget check at twice its updates (reproduction.league's plateau check): the two recipes every league
 # claim but training-time RTC's reads, trained for 4,000 updates on the league's data and φ_motion from its seeds, the
 # model at 2,000 kept. The baseline's update reads 32 windows, TIDAL's 8 (× 4 stages): at 4,000 updates a baseline
-# model takes ~27 min on this CPU beside another, so the baseline trains on the first three seeds.
+# model takes ~27 min on this CPU beside another.
 PRESETS["league_plateau"] = replace(PRESETS["league"], steps=4000, save_freq=2000, recipes=("tidal", "baseline_motion"),
-                                    fewer_seeds=(("baseline_motion", 3),), budget_of="league")
+                                    budget_of="league")

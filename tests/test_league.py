@@ -185,44 +185,65 @@ def test_a_run_carried_from_a_published_one_evaluates_only_what_it_lacks(tmp_pat
 
 
 def test_the_plateau_check_sets_the_longer_budget_beside_the_league_and_reads_the_margin(tmp_path):
-    """league_plateau trains the baseline and TIDAL recipes for twice the league's updates and runs only their
-    budget cells (no RTC weights, no training-time RTC); a method whose longer budget matches the league's on every
-    seed is at its plateau, one that gains 0.3 on every seed is not, and the report renders both."""
+    """league_plateau trains the baseline and TIDAL recipes for twice the league's updates and runs their budget
+    cells (no RTC weights, no training-time RTC) and the cells of the league's claims across those two recipes; a
+    method whose longer budget matches the league's on every seed is at its plateau, one that gains 0.3 on every seed
+    is not, a claim's verdict is read again at the longer budget, and the report renders all three."""
     plateau = PRESETS["league_plateau"]
     cells = league.tuning_cells(plateau)
     assert {c.method for c in cells} == {"open_loop", "async_chunking", "tidal", "tidal_skip"}
     assert {c.checkpoint for c in cells} == {"002000", "last"} and league.half_budget(PRESET.save_freq) == "001000"
     assert plateau.steps == 2 * PRESET.steps and plateau.seeds == PRESET.seeds
-
-    assert league.seeds_of(plateau, league.budget_cell("open_loop")) == (0, 1, 2)  # the baseline: three seeds
+    claims = league.budget_claims(plateau)
+    assert league.budget_claims(PRESET) == [] and claims
+    assert all({c.a.spec.recipe, c.b.spec.recipe} == {"tidal", "baseline_motion"} for c in claims)
+    assert len(claims) == 9 and not {"sync orin, hard: TIDAL beats its own weights run as replan (the schedule, "
+                                     "weights fixed)", "async d=4, hard: TIDAL + skip beats training-time RTC"} & {
+        c.text for c in claims}  # one recipe on both sides; a recipe the check does not train
+    validation = league.cells_of(plateau, "validation")
+    claimed = {c for claim in claims for c in (claim.a, claim.b)}
+    assert claimed <= set(validation) and set(cells) <= set(validation)
+    assert all(league.episodes(plateau, c, "validation") == (PRESET.claim_episodes if c in claimed
+                                                             else league.TUNING_EPISODES) for c in validation)
+    assert league.budget_cell("tidal") in claimed  # a budget cell a claim reads runs the claim's episodes
 
     def seeds(cell, rate, preset=PRESET):
         out = []
         for s in league.seeds_of(preset, cell):
-            base, n = league.league_seed_base("validation", s), league.TUNING_EPISODES
-            k = round((rate + 0.1 * (s % 3)) * n)  # seeds differ, the same way in both runs
-            out.append({"seed": s, "episode_seeds": list(range(base, base + n)), "successes": [1] * k + [0] * (n - k)})
+            base, n = league.league_seed_base("validation", s), league.episodes(preset, cell, "validation")
+            k = round((rate + 0.1 * (s % 3)) * 10)  # seeds differ, the same way in both runs; every 10 episodes alike
+            out.append({"seed": s, "episode_seeds": list(range(base, base + n)),
+                        "successes": ([1] * k + [0] * (10 - k)) * (n // 10)})
         return out
 
     gain = {"tidal": 0.3}  # TIDAL gains 0.3 on every seed at the longer budget; every other method nothing
     league_run = _synthetic_results(lambda cell, seed: 0.3)
     league_run["validation_cells"] = [{"name": c.name, "seeds": seeds(c, 0.3)} for c in league.tuning_cells()]
+    texts = {c.text for c in claims}
     results = {"preset": "league_plateau", "preset_config": dataclasses.asdict(plateau), "commit": "def",
                "machine": league_run["machine"], "stage_times": [], "margin": league.PLATEAU_MARGIN,
+               "claims": [c for c in league_run["claims"] if c["text"] in texts],
                "train_loss": {"tidal-seed0": 0.5}, "validation_cells": [
-                   {"name": c.name, "seeds": seeds(c, 0.3 + gain.get(c.method, 0.0), plateau)} for c in cells],
+                   {"name": c.name, "seeds": seeds(c, 0.3 + gain.get(c.method, 0.0), plateau)} for c in validation],
                "compared_with": {"results": "docs/results/league/results.json", "commit": "abc",
                                  "preset_config": league_run["preset_config"], "train_loss": {"tidal-seed0": 0.6},
-                                 "validation_cells": league_run["validation_cells"]}}
+                                 "validation_cells": league_run["validation_cells"],
+                                 "claims": [r for r in league.claim_verdicts(league_run) if r["text"] in texts]}}
     rows = {r["method"]: r for r in league.plateau_rows(results)}
     assert rows["open_loop"]["verdict"] == "holds" and not rows["open_loop"]["excludes_zero"]
-    assert rows["open_loop"]["difference"]["seeds"] == 3  # read on the seeds both budgets trained
     assert rows["tidal"]["verdict"] == "fails" and rows["tidal"]["excludes_zero"]
     assert rows["tidal"]["difference"]["mean"] == pytest.approx(0.3)
+    assert rows["tidal"]["difference"]["seeds"] == 5 and len(rows["tidal"]["all"][0]["successes"]) == 10  # paired
+    verdicts = {v["text"]: v["verdict"] for v in league.claim_verdicts(results, "validation")}
+    paused = "paused, hard: TIDAL within 0.1 of replan"  # TIDAL's cells gain 0.3, TIDAL + skip's nothing
+    assert verdicts[paused] == "fails" and verdicts["sync orin, hard: TIDAL beats replan"] == "holds"
+    assert verdicts[league.CLAIMS[0].text] == "fails"
     league.render(results, tmp_path)
     tables = (tmp_path / "tables.md").read_text()
     assert "| TIDAL, paused |" in tables and "**fails**; the longer budget differs" in tables
     assert "| tidal-seed0 | 0.600 | 0.500 |" in tables
+    assert f"| {paused} | 0.68 [0.58, 0.78] (5×20) | 0.38" in tables
+    assert "| **fails** | +0.00 [+0.00, +0.00], holds |" in tables
 
 
 def _async(method, delay=4, retrained=False):
@@ -256,12 +277,15 @@ def test_the_committed_plateau_check_ran_its_cells_on_the_league_s_validation_ep
     plateau = PRESETS["league_plateau"]
     results = json.loads((PLATEAU_COMMITTED / "results.json").read_text())
     cells = {c["name"]: c["seeds"] for c in results["validation_cells"]}
-    assert set(cells) == {c.name for c in league.tuning_cells(plateau)}
-    for cell in league.tuning_cells(plateau):
+    assert set(cells) == {c.name for c in league.cells_of(plateau, "validation")}
+    assert results["rtc_weights"] == json.loads((COMMITTED / "results.json").read_text())["tuning"]["rtc_weights"]
+    for cell in league.cells_of(plateau, "validation"):
         assert [r["seed"] for r in cells[cell.name]] == list(league.seeds_of(plateau, cell))
         for r in cells[cell.name]:
-            argv = ["lerobot-eval", *league.eval_argv(plateau, Path("<out>"), cell, r["seed"], "cpu", "validation")]
-            assert r["argv"] == argv and len(r["successes"]) == league.TUNING_EPISODES, cell.name
+            argv = ["lerobot-eval", *league.eval_argv(plateau, Path("<out>"), cell, r["seed"], "cpu", "validation",
+                                                      results["rtc_weights"])]
+            assert r["argv"] == argv, cell.name
+            assert len(r["successes"]) == league.episodes(plateau, cell, "validation"), cell.name
     published = {c["name"]: c for c in json.loads((COMMITTED / "results.json").read_text())["validation_cells"]}
     for c in results["compared_with"]["validation_cells"]:
         assert published[c["name"]]["seeds"] == c["seeds"], c["name"]
