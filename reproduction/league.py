@@ -664,8 +664,8 @@ def render_league(results: dict, dest: Path) -> None:
         lines.append(f"| {row['text']} | {_fmt_rate(cells[row['a']]['seeds'])} | {_fmt_rate(cells[row['b']]['seeds'])} "
                      f"| {_fmt_difference(row.get('difference'))} | **{row['verdict']}** |")
     lines += ["", "## Budget check (validation episodes, hard)", "",
-              "Each recipe's model after half and after all of its updates; a difference near 0 says the recipe "
-              "is at its plateau for this budget.", "",
+              "Each recipe's model after half of its updates (the middle of its learning-rate schedule, not a model "
+              "trained for half the budget) and after all of them.", "",
               f"| method | {preset['save_freq']} updates | {preset['steps']} updates | "
               f"{preset['steps']} − {preset['save_freq']} |",
               "|---|---|---|---|"]
@@ -701,12 +701,8 @@ def render_league(results: dict, dest: Path) -> None:
                     _fmt_rate((cells.get(LeagueCell(name, tier, "async", delay=d).name) or {}).get("seeds"))
                     for d in delays) + " |")
         lines.append("")
-    times = results.get("stage_times") or []
-    if times:
-        lines += ["## Wall time by stage", "", "| stage | minutes |", "|---|---|"]
-        lines += [f"| {t['stage']} | {t['seconds'] / 60:.1f} |" for t in times]
-        lines += [f"| total | {sum(t['seconds'] for t in times) / 60:.1f} |", "",
-                  f"Sum of {len(times)} stage runs (a resumed stage skips what exists).", ""]
+    if results.get("stage_times"):
+        lines += [*_stage_time_lines(results["stage_times"]), ""]
     carried = results.get("carried")
     if carried:
         minutes = sum(t["seconds"] for t in carried["stage_times"]) / 60
@@ -894,11 +890,16 @@ def render_plateau(results: dict, dest: Path) -> None:
     lines += ["", "## Last logged training loss", "", f"| model | {base_steps} updates | {steps} updates |",
               "|---|---|---|"]
     lines += [f"| {key} | {_fmt_loss(a)} | {_fmt_loss(b)} |" for key, a, b in losses]
-    times = results.get("stage_times") or []
-    if times:
-        lines += ["", "## Wall time by stage", "", "| stage | minutes |", "|---|---|"]
-        lines += [f"| {t['stage']} | {t['seconds'] / 60:.1f} |" for t in times]
+    if results.get("stage_times"):
+        lines += ["", *_stage_time_lines(results["stage_times"])]
     (dest / "tables.md").write_text("\n".join(lines) + "\n")
+
+
+def _stage_time_lines(times: list[dict]) -> list[str]:
+    return ["## Wall time by stage", "", "| stage | minutes |", "|---|---|",
+            *(f"| {t['stage']} | {t['seconds'] / 60:.1f} |" for t in times),
+            f"| total | {sum(t['seconds'] for t in times) / 60:.1f} |", "",
+            f"Sum of {len(times)} stage runs (a resumed stage skips what exists)."]
 
 
 def _fmt_loss(loss: float | None) -> str:

@@ -61,6 +61,29 @@ def test_the_clean_prefix_enters_the_head_clean_at_flow_time_one_and_leaves_the_
     torch.testing.assert_close(seen["x"][clean], first)
 
 
+def test_the_head_conditions_each_action_on_its_own_flow_time():
+    """A clean prefix at flow time 1 reaches the head token by token: per-action times all equal to the chunk's give
+    the chunk's output, and raising the prefix's to 1 changes the prefix's outputs most."""
+    from lerobot_policy_tidal.modeling_tidal import FlowActionHead
+
+    torch.manual_seed(0)
+    config = TidalConfig(device="cpu")
+    head = FlowActionHead(config, action_dim=2, state_dim=3).eval()
+    with torch.no_grad():
+        for parameter in head.parameters():  # the zero-initialised output layers would hide every condition
+            parameter.normal_(0, 0.2)
+    chunk, width = config.chunk_size, config.dim_model
+    x, state, intent = torch.randn(2, chunk, 2), torch.randn(2, 3), torch.randn(2, 4, width)
+    tau = torch.full((2,), 0.3)
+    per_action = tau[:, None].expand(2, chunk).clone()
+    with torch.no_grad():
+        reference = head(x, tau, state, intent)
+        torch.testing.assert_close(head(x, per_action, state, intent), reference, rtol=1e-3, atol=1e-3)
+        per_action[:, :4] = 1.0
+        change = (head(x, per_action, state, intent) - reference).abs().mean(dim=(0, 2))
+    assert change[:4].min() > 0.1 * reference.abs().mean() and change[:4].min() > change[4:].max(), change
+
+
 def test_a_model_trained_with_clean_prefixes_continues_the_mode_its_prefix_starts():
     """One observation, two demonstrated chunks (a curve and its mirror). Without a prefix the one-step flow map
     cannot tell them apart and lands between them; trained with clean prefixes (d ~ U{0..4}) and given the first
