@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 from gym_intercept.latency import held_steps_for, parse_latency_profile
@@ -533,13 +533,17 @@ def collect_results(preset_name: str, preset: Preset, out: Path, device: str) ->
         "delays": list(DELAYS), "delay_profiles": {d: delay_profile(d) for d in DELAYS},
         "tuning": tuning,
         **_training_record(preset, out, device),
-        "claims": [{"text": c.text, "a": c.a.name, "b": c.b.name, "kind": c.kind, "threshold": c.threshold}
-                   for c in CLAIMS],
+        "claims": claim_records(CLAIMS),
         "validation_cells": run_cells(preset, out, "validation"),
         "cells": run_cells(preset, out, "test"),
     }, out)
     results["carried"] = carried_summary(out, results)
     return results
+
+
+def claim_records(claims) -> list[dict]:
+    """Claims as results.json records them (cells by name)."""
+    return [{"text": c.text, "a": c.a.name, "b": c.b.name, "kind": c.kind, "threshold": c.threshold} for c in claims]
 
 
 def run_cells(preset: Preset, out: Path, split: str) -> list[dict]:
@@ -777,11 +781,12 @@ PLATEAU_MIN_SEEDS = 3  # a t interval's coverage holds at any seed count; with 3
 
 def budget_claims(preset: Preset) -> list[Claim]:
     """A plateau check's claims: the league's claims whose two sides are models of two recipes `preset` trains
-    (none for a preset that repeats no budget check)."""
+    (none for a preset that repeats no budget check), on its own models (no cell `retrained`: every model of the
+    check is trained in it)."""
     if preset.budget_of is None:
         return []
-    return [c for c in CLAIMS if c.a.spec.recipe != c.b.spec.recipe
-            and {c.a.spec.recipe, c.b.spec.recipe} <= set(preset.recipes)]
+    return [replace(c, a=replace(c.a, retrained=False), b=replace(c.b, retrained=False)) for c in CLAIMS
+            if c.a.spec.recipe != c.b.spec.recipe and {c.a.spec.recipe, c.b.spec.recipe} <= set(preset.recipes)]
 
 
 def _on_episodes_of(cell: list[dict] | None, like: list[dict] | None) -> list[dict] | None:
@@ -810,8 +815,7 @@ def collect_plateau(preset_name: str, preset: Preset, out: Path, device: str) ->
     base = compared_run(preset)
     names = {budget_cell(m, c).name for m in BUDGET_METHODS
              for c in (half_budget(PRESETS[preset.budget_of].save_freq), "last")}
-    claims = [{"text": c.text, "a": c.a.name, "b": c.b.name, "kind": c.kind, "threshold": c.threshold}
-              for c in budget_claims(preset)]
+    claims = claim_records(budget_claims(preset))
     texts = {c["text"] for c in claims}
     return report.relative_to_run({
         **_run_record(preset_name, preset, out, device), **_training_record(preset, out, device),
