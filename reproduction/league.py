@@ -287,8 +287,7 @@ def episodes(preset: Preset, cell: LeagueCell, split: str) -> int:
     check's claim reads), `preset.eval_episodes` in the other test cells, TUNING_EPISODES in the other validation
     cells."""
     if split == "validation":
-        claimed = {c for claim in budget_claims(preset) for c in (claim.a, claim.b)}
-        return preset.claim_episodes if cell in claimed else TUNING_EPISODES
+        return preset.claim_episodes if cell in budget_claim_cells(preset) else TUNING_EPISODES
     return preset.claim_episodes if cell in claim_cells() else preset.eval_episodes
 
 
@@ -358,8 +357,7 @@ def seeds_of(preset: Preset, cell: LeagueCell) -> tuple[int, ...]:
 def cells_of(preset: Preset, split: str) -> list[LeagueCell]:
     if split == "test":
         return league_cells()
-    claimed = [c for claim in budget_claims(preset) for c in (claim.a, claim.b)]
-    return list(dict.fromkeys(tuning_cells(preset) + claimed))
+    return list(dict.fromkeys(tuning_cells(preset) + budget_claim_cells(preset)))
 
 
 def tuning_file(out: Path) -> Path:
@@ -786,6 +784,11 @@ def budget_claims(preset: Preset) -> list[Claim]:
         return []
     return [c for c in CLAIMS if c.a.spec.recipe != c.b.spec.recipe
             and {c.a.spec.recipe, c.b.spec.recipe} <= set(preset.recipes)]
+
+
+def budget_claim_cells(preset: Preset) -> list[LeagueCell]:
+    """The cells `budget_claims(preset)` read, each once, in claim order."""
+    return list(dict.fromkeys(c for claim in budget_claims(preset) for c in (claim.a, claim.b)))
 
 
 def _on_episodes_of(cell: list[dict] | None, like: list[dict] | None) -> list[dict] | None:

@@ -199,8 +199,8 @@ def test_the_plateau_check_sets_the_longer_budget_beside_the_league_and_reads_th
     assert len(claims) == 9 and "async d=4, hard: TIDAL + skip beats training-time RTC" not in {
         c.text for c in claims}  # a recipe the check does not train
     validation = league.cells_of(plateau, "validation")
-    claimed = {c for claim in claims for c in (claim.a, claim.b)}
-    assert claimed <= set(validation) and set(cells) <= set(validation)
+    claimed = set(league.budget_claim_cells(plateau))
+    assert claimed == {c for claim in claims for c in (claim.a, claim.b)} and claimed <= set(validation) and set(cells) <= set(validation)
     assert all(league.episodes(plateau, c, "validation") == (PRESET.claim_episodes if c in claimed
                                                              else league.TUNING_EPISODES) for c in validation)
     assert league.budget_cell("tidal") in claimed  # a budget cell a claim reads runs the claim's episodes
