@@ -14,10 +14,9 @@ from reproduction.processes import OFFLINE_ENV
 from reproduction.presets import PRESETS
 
 STAGES = ("collect", "rollout", "motion", "train", "eval", "latency", "report")
-# The league's (reproduction.league): the same first four, then validation tuning, the test episodes, the report;
-# a preset that repeats a league's budget check (Preset.budget_of) runs no test episodes.
+# The league's and its budget check's (reproduction.league): the same first four, then validation episodes (the
+# budget check, RTC's weight), the test episodes, the report.
 LEAGUE_STAGES = ("collect", "rollout", "motion", "train", "tune", "eval", "report")
-PLATEAU_STAGES = ("collect", "rollout", "motion", "train", "tune", "report")
 DATA_STAGES = ("collect", "rollout", "motion")  # under budget_of, run with that preset: its data and φ_motion
 
 
@@ -49,7 +48,7 @@ def main(argv: list[str] | None = None) -> None:
             parser.error("--report-only needs --out DIR holding a results.json (e.g. docs/results/quick; with "
                          "--preset league, docs/results/league)")
         return report.rebuild(args.out, league.render if is_league else report.render)
-    stages_of_preset = PLATEAU_STAGES if preset.budget_of else LEAGUE_STAGES if is_league else STAGES
+    stages_of_preset = LEAGUE_STAGES if is_league else STAGES
     chosen = stages_of_preset if args.stages is None else args.stages.split(",")
     unknown = set(chosen) - set(stages_of_preset)
     if unknown:

@@ -25,7 +25,7 @@ Stages: `tune` (validation episodes: each recipe at half and all of its updates,
 `eval` (test episodes, a range no earlier run used), `report`. The claims (`CLAIMS`) are fixed here before the
 test episodes run; their verdicts come from a Student t interval on per-seed mean differences. A preset with
 `budget_of` (league_plateau) repeats the budget check at more updates and reads the claims across its recipes again,
-on validation episodes only (the plateau check, at the end of this module).
+on validation episodes, then on test episodes of its own (the plateau check, at the end of this module).
 """
 
 from __future__ import annotations
@@ -53,6 +53,7 @@ CLAIM_DELAY = 4  # the delay the async claims read on both tiers (orin's backbon
 # committed run used (reproduction.seeds: test 1000.., validation 500000.., policy episodes 2000000..; the league
 # at 1,000 updates: 3000000..).
 LEAGUE_TEST_BASE = 4_000_000
+PLATEAU_TEST_BASE = 5_000_000  # a plateau check's test episodes: above the league's
 # max_guidance_weight, tuned on validation: 1 (TIDAL's one-step head then reproduces the frozen prefix), LeRobot's 10
 RTC_WEIGHTS = (1.0, 10.0)
 LEAGUE = PRESETS["league"]
@@ -291,10 +292,10 @@ def episodes(preset: Preset, cell: LeagueCell, split: str) -> int:
     return preset.claim_episodes if cell in claim_cells() else preset.eval_episodes
 
 
-def league_seed_base(split: str, training_seed: int) -> int:
+def league_seed_base(split: str, training_seed: int, preset: Preset = LEAGUE) -> int:
     if split == "validation":
         return validation_seed_base(training_seed)
-    return LEAGUE_TEST_BASE + MAX_EPISODES * training_seed
+    return (PLATEAU_TEST_BASE if preset.budget_of else LEAGUE_TEST_BASE) + MAX_EPISODES * training_seed
 
 
 # ------------------------------------------------------------------------------------------------ running
@@ -342,7 +343,7 @@ def eval_argv(preset: Preset, out: Path, cell: LeagueCell, seed: int, device: st
              f"--env.protocol={ENV_PROTOCOL[cell.protocol]}", "--env.latency_source=declared",
              f"--env.latency_profile={cell.latency}", f"--env.call_pattern={call_pattern(cell)}",
              f"--eval.n_episodes={episodes(preset, cell, split)}", f"--eval.batch_size={preset.eval_batch}",
-             f"--seed={league_seed_base(split, seed)}", f"--output_dir={eval_dir(out, cell, seed, split)}"]
+             f"--seed={league_seed_base(split, seed, preset)}", f"--output_dir={eval_dir(out, cell, seed, split)}"]
     if cell.protocol != "paused":
         argv.append(f"--env.held_log_path={held_log_file(out, cell, seed, split)}")
     if preset.episode_length is not None:
@@ -356,7 +357,7 @@ def seeds_of(preset: Preset, cell: LeagueCell) -> tuple[int, ...]:
 
 def cells_of(preset: Preset, split: str) -> list[LeagueCell]:
     if split == "test":
-        return league_cells()
+        return budget_claim_cells(preset) if preset.budget_of is not None else league_cells()
     return list(dict.fromkeys(tuning_cells(preset) + budget_claim_cells(preset)))
 
 
@@ -435,12 +436,17 @@ def evaluate(preset: Preset, out: Path, device: str, split: str, cells: list[Lea
     from reproduction.stages import run_eval_workers
 
     rtc_weights = None
-    if split == "test":
+    if preset.budget_of is not None:
+        checked = pending(preset, out, "validation")
+        if split == "test" and checked:
+            raise RuntimeError(f"eval: the budget check has {len(checked)} validation cell-seeds left "
+                               f"({checked[0][0].name}, seed {checked[0][1]}, ...); run the tune stage first: "
+                               "the check precedes the test episodes")
+        rtc_weights = compared_run(preset)["tuning"]["rtc_weights"]
+    elif split == "test":
         if not tuning_file(out).exists():
             raise RuntimeError(f"eval: {tuning_file(out)} is missing; run the tune stage first (validation episodes)")
         rtc_weights = json.loads(tuning_file(out).read_text())["rtc_weights"]
-    elif preset.budget_of is not None:
-        rtc_weights = compared_run(preset)["tuning"]["rtc_weights"]
     todo = pending(preset, out, split, cells)
     missing = sorted({str(model_path(out, c.spec.recipe, s, c.checkpoint)) for c, s in todo
                       if not model_path(out, c.spec.recipe, s, c.checkpoint).exists()})
@@ -470,7 +476,7 @@ def tune(preset: Preset, out: Path, device: str) -> None:
 # ------------------------------------------------------------------------------------------------ results
 
 
-def seed_record(out: Path, cell: LeagueCell, seed: int, split: str) -> dict | None:
+def seed_record(preset: Preset, out: Path, cell: LeagueCell, seed: int, split: str) -> dict | None:
     """One training seed's episodes of `cell`, with the argv the eval worker ran (written by that process)."""
     from reproduction.stages import recorded_successes
 
@@ -478,7 +484,7 @@ def seed_record(out: Path, cell: LeagueCell, seed: int, split: str) -> dict | No
     successes = recorded_successes(directory)
     if successes is None:
         return None
-    record = {"seed": seed, "episode_seeds": episode_seeds(league_seed_base(split, seed), len(successes)),
+    record = {"seed": seed, "episode_seeds": episode_seeds(league_seed_base(split, seed, preset), len(successes)),
               "successes": successes, "argv": json.loads((directory / "argv.json").read_text())}
     log = held_log_file(out, cell, seed, split)
     if log.exists():
@@ -510,7 +516,7 @@ def collect_cells(preset: Preset, out: Path, split: str) -> dict[str, list[dict]
     """Each cell's seed records: this run's, else the carried run's (`carry`)."""
     carried = carried_records(out, split)
     return {c.name: [r for s in seeds_of(preset, c)
-                     if (r := seed_record(out, c, s, split) or carried.get((c.name, s))) is not None]
+                     if (r := seed_record(preset, out, c, s, split) or carried.get((c.name, s))) is not None]
             for c in cells_of(preset, split)}
 
 
@@ -822,7 +828,7 @@ def collect_plateau(preset_name: str, preset: Preset, out: Path, device: str) ->
     return report.relative_to_run({
         **_run_record(preset_name, preset, out, device), **_training_record(preset, out, device),
         "margin": PLATEAU_MARGIN, "claims": claims, "rtc_weights": base["tuning"]["rtc_weights"],
-        "validation_cells": run_cells(preset, out, "validation"),
+        "validation_cells": run_cells(preset, out, "validation"), "cells": run_cells(preset, out, "test"),
         "compared_with": {"results": published_results(preset.budget_of),
                           "commit": base["commit"], "preset_config": base["preset_config"],
                           "train_loss": base["train_loss"],
@@ -880,17 +886,21 @@ def render_plateau(results: dict, dest: Path) -> None:
     if results.get("claims"):
         ours = {c["name"]: c["seeds"] for c in results["validation_cells"]}
         theirs = {c["text"]: c for c in base["claims"]}
+        tested = {c["name"]: c["seeds"] for c in results.get("cells", [])}
+        validated = {row["text"]: row for row in claim_verdicts(results, "validation")}
         lines += ["", f"## The league's claims across recipes, both at {steps} updates", "",
-                  f"The league's claims whose two sides are models of two recipes this check trains, read again on "
-                  f"validation episodes with both recipes at {steps} updates (RTC at the league's guidance weight), "
-                  f"as the league reads its claims; beside, the league's own reading at {base_steps} updates on its "
-                  "test episodes.", "",
-                  f"| claim | a, {steps} | b, {steps} | a − b [t interval] | verdict at {steps} | "
-                  f"league at {base_steps} (test) |", "|---|---|---|---|---|---|"]
-        for row in claim_verdicts(results, "validation"):
-            league_row = theirs[row["text"]]
-            lines.append(f"| {row['text']} | {_fmt_rate(ours[row['a']])} | {_fmt_rate(ours[row['b']])} "
+                  f"The league's claims whose two sides are models of two recipes this check trains, read again with "
+                  f"both recipes at {steps} updates (RTC at the league's guidance weight), as the league reads its "
+                  f"claims: on this check's test episodes (seeds from {PLATEAU_TEST_BASE:,}, run after every "
+                  f"validation cell above) and on validation episodes; beside, the league's own reading at "
+                  f"{base_steps} updates on its test episodes.", "",
+                  f"| claim | a, {steps} (test) | b, {steps} (test) | a − b [t interval] (test) | verdict at {steps} "
+                  f"(test) | at {steps} (validation) | league at {base_steps} (test) |", "|---|---|---|---|---|---|---|"]
+        for row in claim_verdicts({**results, "cells": results.get("cells", [])}):
+            league_row, val = theirs[row["text"]], validated[row["text"]]
+            lines.append(f"| {row['text']} | {_fmt_rate(tested.get(row['a']))} | {_fmt_rate(tested.get(row['b']))} "
                          f"| {_fmt_difference(row.get('difference'))} | **{row['verdict']}** "
+                         f"| {_fmt_difference(val.get('difference'))}, {val['verdict']} "
                          f"| {_fmt_difference(league_row['difference'])}, {league_row['verdict']} |")
     losses = [(key, base["train_loss"].get(key), loss) for key, loss in results["train_loss"].items()]
     lines += ["", "## Last logged training loss", "", f"| model | {base_steps} updates | {steps} updates |",

@@ -34,6 +34,9 @@ def test_the_league_test_episodes_are_a_range_no_earlier_split_uses():
                first_league]
     assert min(league_range) > max(earlier)
     assert league.league_seed_base("validation", 3) == VALIDATION_BASE + 3 * MAX_EPISODES
+    plateau = PRESETS["league_plateau"]  # its claims' test episodes: above the league's
+    assert min(league.league_seed_base("test", s, plateau) for s in plateau.seeds) > max(league_range)
+    assert league.league_seed_base("validation", 3, plateau) == VALIDATION_BASE + 3 * MAX_EPISODES
 
 
 def test_each_recipe_reads_32_samples_per_update():
@@ -205,15 +208,17 @@ def test_the_plateau_check_sets_the_longer_budget_beside_the_league_and_reads_th
                                                              else league.TUNING_EPISODES) for c in validation)
     assert league.budget_cell("tidal") in claimed  # a budget cell a claim reads runs the claim's episodes
 
-    def seeds(cell, rate, preset=PRESET):
+    def seeds(cell, rate, preset=PRESET, split="validation"):
         out = []
         for s in league.seeds_of(preset, cell):
-            base, n = league.league_seed_base("validation", s), league.episodes(preset, cell, "validation")
+            base, n = league.league_seed_base(split, s, preset), league.episodes(preset, cell, split)
             k = round((rate + 0.1 * (s % 3)) * 10)  # seeds differ, the same way in both runs; every 10 episodes alike
             out.append({"seed": s, "episode_seeds": list(range(base, base + n)),
                         "successes": ([1] * k + [0] * (10 - k)) * (n // 10)})
         return out
 
+    assert league.cells_of(plateau, "test") == league.budget_claim_cells(plateau)
+    assert all(league.episodes(plateau, c, "test") == PRESET.claim_episodes for c in claimed)
     gain = {"tidal": 0.3}  # TIDAL gains 0.3 on every seed at the longer budget; every other method nothing
     league_run = _synthetic_results(lambda cell, seed: 0.3)
     league_run["validation_cells"] = [{"name": c.name, "seeds": seeds(c, 0.3)} for c in league.tuning_cells()]
@@ -223,6 +228,8 @@ def test_the_plateau_check_sets_the_longer_budget_beside_the_league_and_reads_th
                "claims": league.claim_records(claims),
                "train_loss": {"tidal-seed0": 0.5}, "validation_cells": [
                    {"name": c.name, "seeds": seeds(c, 0.3 + gain.get(c.method, 0.0), plateau)} for c in validation],
+               # on the test episodes TIDAL is level with the league's 0.3, so the paused claim turns
+               "cells": [{"name": c.name, "seeds": seeds(c, 0.3, plateau, "test")} for c in claimed],
                "compared_with": {"results": "docs/results/league/results.json", "commit": "abc",
                                  "preset_config": league_run["preset_config"], "train_loss": {"tidal-seed0": 0.6},
                                  "validation_cells": league_run["validation_cells"],
@@ -240,8 +247,9 @@ def test_the_plateau_check_sets_the_longer_budget_beside_the_league_and_reads_th
     tables = (tmp_path / "tables.md").read_text()
     assert "| TIDAL, paused |" in tables and "**fails**; the longer budget differs" in tables
     assert "| tidal-seed0 | 0.600 | 0.500 |" in tables
-    assert f"| {paused} | 0.68 [0.58, 0.78] (5×20) | 0.38" in tables
-    assert "| **fails** | +0.00 [+0.00, +0.00], holds |" in tables
+    assert league.claim_verdicts(results)[0]["rate_a"] == pytest.approx(0.38)  # the test cells' own episodes
+    assert (f"| {paused} | 0.38 [0.28, 0.48] (5×20) | 0.38 [0.28, 0.48] (5×20) | +0.00 [+0.00, +0.00] | **holds** "
+            "| +0.30 [+0.30, +0.30], fails | +0.00 [+0.00, +0.00], holds |") in tables
 
 
 def _async(method, delay=4, retrained=False):
