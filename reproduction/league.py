@@ -433,7 +433,7 @@ def carried_summary(out: Path, results: dict) -> dict | None:
 def evaluate(preset: Preset, out: Path, device: str, split: str, cells: list[LeagueCell] | None = None) -> None:
     """The split's cells (or `cells`) through lerobot-eval in `eval_workers` long-lived processes
     (reproduction.eval_worker); the test split needs the tuned RTC weights."""
-    from reproduction.stages import run_eval_workers
+    from reproduction.stages import finished, run_eval_workers
 
     rtc_weights = None
     if preset.budget_of is not None:
@@ -449,7 +449,8 @@ def evaluate(preset: Preset, out: Path, device: str, split: str, cells: list[Lea
         rtc_weights = json.loads(tuning_file(out).read_text())["rtc_weights"]
     todo = pending(preset, out, split, cells)
     missing = sorted({str(model_path(out, c.spec.recipe, s, c.checkpoint)) for c, s in todo
-                      if not model_path(out, c.spec.recipe, s, c.checkpoint).exists()})
+                      if not (finished(preset, out, c.spec.recipe, s) if c.checkpoint == "last"
+                              else model_path(out, c.spec.recipe, s, c.checkpoint).exists())})
     if missing:
         raise RuntimeError(f"eval: models not trained yet: {missing}; run the train stage first")
     if todo:

@@ -158,6 +158,17 @@ def checkpoint(out: Path, recipe: str, seed: int) -> Path:
     return out / "train" / f"{recipe}-seed{seed}" / "checkpoints" / "last" / "pretrained_model"
 
 
+def finished(preset: Preset, out: Path, recipe: str, seed: int) -> bool:
+    """Whether the model of (recipe, seed) has all of `preset.steps` updates. lerobot-train points checkpoints/last
+    at each checkpoint it saves, so with a save_freq below the steps a run stopped midway leaves `last` at an earlier
+    step; a `last` that is a directory, not lerobot's link (a derived checkpoint, `derive`), is complete or absent."""
+    from lerobot.common.train_utils import get_step_identifier
+
+    ckpt = checkpoint(out, recipe, seed)
+    return ckpt.exists() and (not ckpt.parent.is_symlink()
+                              or ckpt.parent.resolve().name == get_step_identifier(preset.steps, preset.steps))
+
+
 def train_argv(preset: Preset, out: Path, recipe: str, seed: int, device: str) -> list[str]:
     spec = RECIPES[recipe]
     flags = []
@@ -206,15 +217,15 @@ def trained(job: tuple[str, int]) -> tuple[str, int]:
 
 
 def train(preset: Preset, out: Path, device: str, jobs: list[tuple[str, int]] | None = None) -> None:
-    """Trains `jobs` ((recipe, seed) pairs; default: all the preset's) that have no checkpoint yet, then derives
-    the checkpoints of those trained as another recipe."""
+    """Trains `jobs` ((recipe, seed) pairs; default: all the preset's) that have not `finished`, each from the first
+    update (a run stopped midway starts again), then derives the checkpoints of those trained as another recipe."""
     jobs = recipe_jobs(preset) if jobs is None else jobs
     commands = []
     for recipe, seed in dict.fromkeys(map(trained, jobs)):
-        ckpt = checkpoint(out, recipe, seed)
-        if ckpt.exists():
+        if finished(preset, out, recipe, seed):
             continue
-        shutil.rmtree(ckpt.parents[2], ignore_errors=True)  # an interrupted run restarts: lerobot refuses a used dir
+        # lerobot-train refuses a used output directory
+        shutil.rmtree(checkpoint(out, recipe, seed).parents[2], ignore_errors=True)
         argv = train_argv(preset, out, recipe, seed, device)
         launched = launched_argv_file(out, recipe, seed)
         launched.parent.mkdir(parents=True, exist_ok=True)
@@ -335,10 +346,10 @@ def evaluate(preset: Preset, out: Path, device: str, split: str = "test") -> Non
     cell goes to the worker of its measured twin, after it.
     """
     todo = pending(preset, out, split)
-    untrained = sorted({f"{c.recipe}-seed{s}" for c, s in todo if not checkpoint(out, c.recipe, s).exists()})
+    untrained = sorted({f"{c.recipe}-seed{s}" for c, s in todo if not finished(preset, out, c.recipe, s)})
     if untrained:  # `--stages eval` before every model is trained evaluates what is there
         print(f"eval: skipping the cells of untrained models {untrained}", flush=True)
-        todo = [(c, s) for c, s in todo if checkpoint(out, c.recipe, s).exists()]
+        todo = [(c, s) for c, s in todo if finished(preset, out, c.recipe, s)]
     if not todo:
         return
     queues: list[list[tuple[Cell, int]]] = [[] for _ in range(min(preset.eval_workers, len(todo)))]

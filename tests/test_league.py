@@ -252,6 +252,13 @@ def test_the_plateau_check_sets_the_longer_budget_beside_the_league_and_reads_th
             "| +0.30 [+0.30, +0.30], fails | +0.00 [+0.00, +0.00], holds |") in tables
 
 
+def test_the_plateau_check_s_test_episodes_wait_for_its_validation_cells(tmp_path):
+    """The budget check precedes the test episodes: with a validation cell-seed still to run, the eval stage refuses
+    and names it and the stage to run."""
+    with pytest.raises(RuntimeError, match=r"budget check has \d+ validation cell-seeds left .*run the tune stage"):
+        league.evaluate(PRESETS["league_plateau"], tmp_path, "cpu", "test")
+
+
 def _async(method, delay=4, retrained=False):
     return league.LeagueCell(method, "hard", "async", delay=delay, retrained=retrained)
 

@@ -83,6 +83,27 @@ def test_rerun_resumes_without_redoing_finished_stages(tiny_run):
     assert all(p.stat().st_mtime_ns == t for p, t in trained.items())
 
 
+def test_a_model_stopped_after_a_midway_checkpoint_is_trained_again(tiny_run, tmp_path):
+    """lerobot-train points checkpoints/last at each checkpoint it saves, so a run stopped after a midway one (a
+    save_freq below the steps) is not finished: the train stage trains it again, to its last update, and leaves
+    finished models as they are."""
+    preset, run = PRESETS["tiny"], tmp_path / "run"
+    shutil.copytree(tiny_run[0], run, symlinks=True)
+    jobs = stages.train_jobs(preset)
+    assert all(stages.finished(preset, run, *job) for job in jobs)
+    (recipe, seed), *others = jobs
+    checkpoints = stages.checkpoint(run, recipe, seed).parents[1]
+    final = (checkpoints / "last").resolve().name
+    (checkpoints / final).rename(checkpoints / "000005")  # as lerobot leaves a run stopped after update 5 of 10
+    (checkpoints / "last").unlink()
+    (checkpoints / "last").symlink_to("000005")
+    assert stages.checkpoint(run, recipe, seed).exists() and not stages.finished(preset, run, recipe, seed)
+    kept = {job: (stages.checkpoint(run, *job) / "model.safetensors").stat().st_mtime_ns for job in others}
+    stages.train(preset, run, "cpu", jobs=jobs)
+    assert (checkpoints / "last").resolve().name == final and stages.finished(preset, run, recipe, seed)
+    assert all((stages.checkpoint(run, *job) / "model.safetensors").stat().st_mtime_ns == t for job, t in kept.items())
+
+
 def test_policy_episodes_take_the_tiers_in_turn_on_their_own_seeds_and_keep_failures(tiny_run):
     import gymnasium as gym
     import numpy as np
