@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 from gym_intercept.latency import held_steps_for, parse_latency_profile
@@ -786,11 +786,12 @@ PLATEAU_MIN_SEEDS = 3  # a t interval's coverage holds at any seed count; with 3
 
 def budget_claims(preset: Preset) -> list[Claim]:
     """A plateau check's claims: the league's claims whose two sides are models of two recipes `preset` trains
-    (none for a preset that repeats no budget check)."""
+    (none for a preset that repeats no budget check), on its own models (no cell `retrained`: every model of the
+    check is trained in it)."""
     if preset.budget_of is None:
         return []
-    return [c for c in CLAIMS if c.a.spec.recipe != c.b.spec.recipe
-            and {c.a.spec.recipe, c.b.spec.recipe} <= set(preset.recipes)]
+    return [replace(c, a=replace(c.a, retrained=False), b=replace(c.b, retrained=False)) for c in CLAIMS
+            if c.a.spec.recipe != c.b.spec.recipe and {c.a.spec.recipe, c.b.spec.recipe} <= set(preset.recipes)]
 
 
 def budget_claim_cells(preset: Preset) -> list[LeagueCell]:

@@ -190,9 +190,9 @@ PRESETS = {
                    lifespan=(16, 20, 24, 28, 32, 36, 40, 44, 48), eval_batch=8, motion_episodes=2000,
                    policy_episodes=2000, learned_horizon=0),
 }
-# The league's budget check at twice its updates (reproduction.league's plateau check): the two recipes every league
-# claim but training-time RTC's reads, trained for 4,000 updates on the league's data and φ_motion from its seeds, the
-# model at 2,000 kept. The baseline's update reads 32 windows, TIDAL's 8 (× 4 stages): at 4,000 updates a baseline
-# model takes ~22 min on this CPU beside another.
-PRESETS["league_plateau"] = replace(PRESETS["league"], steps=4000, save_freq=2000, recipes=("tidal", "baseline_motion"),
-                                    budget_of="league")
+# The league's budget check at twice its updates (reproduction.league's plateau check): the recipes of the league's
+# claims across recipes (the baseline, training-time RTC and TIDAL), trained for 4,000 updates on the league's data and
+# φ_motion from its seeds, the model at 2,000 kept. The baseline's update reads 32 windows, TIDAL's 8 (× 4 stages): at
+# 4,000 updates a baseline or training-time RTC model takes ~22 min on this CPU beside another.
+PRESETS["league_plateau"] = replace(PRESETS["league"], steps=4000, save_freq=2000,
+                                    recipes=("tidal", "baseline_motion", "baseline_ttrtc"), budget_of="league")

@@ -187,20 +187,21 @@ def test_a_run_carried_from_a_published_one_evaluates_only_what_it_lacks(tmp_pat
 
 
 def test_the_plateau_check_sets_the_longer_budget_beside_the_league_and_reads_the_margin(tmp_path):
-    """league_plateau trains the baseline and TIDAL recipes for twice the league's updates and runs their budget
-    cells (no RTC weight cells) and the cells of the league's claims across those two recipes; a
+    """league_plateau trains the baseline, training-time RTC and TIDAL recipes for twice the league's updates and runs
+    their budget cells (no RTC weight cells) and the cells of the league's claims across those recipes; a
     method whose longer budget matches the league's on every seed is at its plateau, one that gains 0.3 on every seed
     is not, a claim's verdict is read again at the longer budget, and the report renders all three."""
     plateau = PRESETS["league_plateau"]
     cells = league.tuning_cells(plateau)
-    assert {c.method for c in cells} == {"open_loop", "async_chunking", "tidal", "tidal_skip"}
+    assert {c.method for c in cells} == {"open_loop", "async_chunking", "ttrtc", "tidal", "tidal_skip"}
     assert {c.checkpoint for c in cells} == {"002000", "last"} and league.half_budget(PRESET.save_freq) == "001000"
     assert plateau.steps == 2 * PRESET.steps and plateau.seeds == PRESET.seeds
     claims = league.budget_claims(plateau)
     assert league.budget_claims(PRESET) == [] and claims
     assert all(c.a.spec.recipe != c.b.spec.recipe for c in claims)
-    assert len(claims) == 9 and "async d=4, hard: TIDAL + skip beats training-time RTC" not in {
+    assert len(claims) == 12 and "sync orin, hard: latency-matched training + skip beats TIDAL as published" not in {
         c.text for c in claims}  # a recipe the check does not train
+    assert not any(cell.retrained for c in claims for cell in (c.a, c.b))  # every model is the check's own
     validation = league.cells_of(plateau, "validation")
     claimed = set(league.budget_claim_cells(plateau))
     assert claimed == {c for claim in claims for c in (claim.a, claim.b)} and claimed <= set(validation) and set(cells) <= set(validation)
