@@ -886,7 +886,6 @@ def render_plateau(results: dict, dest: Path) -> None:
                      f"| {_fmt_rate(row['half'])} | {_fmt_rate(row['all'])} | {_fmt_difference(row['difference'])} "
                      f"| **{row['verdict']}**{'; the longer budget differs' if row['excludes_zero'] else ''} |")
     if results.get("claims"):
-        ours = {c["name"]: c["seeds"] for c in results["validation_cells"]}
         theirs = {c["text"]: c for c in base["claims"]}
         tested = {c["name"]: c["seeds"] for c in results.get("cells", [])}
         validated = {row["text"]: row for row in claim_verdicts(results, "validation")}

@@ -106,7 +106,8 @@ class Preset:
     first_seed_recipes: tuple[str, ...] | None = None
     save_freq: int | None = None  # lerobot-train's checkpoint interval; None: the last update only
     # The league preset whose budget check this one repeats with more updates (reproduction.league's plateau check):
-    # its data, φ_motion and seeds, its budget cells on validation episodes, compared with its published run, and its claims then on test episodes.
+    # its data, φ_motion and seeds, its budget cells on validation episodes, compared with its published run, then
+    # its claims on test episodes of its own.
     budget_of: str | None = None
 
     def motion_of(self, recipe: str) -> tuple[str, str] | None:
