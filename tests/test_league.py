@@ -285,21 +285,24 @@ def test_the_committed_run_rebuilds_byte_for_byte_through_report_only(tmp_path, 
         assert (tmp_path / name).read_bytes() == (committed / name).read_bytes(), name
 
 
-def test_the_committed_plateau_check_ran_its_cells_on_the_league_s_validation_episodes():
-    """The plateau check's cells with every seed and episode, run with the argv the league builds for them, and the
+def test_the_committed_plateau_check_ran_its_cells_on_the_league_s_validation_episodes_and_its_own_test_episodes():
+    """The plateau check's validation and test cells with every seed and episode, run with the argv the league builds
+    for them (the test cells on the check's own episode range), and the
     league cells it compares with exactly as the committed league run recorded them."""
     plateau = PRESETS["league_plateau"]
     results = json.loads((PLATEAU_COMMITTED / "results.json").read_text())
-    cells = {c["name"]: c["seeds"] for c in results["validation_cells"]}
-    assert set(cells) == {c.name for c in league.cells_of(plateau, "validation")}
     assert results["rtc_weights"] == json.loads((COMMITTED / "results.json").read_text())["tuning"]["rtc_weights"]
-    for cell in league.cells_of(plateau, "validation"):
-        assert [r["seed"] for r in cells[cell.name]] == list(league.seeds_of(plateau, cell))
-        for r in cells[cell.name]:
-            argv = ["lerobot-eval", *league.eval_argv(plateau, Path("<out>"), cell, r["seed"], "cpu", "validation",
-                                                      results["rtc_weights"])]
-            assert r["argv"] == argv, cell.name
-            assert len(r["successes"]) == league.episodes(plateau, cell, "validation"), cell.name
+    for split, key in (("validation", "validation_cells"), ("test", "cells")):
+        cells = {c["name"]: c["seeds"] for c in results[key]}
+        assert set(cells) == {c.name for c in league.cells_of(plateau, split)}
+        for cell in league.cells_of(plateau, split):
+            assert [r["seed"] for r in cells[cell.name]] == list(league.seeds_of(plateau, cell))
+            for r in cells[cell.name]:
+                argv = ["lerobot-eval", *league.eval_argv(plateau, Path("<out>"), cell, r["seed"], "cpu", split,
+                                                          results["rtc_weights"])]
+                assert r["argv"] == argv, cell.name
+                assert len(r["successes"]) == league.episodes(plateau, cell, split), cell.name
+                assert r["episode_seeds"][0] == league.league_seed_base(split, r["seed"], plateau)
     published = {c["name"]: c for c in json.loads((COMMITTED / "results.json").read_text())["validation_cells"]}
     for c in results["compared_with"]["validation_cells"]:
         assert published[c["name"]]["seeds"] == c["seeds"], c["name"]
