@@ -437,8 +437,7 @@ def evaluate(preset: Preset, out: Path, device: str, split: str, cells: list[Lea
 
     rtc_weights = None
     if preset.budget_of is not None:
-        checked = pending(preset, out, "validation")
-        if split == "test" and checked:
+        if split == "test" and (checked := pending(preset, out, "validation")):
             raise RuntimeError(f"eval: the budget check has {len(checked)} validation cell-seeds left "
                                f"({checked[0][0].name}, seed {checked[0][1]}, ...); run the tune stage first: "
                                "the check precedes the test episodes")
@@ -887,7 +886,7 @@ def render_plateau(results: dict, dest: Path) -> None:
                      f"| **{row['verdict']}**{'; the longer budget differs' if row['excludes_zero'] else ''} |")
     if results.get("claims"):
         theirs = {c["text"]: c for c in base["claims"]}
-        tested = {c["name"]: c["seeds"] for c in results.get("cells", [])}
+        tested = {c["name"]: c["seeds"] for c in results["cells"]}
         validated = {row["text"]: row for row in claim_verdicts(results, "validation")}
         lines += ["", f"## The league's claims across recipes, both at {steps} updates", "",
                   f"The league's claims whose two sides are models of two recipes this check trains, read again with "
@@ -897,7 +896,7 @@ def render_plateau(results: dict, dest: Path) -> None:
                   f"{base_steps} updates on its test episodes.", "",
                   f"| claim | a, {steps} (test) | b, {steps} (test) | a − b [t interval] (test) | verdict at {steps} "
                   f"(test) | at {steps} (validation) | league at {base_steps} (test) |", "|---|---|---|---|---|---|---|"]
-        for row in claim_verdicts({**results, "cells": results.get("cells", [])}):
+        for row in claim_verdicts(results):
             league_row, val = theirs[row["text"]], validated[row["text"]]
             lines.append(f"| {row['text']} | {_fmt_rate(tested.get(row['a']))} | {_fmt_rate(tested.get(row['b']))} "
                          f"| {_fmt_difference(row.get('difference'))} | **{row['verdict']}** "

@@ -346,10 +346,11 @@ def evaluate(preset: Preset, out: Path, device: str, split: str = "test") -> Non
     cell goes to the worker of its measured twin, after it.
     """
     todo = pending(preset, out, split)
-    untrained = sorted({f"{c.recipe}-seed{s}" for c, s in todo if not finished(preset, out, c.recipe, s)})
+    ready = {job: finished(preset, out, *job) for job in {(c.recipe, s) for c, s in todo}}
+    todo = [(c, s) for c, s in todo if ready[c.recipe, s]]
+    untrained = sorted(f"{r}-seed{s}" for (r, s), done in ready.items() if not done)
     if untrained:  # `--stages eval` before every model is trained evaluates what is there
         print(f"eval: skipping the cells of untrained models {untrained}", flush=True)
-        todo = [(c, s) for c, s in todo if finished(preset, out, c.recipe, s)]
     if not todo:
         return
     queues: list[list[tuple[Cell, int]]] = [[] for _ in range(min(preset.eval_workers, len(todo)))]
