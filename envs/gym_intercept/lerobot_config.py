@@ -37,6 +37,9 @@ class InterceptEnvConfig(EnvConfig):
     episode_length: int | None = None  # budget in simulated control steps; None = the tier's (300/400/400)
     image_size: int = 64
     render_size: int | None = None  # video frames; None = image_size
+    # The language prompt the policy is given (`task_description`); None = the tier's description, the task string
+    # the collector records with every demonstration. LeRobot's own sim configs (pusht, aloha) name it alike.
+    instruction: str | None = None
     # Physics protocol (see gym_intercept/protocol.py).
     protocol: str = "paused"  # paused | non_paused | async_delay
     latency_source: str = "declared"  # declared | measured | replay
@@ -74,6 +77,8 @@ class InterceptEnvConfig(EnvConfig):
         check_image_size("render_size", self.render_size)
         if self.episode_length is None:
             self.episode_length = tier.episode_steps
+        if self.instruction is None:
+            self.instruction = tier.description
         self.features["pixels"] = PolicyFeature(type=FeatureType.VISUAL, shape=(self.image_size, self.image_size, 3))
         if self.call_pattern is not None:
             # Resolved here, where the policy plugin has registered its names; env workers get the kinds.
@@ -104,6 +109,9 @@ class InterceptEnvConfig(EnvConfig):
                 "gym_id": self.gym_id,
                 "gym_kwargs": self.gym_kwargs,
                 "disable_env_checker": self.disable_env_checker,
+                # LeRobot reads the policy's prompt (`task_description`) off the env gym.make returns, whose wrappers
+                # do not forward attributes: without `instruction` every policy would be prompted with the tier's name.
+                "instruction": self.instruction,
             },
         }
 

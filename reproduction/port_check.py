@@ -1,0 +1,193 @@
+"""The same recipe on two checkouts of this project (e.g. the last commit on LeRobot 0.6.1 and main on 0.7.1), each
+in its own venv: does a LeRobot port change what a recipe learns or how it is evaluated?
+
+For each training seed, both checkouts collect the demo's data, train the demo's recipe (privileged cue, `easy`,
+1,500 updates) and evaluate TIDAL paused and non-paused on the same episodes. The new checkout's models are also
+evaluated with the prompt its env gave before `InterceptEnvConfig.instruction` existed (the tier's name; the
+`prompt` cells), and the old checkout's models through the new checkout's evaluation (`cross`: the same weights,
+both evaluation paths). Every stage is a subprocess of the checkout's own venv and is skipped when its output
+exists, so a stopped run resumes; `summary.json` pairs the cells by (training seed, episode seed).
+
+    python -m reproduction.port_check --old ../old --new . --seeds 0 1 2 3 4 --out outputs/port_check
+
+Each checkout needs its venv (`scripts/setup.sh` in it). Run two jobs side by side on two cores (`--jobs 2`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+from reproduction.presets import QUICK_MODEL
+from reproduction.stages import recorded_successes
+from reproduction.stats import t_paired, t_rate
+
+TASK = "easy"
+EPISODES = 60  # the demo's oracle episodes
+STEPS = 1500  # the demo's updates
+EVAL_SEED = 1000  # lerobot-eval's default: the same episodes in every cell
+# A checkpoint trained on the old checkout's data reads its camera as observation.image.
+OLD_CAMERA_RENAME = '{"observation.images.workspace": "observation.image"}'
+
+
+@dataclass(frozen=True)
+class EvalCell:
+    name: str  # the cell's directory under eval/
+    weights: str  # "old" | "new": whose trained model
+    evaluator: str  # "old" | "new": whose lerobot-eval and env
+    protocol: str  # paused | non_paused
+    prompt_is_tier_name: bool = False  # --env.instruction=<tier name>: the prompt before `instruction` existed
+
+
+CELLS = (
+    EvalCell("old_paused", "old", "old", "paused"),
+    EvalCell("new_paused", "new", "new", "paused"),
+    EvalCell("new_paused_prompt", "new", "new", "paused", prompt_is_tier_name=True),
+    EvalCell("old_weights_new_eval_paused", "old", "new", "paused"),
+    EvalCell("old_non_paused", "old", "old", "non_paused"),
+    EvalCell("new_non_paused", "new", "new", "non_paused"),
+    EvalCell("new_non_paused_prompt", "new", "new", "non_paused", prompt_is_tier_name=True),
+)
+# (a, b, what a - b reads): paired over training seeds and episodes.
+COMPARISONS = (
+    ("new_paused", "old_paused", "the port, fixed: new checkout against old, TIDAL paused"),
+    ("new_non_paused", "old_non_paused", "the port, fixed: new checkout against old, TIDAL non-paused"),
+    ("new_paused_prompt", "old_paused", "the port as it was: the tier's name as prompt, paused"),
+    ("new_non_paused_prompt", "old_non_paused", "the port as it was: the tier's name as prompt, non-paused"),
+    ("new_paused_prompt", "new_paused", "the prompt alone: the same weights, tier name against instruction, paused"),
+    ("new_non_paused_prompt", "new_non_paused", "the prompt alone, non-paused"),
+    ("old_weights_new_eval_paused", "old_paused", "evaluation alone: old weights, new evaluation against old"),
+)
+
+
+class Checkout:
+    def __init__(self, root: Path):
+        self.root = root.resolve()
+        self.bin = self.root / ".venv" / "bin"
+        if not (self.bin / "python").exists():
+            raise FileNotFoundError(f"{self.root} has no .venv: run scripts/setup.sh there first")
+        self.commit = subprocess.run(["git", "-C", str(self.root), "rev-parse", "--short", "HEAD"],
+                                     capture_output=True, text=True, check=True).stdout.strip()
+        self.lerobot = subprocess.run([str(self.bin / "python"), "-c", "import lerobot; print(lerobot.__version__)"],
+                                      capture_output=True, text=True, check=True).stdout.strip()
+
+    def run(self, argv: list[str], log: Path) -> None:
+        log.parent.mkdir(parents=True, exist_ok=True)
+        env = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": "egl", "OMP_NUM_THREADS": "1"}
+        with log.open("w") as out:
+            done = subprocess.run(argv, cwd=self.root, stdout=out, stderr=subprocess.STDOUT, env=env)
+        if done.returncode != 0:
+            tail = "\n".join(log.read_text(errors="replace").splitlines()[-20:])
+            raise RuntimeError(f"{argv[0]} failed (exit {done.returncode}), log {log}:\n{tail}")
+
+
+def collect(side: str, checkout: Checkout, out: Path) -> Path:
+    data = out / side / "data"
+    if not (data / "meta" / "episodes").is_dir():
+        checkout.run([str(checkout.bin / "python"), "-m", "gym_intercept.collect", "--task", TASK, "--episodes",
+                      str(EPISODES), "--root", str(data), "--image-size", "32", "--no-video"],
+                     out / "logs" / f"{side}_collect.log")
+    return data
+
+
+def checkpoint(out: Path, side: str, seed: int) -> Path:
+    return out / side / f"train_seed{seed}" / "checkpoints" / "last" / "pretrained_model"
+
+
+def train(side: str, checkout: Checkout, out: Path, data: Path, seed: int) -> None:
+    if checkpoint(out, side, seed).exists():
+        return
+    tracker = "--trackio.enable=false" if checkout.lerobot >= "0.7" else "--wandb.enable=false"
+    checkout.run([str(checkout.bin / "lerobot-train"), "--policy.type=tidal", "--policy.motion_source=privileged",
+                  *QUICK_MODEL, f"--dataset.repo_id=local/intercept_{TASK}", f"--dataset.root={data}",
+                  f"--steps={STEPS}", "--batch_size=24", "--num_workers=0", f"--save_freq={STEPS}", "--log_freq=150",
+                  f"--seed={seed}", "--policy.device=cpu", "--policy.push_to_hub=false", tracker,
+                  f"--output_dir={out / side / f'train_seed{seed}'}"],
+                 out / "logs" / f"{side}_train_seed{seed}.log")
+
+
+def evaluate(cell: EvalCell, checkouts: dict[str, Checkout], out: Path, seed: int, episodes: int) -> None:
+    target = out / "eval" / cell.name / f"seed{seed}"
+    if (target / "eval_info.json").exists():
+        return
+    checkout = checkouts[cell.evaluator]
+    argv = [str(checkout.bin / "lerobot-eval"), f"--policy.path={checkpoint(out, cell.weights, seed)}",
+            "--policy.device=cpu", "--policy.inference_schedule=tidal", "--env.type=intercept", f"--env.task={TASK}",
+            "--env.image_size=32", f"--env.protocol={cell.protocol}", "--env.latency_source=declared",
+            "--env.latency_profile=orin", "--env.call_pattern=tidal", f"--eval.n_episodes={episodes}",
+            "--eval.batch_size=1", f"--seed={EVAL_SEED}", f"--output_dir={target}"]
+    if cell.weights == "old" and cell.evaluator == "new":
+        argv.append(f"--rename_map={OLD_CAMERA_RENAME}")
+    if cell.prompt_is_tier_name:
+        argv.append(f"--env.instruction={TASK}")
+    checkout.run(argv, out / "logs" / f"eval_{cell.name}_seed{seed}.log")
+
+
+def seed_pipeline(side: str, checkouts: dict[str, Checkout], out: Path, data: Path, seed: int, episodes: int) -> None:
+    train(side, checkouts[side], out, data, seed)
+    for cell in CELLS:
+        if cell.weights == side and (cell.weights == "new" or cell.evaluator == "old"):
+            evaluate(cell, checkouts, out, seed, episodes)
+
+
+def summarize(out: Path, seeds: list[int], checkouts: dict[str, Checkout]) -> dict:
+    cells = {}
+    for cell in CELLS:
+        records = []
+        for seed in seeds:
+            successes = recorded_successes(out / "eval" / cell.name / f"seed{seed}")
+            if successes is not None:
+                records.append({"seed": seed, "successes": successes,
+                                "episode_seeds": list(range(EVAL_SEED, EVAL_SEED + len(successes)))})
+        cells[cell.name] = records
+    summary = {"checkouts": {side: {"commit": c.commit, "lerobot": c.lerobot} for side, c in checkouts.items()},
+               "recipe": {"task": TASK, "episodes": EPISODES, "steps": STEPS, "model": list(QUICK_MODEL),
+                          "motion_source": "privileged"},
+               "rates": {name: t_rate(records) for name, records in cells.items() if records},
+               "comparisons": []}
+    for a, b, reads in COMPARISONS:
+        shared = sorted({r["seed"] for r in cells[a]} & {r["seed"] for r in cells[b]})
+        if len(shared) >= 2:
+            pick = lambda name: [r for r in cells[name] if r["seed"] in shared]  # noqa: E731
+            summary["comparisons"].append({"a": a, "b": b, "reads": reads, **t_paired(pick(a), pick(b))})
+    summary["cells"] = cells
+    return summary
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--old", type=Path, required=True, help="the old checkout (with its .venv)")
+    parser.add_argument("--new", type=Path, default=Path(__file__).resolve().parents[1])
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
+    parser.add_argument("--eval-episodes", type=int, default=20)
+    parser.add_argument("--out", type=Path, default=Path("outputs/port_check"))
+    parser.add_argument("--jobs", type=int, default=2, help="stages run side by side (one core each)")
+    args = parser.parse_args()
+    out = args.out.resolve()
+    checkouts = {"old": Checkout(args.old), "new": Checkout(args.new)}
+    with ThreadPoolExecutor(args.jobs) as pool:
+        data = dict(zip(checkouts, pool.map(lambda side: collect(side, checkouts[side], out), checkouts)))
+        jobs = [pool.submit(seed_pipeline, side, checkouts, out, data[side], seed, args.eval_episodes)
+                for seed in args.seeds for side in checkouts]
+        for job in jobs:
+            job.result()
+    # The old weights through the new evaluation need both checkouts' models and run last.
+    cross = [c for c in CELLS if c.weights == "old" and c.evaluator == "new"]
+    with ThreadPoolExecutor(args.jobs) as pool:
+        list(pool.map(lambda job: evaluate(job[0], checkouts, out, job[1], args.eval_episodes),
+                      [(cell, seed) for seed in args.seeds for cell in cross]))
+    summary = summarize(out, args.seeds, checkouts)
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    for c in summary["comparisons"]:
+        lo, hi = c["ci95"]
+        print(f"{c['a']} - {c['b']}: {c['mean']:+.2f} [{lo:+.2f}, {hi:+.2f}] over {c['seeds']} seeds  ({c['reads']})")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
