@@ -10,7 +10,7 @@ exists, so a stopped run resumes; `summary.json` pairs the cells by (training se
 
     python -m reproduction.port_check --old ../old --new . --seeds 0 1 2 3 4 --out outputs/port_check
 
-Each checkout needs its venv (`scripts/setup.sh` in it). Run two jobs side by side on two cores (`--jobs 2`).
+Each checkout needs its venv (`scripts/setup.sh` in it); the two checkouts' stages run side by side, one core each.
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -160,6 +161,21 @@ def summarize(out: Path, seeds: list[int], checkouts: dict[str, Checkout]) -> di
     return summary
 
 
+def side_queue(side: str, checkouts: dict[str, Checkout], out: Path, data: Path, seeds: list[int],
+               episodes: int) -> None:
+    """One checkout's seeds, one after another; the new checkout then evaluates each old model once it exists."""
+    for seed in seeds:
+        seed_pipeline(side, checkouts, out, data, seed, episodes)
+    if side != "new":
+        return
+    for seed in seeds:
+        while not checkpoint(out, "old", seed).exists():
+            time.sleep(30)
+        for cell in CELLS:
+            if cell.weights == "old" and cell.evaluator == "new":
+                evaluate(cell, checkouts, out, seed, episodes)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--old", type=Path, required=True, help="the old checkout (with its .venv)")
@@ -167,21 +183,18 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     parser.add_argument("--eval-episodes", type=int, default=20)
     parser.add_argument("--out", type=Path, default=Path("outputs/port_check"))
-    parser.add_argument("--jobs", type=int, default=2, help="stages run side by side (one core each)")
+    parser.add_argument("--summarize", action="store_true", help="only write summary.json from the cells run so far")
     args = parser.parse_args()
     out = args.out.resolve()
     checkouts = {"old": Checkout(args.old), "new": Checkout(args.new)}
-    with ThreadPoolExecutor(args.jobs) as pool:
-        data = dict(zip(checkouts, pool.map(lambda side: collect(side, checkouts[side], out), checkouts)))
-        jobs = [pool.submit(seed_pipeline, side, checkouts, out, data[side], seed, args.eval_episodes)
-                for seed in args.seeds for side in checkouts]
-        for job in jobs:
-            job.result()
-    # The old weights through the new evaluation need both checkouts' models and run last.
-    cross = [c for c in CELLS if c.weights == "old" and c.evaluator == "new"]
-    with ThreadPoolExecutor(args.jobs) as pool:
-        list(pool.map(lambda job: evaluate(job[0], checkouts, out, job[1], args.eval_episodes),
-                      [(cell, seed) for seed in args.seeds for cell in cross]))
+    if not args.summarize:
+        # One queue a checkout, side by side (one core each).
+        with ThreadPoolExecutor(len(checkouts)) as pool:
+            data = dict(zip(checkouts, pool.map(lambda side: collect(side, checkouts[side], out), checkouts)))
+            queues = [pool.submit(side_queue, side, checkouts, out, data[side], args.seeds, args.eval_episodes)
+                      for side in checkouts]
+            for queue in queues:
+                queue.result()
     summary = summarize(out, args.seeds, checkouts)
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     for c in summary["comparisons"]:
