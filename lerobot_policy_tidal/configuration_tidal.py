@@ -81,6 +81,9 @@ class TidalConfig(PreTrainedConfig):
     backbone_layers: int = 3
     backbone_heads: int = 4
     max_task_tokens: int = 48  # task strings are byte-tokenized and truncated to this length
+    # The training data's prompts, recorded when the policy is built for training (from the dataset's tasks, up to
+    # MAX_RECORDED_TASKS); outside training, a prompt not among them is warned about once. None: not recorded.
+    training_tasks: list[str] | None = None
     # `transformers` backbone only: a local dir or Hub repo id loadable with `from_pretrained`.
     backbone_path: str | None = None
     backbone_trainable: bool = False  # False freezes the pretrained weights (the projection still trains)

@@ -5,6 +5,7 @@
 The action head `FlowActionHead` is a small DiT over the H action tokens.
 """
 
+import logging
 import math
 from pathlib import Path
 
@@ -38,6 +39,8 @@ from lerobot_policy_tidal.inference_schedule import CallCounts, InferenceLoop
 
 # Batch key of the micro-cam frame N steps back, paired with the current frame for ΔI.
 MOTION_PREV_FRAME = "motion.previous_frame"
+MAX_RECORDED_TASKS = 1000  # a dataset with more prompts is taken as open-vocabulary: none are recorded
+logger = logging.getLogger(__name__)
 
 
 class TidalPolicy(PreTrainedPolicy):
@@ -55,6 +58,10 @@ class TidalPolicy(PreTrainedPolicy):
         super().__init__(config)
         config.validate_features()
         self._checks = DataChecks(config, dataset_stats, dataset_meta)  # NaN/inf in the dataset stops here
+        tasks = getattr(dataset_meta, "tasks", None)
+        if tasks is not None:  # building for training: the prompts the backbone learns to read
+            config.training_tasks = sorted(map(str, tasks.index)) if len(tasks) <= MAX_RECORDED_TASKS else None
+        self._unseen_prompts: set[str] = set()
         self.config = config
         self.image_keys = config.visual_keys
         action_dim = config.action_feature.shape[0]
@@ -135,9 +142,24 @@ class TidalPolicy(PreTrainedPolicy):
         images = [obs[key] for key in self.image_keys]
         tasks = _task_strings(obs.get("task"), images[0].shape[0])
         if not self.training:
+            self._warn_on_unseen_prompts(tasks)
             for _ in range(self.config.backbone_compute_repeats - 1):  # a heavier backbone's cost, result unused
                 self.backbone(images, tasks)
         return self.intent_proj(self.backbone(images, tasks))  # (B, S, D)
+
+    def _warn_on_unseen_prompts(self, tasks: list[str]) -> None:
+        """The backbone reads the prompt: one it was not trained on changes every action, with no error."""
+        trained = self.config.training_tasks
+        if trained is None:
+            return
+        for prompt in set(tasks) - set(trained) - self._unseen_prompts:
+            self._unseen_prompts.add(prompt)
+            shown = trained if len(trained) <= 3 else [*trained[:3], f"... ({len(trained)} in all)"]
+            logger.warning(
+                "This TIDAL policy is prompted with %r, which is not among the prompts it was trained on (%s): its "
+                "backbone reads the prompt, so its actions change. Give it a training prompt (lerobot-eval on "
+                "gym_intercept: --env.instruction; lerobot-rollout: --task), unless the new prompt is intended.",
+                prompt, shown)
 
     @torch.no_grad()
     def _infer_intent(self, obs: dict) -> Tensor:

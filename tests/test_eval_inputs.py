@@ -101,3 +101,31 @@ def test_an_explicit_instruction_reaches_the_policy():
         assert env.call("task_description") == ("catch it", "catch it")
     finally:
         env.close()
+
+
+def test_a_policy_records_its_training_prompts_and_warns_once_on_another(demonstrations, caplog):
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+    from lerobot.utils.feature_utils import dataset_to_policy_features
+
+    from lerobot_policy_tidal import TidalConfig, TidalPolicy
+
+    meta = LeRobotDatasetMetadata("local/inputs", root=demonstrations)
+    features = dataset_to_policy_features(meta.features)
+    cfg = TidalConfig(device="cpu", backbone_dim=32, backbone_layers=1, dim_model=32, n_head_layers=1,
+                      dim_feedforward=64, input_features={k: f for k, f in features.items() if k != "action"},
+                      output_features={"action": features["action"]})
+    policy = TidalPolicy(cfg, dataset_stats=meta.stats, dataset_meta=meta).eval()
+    trained = sorted(t.description for t in (TIERS["static"], TIERS["easy"]))
+    assert cfg.training_tasks == trained
+    image = {"observation.images.workspace": torch.zeros(1, 3, 32, 32)}
+    with caplog.at_level("WARNING", logger="lerobot_policy_tidal.modeling_tidal"):
+        policy.encode_intent({**image, "task": [trained[0]]})
+        assert not caplog.records  # a training prompt: silent
+        for _ in range(2):
+            policy.encode_intent({**image, "task": ["easy"]})
+    (record,) = caplog.records  # once per prompt
+    assert "prompted with 'easy', which is not among the prompts it was trained on" in record.getMessage()
+    assert trained[0] in record.getMessage() and "--env.instruction" in record.getMessage()
+    policy.train()
+    policy.encode_intent({**image, "task": ["another"]})  # training reads the dataset's own prompts
+    assert len(caplog.records) == 1
