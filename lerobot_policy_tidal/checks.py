@@ -196,8 +196,16 @@ def check_input_features(config, provided: Mapping) -> None:
             )
 
 
-class CallPatternMismatchError(ValueError):
+class EvalSettingsError(ValueError):
+    """The env's settings do not fit the evaluated policy (checked once `--policy.path` is read)."""
+
+
+class CallPatternMismatchError(EvalSettingsError):
     """`--env.call_pattern` states another pattern than the evaluated TIDAL policy runs."""
+
+
+class DelayBeyondChunkError(EvalSettingsError):
+    """Under `async_delay` a call takes as long as the policy's whole chunk or longer."""
 
 
 def resolve_env_call_pattern(policy_cfg, env_cfg) -> None:
@@ -212,10 +220,12 @@ def resolve_env_call_pattern(policy_cfg, env_cfg) -> None:
     if not (isinstance(policy_cfg, TidalConfig) and isinstance(env_cfg, InterceptEnvConfig)):
         return
     if env_cfg.protocol == "paused" or env_cfg.latency_source != "declared":
+        check_delay_fits_the_chunk(policy_cfg, env_cfg)
         return
     own = policy_cfg.call_pattern
     if env_cfg.call_pattern is None:
         env_cfg.call_pattern = own
+        check_delay_fits_the_chunk(policy_cfg, env_cfg)
         return
     given = env_cfg.call_pattern
     given_kinds, own_kinds = parse_call_schedule(given), parse_call_schedule(own)
@@ -228,6 +238,27 @@ def resolve_env_call_pattern(policy_cfg, env_cfg) -> None:
             f"intent_refresh_steps={policy_cfg.resolved_refresh_steps}, skip_elapsed_actions="
             f"{policy_cfg.skip_elapsed_actions}): the env would charge the wrong latency. Leave --env.call_pattern "
             "out (it is filled in from the policy), or run the schedule it names with --policy.inference_schedule."
+        )
+    check_delay_fits_the_chunk(policy_cfg, env_cfg)
+
+
+def check_delay_fits_the_chunk(policy_cfg, env_cfg) -> None:
+    """Under `async_delay` the chunk a call computes is executed from its action d, d the call's delay in control
+    steps: a delay of the whole chunk or more leaves it nothing to execute (chunks pile up in flight)."""
+    from gym_intercept.protocol import make_latency_model
+
+    if env_cfg.protocol != "async_delay":
+        return
+    model = make_latency_model(env_cfg.protocol, env_cfg.latency_source, require_call_pattern=False,
+                               **env_cfg._latency_kwargs())
+    longest, chunk = (model.max_steps() if model is not None else 0), policy_cfg.chunk_size
+    if longest >= chunk:
+        raise DelayBeyondChunkError(
+            f"--env.protocol=async_delay with --env.latency_profile={env_cfg.latency_profile}: a call takes up to "
+            f"{longest} control steps, and this policy's chunks hold chunk_size={chunk} actions, so a chunk arrives "
+            f"after its last action's time and about {math.ceil(longest / policy_cfg.n_action_steps)} chunks would "
+            f"be in flight at once. Declare calls shorter than {chunk} steps of 20 ms (< {chunk * 20} ms each), or "
+            "evaluate a policy trained with a longer --policy.chunk_size."
         )
 
 

@@ -17,7 +17,7 @@ import logging
 import typing
 
 from lerobot_policy_tidal.checks import (
-    CallPatternMismatchError,
+    EvalSettingsError,
     check_checkpoint_path,
     check_input_features,
     check_training_paths,
@@ -78,7 +78,7 @@ def _surface_config_errors() -> None:
             origin = typing.get_origin(cls) or cls
             module = getattr(origin, "__module__", "")
             own = module.split(".")[0] in OWN_PACKAGES or f"{module}.{origin.__name__}" in SURFACED_LEROBOT_CONFIGS
-            if (own and isinstance(cause, (ValueError, TypeError))) or isinstance(cause, CallPatternMismatchError):
+            if (own and isinstance(cause, (ValueError, TypeError))) or isinstance(cause, EvalSettingsError):
                 raise DecodingError(tuple(path), str(cause)) from cause
             raise
 

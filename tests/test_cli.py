@@ -70,6 +70,18 @@ def test_a_call_pattern_that_differs_from_the_policys_is_refused_before_the_firs
     assert not (tmp_path / "eval" / "eval_info.json").exists()
 
 
+def test_an_async_delay_as_long_as_the_chunk_is_refused_before_the_first_episode(tmp_path, motion_checkpoint):
+    with pytest.raises(AssertionError) as err:  # full=400 ms: 20 control steps, the chunk holds 16 actions
+        run_cli("lerobot-eval", f"--policy.path={motion_checkpoint}", "--policy.device=cpu",
+                "--env.type=intercept", "--env.task=easy", "--env.image_size=32", "--env.protocol=async_delay",
+                "--env.latency_profile=full=400,macro=400,micro=19,queued=0", "--eval.n_episodes=1",
+                f"--output_dir={tmp_path / 'eval'}")
+    last = str(err.value).strip().splitlines()[-1]
+    assert "a call takes up to 20 control steps" in last and "chunk_size=16" in last
+    assert "shorter than 16 steps of 20 ms (< 320 ms each)" in last
+    assert not (tmp_path / "eval" / "eval_info.json").exists()
+
+
 def test_privileged_motion_without_environment_state_is_refused_at_startup(tmp_path, synthetic_dataset):
     with pytest.raises(AssertionError) as err:
         run_cli("lerobot-train", "--policy.type=tidal", "--policy.motion_source=privileged",
