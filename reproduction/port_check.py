@@ -5,7 +5,8 @@ For each training seed, both checkouts collect the demo's data, train the demo's
 1,500 updates) and evaluate TIDAL paused and non-paused on the same episodes. The new checkout's models are also
 evaluated with the prompt its env gave before `InterceptEnvConfig.instruction` existed (the tier's name; the
 `prompt` cells), and the old checkout's models through the new checkout's evaluation (`cross`: the same weights,
-both evaluation paths). Every stage is a subprocess of the checkout's own venv and is skipped when its output
+both evaluation paths), with either prompt. The same dataset indices also go through both checkouts' training
+windows and preprocessors (`compare_batches`). Every stage is a subprocess of the checkout's own venv and is skipped when its output
 exists, so a stopped run resumes; `summary.json` pairs the cells by (training seed, episode seed).
 
     python -m reproduction.port_check --old ../old --new . --seeds 0 1 2 3 4 --out outputs/port_check
@@ -51,6 +52,7 @@ CELLS = (
     EvalCell("new_paused", "new", "new", "paused"),
     EvalCell("new_paused_prompt", "new", "new", "paused", prompt_is_tier_name=True),
     EvalCell("old_weights_new_eval_paused", "old", "new", "paused"),
+    EvalCell("old_weights_new_eval_paused_prompt", "old", "new", "paused", prompt_is_tier_name=True),
     EvalCell("old_non_paused", "old", "old", "non_paused"),
     EvalCell("new_non_paused", "new", "new", "non_paused"),
     EvalCell("new_non_paused_prompt", "new", "new", "non_paused", prompt_is_tier_name=True),
@@ -64,6 +66,8 @@ COMPARISONS = (
     ("new_paused_prompt", "new_paused", "the prompt alone: the same weights, tier name against instruction, paused"),
     ("new_non_paused_prompt", "new_non_paused", "the prompt alone, non-paused"),
     ("old_weights_new_eval_paused", "old_paused", "evaluation alone: old weights, new evaluation against old"),
+    ("old_weights_new_eval_paused_prompt", "old_weights_new_eval_paused",
+     "the prompt alone on the old weights: tier name against instruction, new evaluation"),
 )
 
 
@@ -137,6 +141,33 @@ def seed_pipeline(side: str, checkouts: dict[str, Checkout], out: Path, data: Pa
             evaluate(cell, checkouts, out, seed, episodes)
 
 
+def compare_batches(out: Path, checkouts: dict[str, Checkout], data: dict[str, Path]) -> dict:
+    """The same dataset indices through each checkout's training windows, collation and preprocessor
+    (reproduction/port_batches.py, run by each checkout's venv): are the tensors TIDAL trains on equal?"""
+    import torch
+    from safetensors import safe_open
+
+    script = Path(__file__).with_name("port_batches.py")
+    batches = {}
+    for side, checkout in checkouts.items():
+        target = out / "batches" / f"{side}.safetensors"
+        if not target.exists():
+            checkout.run([str(checkout.bin / "python"), str(script), "--dataset-root", str(data[side]),
+                          "--out", str(target)], out / "logs" / f"{side}_batches.log")
+        with safe_open(str(target), "pt") as f:
+            batches[side] = ({k: f.get_tensor(k) for k in f.keys()}, f.metadata())
+    (old, old_meta), (new, new_meta) = batches["old"], batches["new"]
+    shared = sorted(set(old) & set(new))
+    return {
+        "same_prompts": old_meta["task"] == new_meta["task"],
+        "same_windows": old_meta["delta_timestamps"] == new_meta["delta_timestamps"],
+        "only_in": {"old": sorted(set(old) - set(new)), "new": sorted(set(new) - set(old))},
+        "max_abs_difference": {k: float((old[k].double() - new[k].double()).abs().max())
+                               if old[k].shape == new[k].shape else f"shapes {list(old[k].shape)} {list(new[k].shape)}"
+                               for k in shared},
+    }
+
+
 def summarize(out: Path, seeds: list[int], checkouts: dict[str, Checkout]) -> dict:
     cells = {}
     for cell in CELLS:
@@ -196,6 +227,7 @@ def main() -> None:
             for queue in queues:
                 queue.result()
     summary = summarize(out, args.seeds, checkouts)
+    summary["batches"] = compare_batches(out, checkouts, {side: out / side / "data" for side in checkouts})
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     for c in summary["comparisons"]:
         lo, hi = c["ci95"]
