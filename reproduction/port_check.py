@@ -161,6 +161,7 @@ def compare_batches(out: Path, checkouts: dict[str, Checkout], data: dict[str, P
     return {
         "same_prompts": old_meta["task"] == new_meta["task"],
         "same_windows": old_meta["delta_timestamps"] == new_meta["delta_timestamps"],
+        "training_step": {"old": json.loads(old_meta["step"]), "new": json.loads(new_meta["step"])},
         "only_in": {"old": sorted(set(old) - set(new)), "new": sorted(set(new) - set(old))},
         "max_abs_difference": {k: float((old[k].double() - new[k].double()).abs().max())
                                if old[k].shape == new[k].shape else f"shapes {list(old[k].shape)} {list(new[k].shape)}"
