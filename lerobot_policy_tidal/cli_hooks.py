@@ -14,9 +14,12 @@ from __future__ import annotations
 
 import functools
 import logging
+import sys
 import typing
+from pathlib import Path
 
 from lerobot_policy_tidal.checks import (
+    CheckpointError,
     EvalSettingsError,
     check_checkpoint_path,
     check_input_features,
@@ -24,6 +27,7 @@ from lerobot_policy_tidal.checks import (
     hub_checkpoint_error,
     resolve_env_call_pattern,
 )
+from lerobot_policy_tidal.repo_ids import is_hub_repo_id
 
 OWN_PACKAGES = ("lerobot_policy_tidal", "gym_intercept")
 # LeRobot configs whose own __post_init__ messages draccus would bury the same way (lerobot-rollout's).
@@ -40,6 +44,7 @@ def install() -> None:
     _surface_config_errors()
     _check_training_inputs_before_the_first_step()
     _check_checkpoints_before_loading()
+    _check_the_server_checkpoint_path()
     _check_features_when_building_the_policy()
     _fill_the_env_call_pattern_from_the_policy()
     _render_the_tidal_model_card()
@@ -108,6 +113,33 @@ def _check_checkpoints_before_loading() -> None:
             raise hub_checkpoint_error(str(pretrained_name_or_path), e) from e
 
     PreTrainedConfig.from_pretrained = classmethod(from_pretrained)
+
+
+def _check_the_server_checkpoint_path() -> None:
+    """`lerobot-policy-server` resolves its YAML's `model.repo_or_path` with `resolve_artifact`, which takes any
+    path that is not a local directory for a Hub repo id: a checkpoint path copied from another machine ends in
+    an HFValidationError about repo id syntax. The wrapper names the path and the fix first. The server imports
+    that module before it loads plugins; elsewhere it is left unimported (it pulls in Zenoh)."""
+    deployment = sys.modules.get("lerobot.remote_inference.deployment")
+    if deployment is None:
+        return
+    original = getattr(deployment, "resolve_artifact", None)
+    if original is None or getattr(original, "_tidal_hook", False):
+        return
+
+    @_mark
+    @functools.wraps(original)
+    def resolve_artifact(repo_or_path, revision):
+        text = str(repo_or_path)
+        if not Path(text).expanduser().exists() and not is_hub_repo_id(text):
+            raise CheckpointError(
+                f"model.repo_or_path={text} in the server config does not exist on this machine (and is not a Hub "
+                "repo id): copy the checkpoint's pretrained_model directory here and point model.repo_or_path at "
+                "it, or name a Hub repo id."
+            )
+        return original(repo_or_path, revision)
+
+    deployment.resolve_artifact = resolve_artifact
 
 
 def _check_features_when_building_the_policy() -> None:

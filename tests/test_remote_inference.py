@@ -225,3 +225,17 @@ def test_the_server_refuses_a_feature_the_checkpoint_does_not_read(checkpoint, t
         stop(proc, signal.SIGINT)
     assert proc.returncode != 0, "".join(lines)[-3000:]
     assert "not read ['observation.contact']" in lines[-1], "".join(lines)[-2000:]
+
+
+def test_the_server_names_a_checkpoint_path_that_does_not_exist(checkpoint, tmp_path, capsys):
+    _generate(capsys, "--checkpoint", checkpoint, "--out", tmp_path / "server.yaml", "--port", free_port())
+    cfg = yaml.safe_load((tmp_path / "server.yaml").read_text())
+    missing = "/home/someone/run/checkpoints/last/pretrained_model"  # the setup copied from another machine
+    cfg["model"]["repo_or_path"] = missing
+    (tmp_path / "server.yaml").write_text(yaml.safe_dump(cfg))
+    proc = subprocess.run([BIN / "lerobot-policy-server", f"--config_path={tmp_path / 'server.yaml'}"],
+                          capture_output=True, text=True, env=ENV, timeout=120)
+    assert proc.returncode != 0
+    last = (proc.stdout + proc.stderr).strip().splitlines()[-1]
+    assert f"model.repo_or_path={missing} in the server config does not exist on this machine" in last, last
+    assert "HFValidationError" not in proc.stdout + proc.stderr
