@@ -230,9 +230,25 @@ def main() -> None:
     summary = summarize(out, args.seeds, checkouts)
     summary["batches"] = compare_batches(out, checkouts, {side: out / side / "data" for side in checkouts})
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    (out / "tables.md").write_text(tables(summary))
+    print(tables(summary))
+
+
+def tables(summary: dict) -> str:
+    """summary.json as two markdown tables: each cell's success per seed, and the paired differences."""
+    seeds = sorted({r["seed"] for records in summary["cells"].values() for r in records})
+    lines = ["| cell | " + " | ".join(f"seed {s}" for s in seeds) + " | mean [95 % t interval] |",
+             "|---|" + "---|" * (len(seeds) + 1)]
+    for name, rate in summary["rates"].items():
+        per_seed = {r["seed"]: sum(r["successes"]) / len(r["successes"]) for r in summary["cells"][name]}
+        interval = "" if rate["ci95"] is None else f" [{rate['ci95'][0]:.2f}, {rate['ci95'][1]:.2f}]"
+        lines.append(f"| `{name}` | " + " | ".join(f"{per_seed[s]:.2f}" if s in per_seed else "" for s in seeds)
+                     + f" | {rate['mean']:.2f}{interval} |")
+    lines += ["", "| a − b | what it reads | seeds | mean [95 % t interval] |", "|---|---|---|---|"]
     for c in summary["comparisons"]:
-        lo, hi = c["ci95"]
-        print(f"{c['a']} - {c['b']}: {c['mean']:+.2f} [{lo:+.2f}, {hi:+.2f}] over {c['seeds']} seeds  ({c['reads']})")
+        lines.append(f"| `{c['a']}` − `{c['b']}` | {c['reads']} | {c['seeds']} | {c['mean']:+.2f} "
+                     f"[{c['ci95'][0]:+.2f}, {c['ci95'][1]:+.2f}] |")
+    return "\n".join(lines) + "\n"
 
 
 if __name__ == "__main__":
