@@ -268,7 +268,8 @@ MIN_FREE_BYTES = 200 * 2**20  # a TIDAL checkpoint with its training state, seve
 
 
 def check_training_paths(output_dir, dataset_root) -> None:
-    """Before the first step: the run's checkpoints can be written, and a local dataset is complete."""
+    """Before the first step: the run's checkpoints can be written, and a local dataset is complete (finalised,
+    every parquet file ending in its footer)."""
     out = Path(output_dir).absolute()
     ancestor = out if out.exists() else next(p for p in out.parents if p.exists())
     if not ancestor.is_dir():
@@ -293,6 +294,27 @@ def check_training_paths(output_dir, dataset_root) -> None:
             "stopped before it finalised the dataset). Rerun the collector with the same --root to finish it "
             "(python -m gym_intercept.collect resumes), then train."
         )
+    root = Path(dataset_root)
+    for path in sorted((*root.glob("data/**/*.parquet"), *(meta / "episodes").glob("**/*.parquet"))):
+        if not _parquet_complete(path):
+            raise FileNotFoundError(
+                f"--dataset.root={dataset_root} is unfinished: {path.relative_to(root)} ends before its parquet footer "
+                "(a collector stopped while writing it). Rerun the collector with the same --root to finish it "
+                "(python -m gym_intercept.collect resumes from its last checkpoint), then train."
+            )
+
+
+PARQUET_MAGIC = b"PAR1"  # a parquet file starts and ends with it; the footer is written last
+
+
+def _parquet_complete(path: Path) -> bool:
+    with path.open("rb") as f:
+        head = f.read(4)
+        f.seek(0, os.SEEK_END)
+        if f.tell() < 12:
+            return False
+        f.seek(-4, os.SEEK_END)
+        return head == PARQUET_MAGIC and f.read(4) == PARQUET_MAGIC
 
 
 # Checkpoints ---------------------------------------------------------------------------------------

@@ -401,3 +401,44 @@ def test_one_rule_tells_a_hub_repo_id_from_a_local_path(text, repo_id, monkeypat
 
     monkeypatch.chdir(Path(__file__).resolve().parents[1])
     assert is_hub_repo_id(text) is repo_id
+
+
+def test_a_collection_killed_after_a_checkpoint_is_refused_by_training_and_finished_by_the_collector(tmp_path):
+    """kill -9 between the third episode's save and the next checkpoint: the dataset is finalised up to episode 2,
+    and the third episode's parquet file has no footer (what lerobot-train would meet as a pyarrow error)."""
+    import signal
+    import time
+
+    from lerobot_policy_tidal.checks import check_training_paths
+
+    root = tmp_path / "easy"
+    argv = [sys.executable, "-m", "gym_intercept.collect", "--task", "easy", "--episodes", "6", "--root", str(root),
+            "--image-size", "32", "--no-video", "--checkpoint-every", "2"]
+    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=ENV)
+    info, deadline = root / "meta" / "info.json", time.monotonic() + 300
+    while proc.poll() is None and time.monotonic() < deadline:
+        try:
+            saved = json.loads(info.read_text())["total_episodes"]
+        except (OSError, ValueError, KeyError):
+            saved = 0
+        if saved >= 3:
+            proc.send_signal(signal.SIGKILL)
+            break
+        time.sleep(0.01)
+    assert proc.wait(timeout=60) == -signal.SIGKILL, "the collector ended before its third episode was saved"
+    open_file = [p for p in root.glob("data/**/*.parquet") if not p.read_bytes().endswith(b"PAR1")]
+    assert open_file, "the kill landed after the file was closed; the case needs a file still being written"
+
+    code, output = cli("lerobot-train", "--policy.type=tidal", "--dataset.repo_id=local/killed",
+                       f"--dataset.root={root}", *TRAIN, f"--output_dir={tmp_path / 'out'}")
+    assert code != 0
+    assert last_line(output) == (
+        f"FileNotFoundError: --dataset.root={root} is unfinished: {open_file[0].relative_to(root)} ends before its "
+        "parquet footer (a collector stopped while writing it). Rerun the collector with the same --root to finish it "
+        "(python -m gym_intercept.collect resumes from its last checkpoint), then train.")
+    assert "Parquet magic bytes" not in output
+
+    resumed = subprocess.run(argv, capture_output=True, text=True, timeout=600, env=ENV)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    assert json.loads(info.read_text())["total_episodes"] == 6
+    check_training_paths(tmp_path / "out2", root)  # the finished dataset passes
