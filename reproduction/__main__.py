@@ -63,10 +63,14 @@ def main(argv: list[str] | None = None) -> None:
     out = (args.out or Path("results") / args.preset).resolve()
     suffix = "" if args.split == "test" else f"-{args.split}"
     publish = (args.publish or Path("docs") / "results" / f"{args.preset}{suffix}").resolve()
-    out.mkdir(parents=True, exist_ok=True)
-    if args.carry_from is not None:
+    if args.carry_from is not None:  # checked before anything is written
         if args.preset != "league":
             parser.error("--carry-from applies to --preset league only")
+        if not args.carry_from.is_file():
+            parser.error(f"--carry-from {args.carry_from}: no such file; pass a published league run's results.json "
+                         "(e.g. docs/results/league/results.json)")
+    out.mkdir(parents=True, exist_ok=True)
+    if args.carry_from is not None:
         league.carry(out, args.carry_from.resolve())
     for key, value in OFFLINE_ENV.items():
         os.environ.setdefault(key, value)

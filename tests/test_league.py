@@ -324,3 +324,17 @@ def test_the_committed_run_ran_each_cell_as_the_league_defines_it():
             assert r["argv"] == argv, cell.name
             assert len(r["successes"]) == league.episodes(PRESET, cell, "test")
             assert cell.protocol == "paused" or r["held"]["as_declared"]
+
+
+def test_carry_from_a_missing_file_is_refused_naming_the_flag_before_anything_is_written(tmp_path, capsys):
+    from reproduction.__main__ import main
+
+    out = tmp_path / "run"
+    with pytest.raises(SystemExit) as stop:
+        main(["--preset", "league", "--out", str(out), "--carry-from", str(tmp_path / "results.json"),
+              "--stages", "train"])
+    assert stop.value.code == 2
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert last.endswith(f"error: --carry-from {tmp_path / 'results.json'}: no such file; pass a published league "
+                         "run's results.json (e.g. docs/results/league/results.json)")
+    assert not out.exists()
