@@ -245,6 +245,7 @@ def resolve_env_call_pattern(policy_cfg, env_cfg) -> None:
 def check_delay_fits_the_chunk(policy_cfg, env_cfg) -> None:
     """Under `async_delay` the chunk a call computes is executed from its action d, d the call's delay in control
     steps: a delay of the whole chunk or more leaves it nothing to execute (chunks pile up in flight)."""
+    from gym_intercept.latency import CONTROL_PERIOD_MS
     from gym_intercept.protocol import make_latency_model
 
     if env_cfg.protocol != "async_delay":
@@ -257,7 +258,8 @@ def check_delay_fits_the_chunk(policy_cfg, env_cfg) -> None:
             f"--env.protocol=async_delay with --env.latency_profile={env_cfg.latency_profile}: a call takes up to "
             f"{longest} control steps, and this policy's chunks hold chunk_size={chunk} actions, so a chunk arrives "
             f"after its last action's time and about {math.ceil(longest / policy_cfg.n_action_steps)} chunks would "
-            f"be in flight at once. Declare calls shorter than {chunk} steps of 20 ms (< {chunk * 20} ms each), or "
+            f"be in flight at once. Declare calls shorter than {chunk} steps of {CONTROL_PERIOD_MS:g} ms (< "
+            f"{chunk * CONTROL_PERIOD_MS:g} ms each), or "
             "evaluate a policy trained with a longer --policy.chunk_size."
         )
 
