@@ -6,8 +6,9 @@ For each training seed, both checkouts collect the demo's data, train the demo's
 evaluated with the prompt its env gave before `InterceptEnvConfig.instruction` existed (the tier's name; the
 `prompt` cells), and the old checkout's models through the new checkout's evaluation (`cross`: the same weights,
 both evaluation paths), with either prompt. The same dataset indices also go through both checkouts' training
-windows and preprocessors (`compare_batches`). Every stage is a subprocess of the checkout's own venv and is skipped when its output
-exists, so a stopped run resumes; `summary.json` pairs the cells by (training seed, episode seed).
+windows and preprocessors (`compare_batches`). Every stage is a subprocess of the checkout's own venv and is
+skipped when its output exists, so a stopped run resumes; `summary.json` pairs the cells by (training seed,
+episode seed).
 
     python -m reproduction.port_check --old ../old --new . --seeds 0 1 2 3 4 --out outputs/port_check
 
