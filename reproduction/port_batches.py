@@ -1,9 +1,9 @@
 """The training batches a checkout's lerobot-train would feed TIDAL, written to one file for comparison with another
 checkout's (`reproduction.port_check` runs it in each venv, `compare_batches`): the same dataset indices through
-the checkout's own dataset windows (`resolve_delta_timestamps` of the default config with the privileged cue), collation and preprocessor
-(normalisation with the dataset's statistics), and one training step's loss and gradient norm of a policy built
-under a fixed seed. Run with the checkout's venv; it imports nothing of this repository but the policy
-plugin, so an older checkout's plugin runs it as it is.
+the checkout's own dataset windows (`resolve_delta_timestamps` of the default config with the privileged cue),
+collation and preprocessor (normalisation with the dataset's statistics), and one training step's loss and
+gradient norm of a policy built under a fixed seed. Run with the checkout's venv; it imports nothing of this
+repository but the policy plugin, so an older checkout's plugin runs it as it is.
 
     .venv/bin/python reproduction/port_batches.py --dataset-root DATA --out batches.safetensors
 """
