@@ -211,21 +211,25 @@ class DelayBeyondChunkError(EvalSettingsError):
 def resolve_env_call_pattern(policy_cfg, env_cfg) -> None:
     """The declared-latency env charges each call by what the policy computes in it: for a TIDAL policy that is
     `TidalConfig.call_pattern` (its schedule and settings). A missing `call_pattern` is filled in from it; one
-    given by hand that differs is refused, naming both."""
-    from gym_intercept.latency import kind_of_call, parse_call_schedule
+    given by hand that differs is refused, naming both. Then the env's delays must fit the policy's chunk
+    (`check_delay_fits_the_chunk`)."""
     from gym_intercept.lerobot_config import InterceptEnvConfig
 
     from lerobot_policy_tidal.configuration_tidal import TidalConfig
 
     if not (isinstance(policy_cfg, TidalConfig) and isinstance(env_cfg, InterceptEnvConfig)):
         return
-    if env_cfg.protocol == "paused" or env_cfg.latency_source != "declared":
-        check_delay_fits_the_chunk(policy_cfg, env_cfg)
-        return
+    if env_cfg.protocol != "paused" and env_cfg.latency_source == "declared":
+        _fill_or_check_call_pattern(policy_cfg, env_cfg)
+    check_delay_fits_the_chunk(policy_cfg, env_cfg)
+
+
+def _fill_or_check_call_pattern(policy_cfg, env_cfg) -> None:
+    from gym_intercept.latency import kind_of_call, parse_call_schedule
+
     own = policy_cfg.call_pattern
     if env_cfg.call_pattern is None:
         env_cfg.call_pattern = own
-        check_delay_fits_the_chunk(policy_cfg, env_cfg)
         return
     given = env_cfg.call_pattern
     given_kinds, own_kinds = parse_call_schedule(given), parse_call_schedule(own)
@@ -239,7 +243,6 @@ def resolve_env_call_pattern(policy_cfg, env_cfg) -> None:
             f"{policy_cfg.skip_elapsed_actions}): the env would charge the wrong latency. Leave --env.call_pattern "
             "out (it is filled in from the policy), or run the schedule it names with --policy.inference_schedule."
         )
-    check_delay_fits_the_chunk(policy_cfg, env_cfg)
 
 
 def check_delay_fits_the_chunk(policy_cfg, env_cfg) -> None:

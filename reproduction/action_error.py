@@ -27,17 +27,16 @@ def held_out_action_error(policy_path: Path, dataset_root: Path, episodes: list[
     from lerobot.envs.utils import prepare_canonical_observation
     from lerobot.policies.factory import make_pre_post_processors
 
-    from gym_intercept.collect import STATE_DIR, STATE_FILE, attempt_seed
+    from gym_intercept.collect import episode_origins
     from gym_intercept.lerobot_config import InterceptEnvConfig
-    from gym_intercept.tiers import TIERS
     from lerobot_policy_tidal import TidalPolicy
 
     policy = TidalPolicy.from_pretrained(policy_path).eval()
     pre, post = make_pre_post_processors(policy.config, pretrained_path=str(policy_path))
     dataset = LeRobotDataset("local/held_out", root=dataset_root)
-    state = json.loads((Path(dataset_root) / STATE_DIR / STATE_FILE).read_text())
-    if any(not 0 <= e < len(state["attempts"]) for e in episodes):
-        raise ValueError(f"episodes {episodes}: {dataset_root} holds episodes 0..{len(state['attempts']) - 1}")
+    origins = episode_origins(dataset_root)
+    if any(not 0 <= e < len(origins) for e in episodes):
+        raise ValueError(f"episodes {episodes}: {dataset_root} holds episodes 0..{len(origins) - 1}")
     std = torch.as_tensor(np.asarray(dataset.meta.stats["action"]["std"], dtype=np.float32))
     image_size = next(iter(policy.config.image_features.values())).shape[-1]
     n = policy.config.n_action_steps
@@ -47,11 +46,11 @@ def held_out_action_error(policy_path: Path, dataset_root: Path, episodes: list[
         start = int(dataset.meta.episodes["dataset_from_index"][episode])
         end = int(dataset.meta.episodes["dataset_to_index"][episode])
         actions = torch.stack([dataset.hf_dataset[i]["action"] for i in range(start, end)])
-        tier = next(t for t in TIERS.values() if t.description == dataset[start]["task"]).name
+        tier, seed = origins[episode]
         cfg = InterceptEnvConfig(task=tier, image_size=image_size, instruction=instruction)
         (env,) = [env for suite in make_env(cfg, n_envs=1).values() for env in suite.values()]
         try:
-            raw, _ = env.reset(seed=[attempt_seed(state["settings"]["seed"], state["attempts"][episode])])
+            raw, _ = env.reset(seed=[seed])
             for t in range(len(actions)):
                 if t % n == 0:
                     obs = prepare_canonical_observation(raw)

@@ -138,7 +138,7 @@ def evaluate(cell: EvalCell, checkouts: dict[str, Checkout], out: Path, seed: in
 def seed_pipeline(side: str, checkouts: dict[str, Checkout], out: Path, data: Path, seed: int, episodes: int) -> None:
     train(side, checkouts[side], out, data, seed)
     for cell in CELLS:
-        if cell.weights == side and (cell.weights == "new" or cell.evaluator == "old"):
+        if cell.weights == cell.evaluator == side:
             evaluate(cell, checkouts, out, seed, episodes)
 
 
@@ -231,8 +231,9 @@ def main() -> None:
     summary = summarize(out, args.seeds, checkouts)
     summary["batches"] = compare_batches(out, checkouts, {side: out / side / "data" for side in checkouts})
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
-    (out / "tables.md").write_text(tables(summary))
-    print(tables(summary))
+    text = tables(summary)
+    (out / "tables.md").write_text(text)
+    print(text)
 
 
 def tables(summary: dict) -> str:

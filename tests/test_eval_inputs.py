@@ -7,23 +7,18 @@ seed the collector used for that episode. Every key a TIDAL policy reads, and th
 mismatch here trains a policy on one input and evaluates it on another, which costs success silently.
 """
 
-import json
-
 import pytest
 import torch
 from torch.utils.data import default_collate
 
-from gym_intercept.collect import STATE_DIR, STATE_FILE, attempt_seed, collect
+from gym_intercept.collect import collect, episode_origins
 from gym_intercept.lerobot_config import InterceptEnvConfig
 from gym_intercept.tiers import TIERS
-
-SEED = 0
-
 
 @pytest.fixture(scope="module")
 def demonstrations(tmp_path_factory):
     """Two PNG-frame demonstrations, one of `static` and one of `easy` (two different prompts)."""
-    root = collect("static,easy", 2, tmp_path_factory.mktemp("inputs") / "data", seed=SEED, image_size=32,
+    root = collect("static,easy", 2, tmp_path_factory.mktemp("inputs") / "data", seed=0, image_size=32,
                    video=False)
     return root
 
@@ -32,9 +27,8 @@ def _episodes(root):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     dataset = LeRobotDataset("local/inputs", root=root)
-    attempts = json.loads((root / STATE_DIR / STATE_FILE).read_text())["attempts"]
     starts = [int(i) for i in dataset.meta.episodes["dataset_from_index"]]
-    return dataset, list(zip(starts, attempts, strict=True))
+    return dataset, list(zip(starts, episode_origins(root), strict=True))
 
 
 def _eval_observation(tier: str, seed: int, use_async_envs: bool) -> dict:
@@ -62,10 +56,9 @@ def _policy_inputs(observation: dict) -> dict:
 def test_the_env_prompts_the_policy_with_the_demonstrations_task(demonstrations, use_async_envs):
     dataset, episodes = _episodes(demonstrations)
     prompts = set()
-    for start, attempt in episodes:
+    for start, (tier, seed) in episodes:
         trained = dataset[start]["task"]
-        tier = next(t for t in TIERS.values() if t.description == trained).name
-        evaluated = _eval_observation(tier, attempt_seed(SEED, attempt), use_async_envs)["task"]
+        evaluated = _eval_observation(tier, seed, use_async_envs)["task"]
         assert evaluated == [trained], f"{tier}: the policy was trained on {trained!r}, evaluated on {evaluated}"
         prompts.add(trained)
     assert len(prompts) == 2  # both tiers' prompts were checked
@@ -73,10 +66,9 @@ def test_the_env_prompts_the_policy_with_the_demonstrations_task(demonstrations,
 
 def test_a_demonstrations_first_frame_reaches_the_policy_as_in_training(demonstrations):
     dataset, episodes = _episodes(demonstrations)
-    for start, attempt in episodes:
+    for start, (tier, seed) in episodes:
         trained = default_collate([dataset[start]])
-        tier = next(t for t in TIERS.values() if t.description == trained["task"][0]).name
-        evaluated = _eval_observation(tier, attempt_seed(SEED, attempt), use_async_envs=False)
+        evaluated = _eval_observation(tier, seed, use_async_envs=False)
         trained, evaluated = _policy_inputs(trained), _policy_inputs(evaluated)
         assert set(evaluated) == set(trained) >= {"observation.images.workspace", "observation.state",
                                                   "observation.contact", "observation.environment_state", "task"}

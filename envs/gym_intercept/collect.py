@@ -45,6 +45,18 @@ def attempt_seed(base_seed: int, attempt: int) -> int:
     return int(np.random.SeedSequence([base_seed, attempt]).generate_state(1)[0])
 
 
+def episode_origins(root: str | Path) -> list[tuple[str, int]]:
+    """(tier, env seed) of each saved episode of a dataset this collector wrote, in episode order: attempt `a` ran
+    tier a mod (number of tiers) from `attempt_seed(seed, a)`. The tier is not readable from the task string,
+    which `easy` and `hard` share."""
+    state = Checkpoints(Path(root)).load()
+    if state is None:
+        raise FileNotFoundError(f"{root} has no {STATE_DIR}/{STATE_FILE}: it was not written by gym_intercept.collect, "
+                                "so its episodes' tiers and seeds are unknown")
+    tiers = state["settings"]["task"].split(",")
+    return [(tiers[a % len(tiers)], attempt_seed(state["settings"]["seed"], a)) for a in state["attempts"]]
+
+
 def dataset_features(image_size: int, video: bool) -> dict:
     return {
         CAMERA_KEY: {
