@@ -109,6 +109,10 @@ class TidalConfig(PreTrainedConfig):
     # a target that does not move (ΔI = 0 there). Must match the pretrained weights.
     motion_input: str = "difference"
     motion_camera: str | None = None  # camera for the frame differences; None means the first one
+    # Calls between the two frames of φ_motion's ΔI: the N the model was trained with, recorded when the policy is
+    # built for training, so that executing another n_action_steps keeps the frame spacing it learned. None:
+    # n_action_steps.
+    motion_frame_lag: int | None = None
     motion_pretrained_path: str | None = None  # φ_motion weights from `python -m lerobot_policy_tidal.cli.pretrain_motion`
     motion_trainable: bool | None = None  # train φ_motion through the flow loss; None: only without pretrained weights
     privileged_motion_indices: list[int] = field(default_factory=lambda: [0, 1, 2, 3, 4, 5])  # env-state entries
@@ -195,6 +199,9 @@ class TidalConfig(PreTrainedConfig):
         )
         if self.num_flow_steps is not None:
             _require(self.num_flow_steps >= 1, "num_flow_steps", f"must be >= 1, got {self.num_flow_steps}")
+        if self.motion_frame_lag is not None:
+            _require(self.motion_frame_lag >= 1, "motion_frame_lag",
+                     f"must be >= 1 (calls between φ_motion's two frames), got {self.motion_frame_lag}")
         _require(
             not self.async_intent_refresh or InferenceSchedule(self.inference_schedule) is InferenceSchedule.TIDAL,
             "async_intent_refresh",
@@ -320,6 +327,11 @@ class TidalConfig(PreTrainedConfig):
     def sampled_stages(self) -> int:
         """Stages the training sampler draws from: latency_stages if misaligned, else 1 (stage 0 only)."""
         return self.latency_stages if self.training_alignment == "misaligned" else 1
+
+    @property
+    def resolved_motion_frame_lag(self) -> int:
+        """motion_frame_lag, or n_action_steps where it is None."""
+        return self.n_action_steps if self.motion_frame_lag is None else self.motion_frame_lag
 
     @property
     def resolved_refresh_steps(self) -> int:

@@ -61,6 +61,7 @@ class TidalPolicy(PreTrainedPolicy):
         tasks = getattr(dataset_meta, "tasks", None)
         if tasks is not None:  # building for training: the prompts the backbone learns to read
             config.training_tasks = sorted(map(str, tasks.index)) if len(tasks) <= MAX_RECORDED_TASKS else None
+            config.motion_frame_lag = config.n_action_steps  # the frame pairs of the training windows span N calls
         self._unseen_prompts: set[str] = set()
         self.config = config
         self.image_keys = config.visual_keys
@@ -69,7 +70,7 @@ class TidalPolicy(PreTrainedPolicy):
         self.backbone = make_backbone(config, num_cameras=len(self.image_keys))
         self.intent_proj = nn.Linear(self.backbone.out_dim, config.dim_model)
         self.motion = self._make_motion_predictor(config)
-        self._micro_cam = MicroCamBuffer(config.n_action_steps)  # select_action: one call per control step
+        self._micro_cam = MicroCamBuffer(config.resolved_motion_frame_lag)  # select_action: one call per control step
         self._request_cam = MicroCamBuffer(1)  # predict_action_chunk: one chunk request per executed prefix
         self.register_buffer(
             "privileged_index", torch.tensor(config.privileged_motion_indices, dtype=torch.long), persistent=False

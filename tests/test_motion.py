@@ -113,6 +113,30 @@ def test_policy_buffer_holds_previous_micro_frame_and_reset_clears_it(schedule):
     assert pairs[-1] == (50, 50)
 
 
+def test_a_model_executed_with_another_stride_pairs_frames_as_far_apart_as_in_training(tmp_path, synthetic_dataset):
+    """Training records the frame lag of its ΔI pairs (N calls); a checkpoint run with a longer execution stride
+    (asynchronous chunking's s = 8) keeps pairing each frame with the one N calls earlier, not s."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+    from test_policy import make_policy_and_data
+
+    cfg, *_ = make_policy_and_data(synthetic_dataset, motion_source="predicted", contact_key=None)
+    meta = LeRobotDatasetMetadata("local/synthetic", root=synthetic_dataset)
+    policy = TidalPolicy(cfg, dataset_stats=meta.stats, dataset_meta=meta)  # as lerobot-train builds it
+    assert cfg.motion_frame_lag == 4
+    policy.save_pretrained(tmp_path / "ckpt")
+    config = TidalConfig.from_pretrained(tmp_path / "ckpt")
+    config.inference_schedule, config.n_action_steps = "replan", 8
+    run = TidalPolicy.from_pretrained(tmp_path / "ckpt", config=config).eval()
+    pairs = []
+    run.motion.register_forward_pre_hook(lambda mod, args: pairs.append((args[0][0, 0, 0, 0].item(),
+                                                                          args[1][0, 0, 0, 0].item())))
+    for t in range(17):
+        run.select_action({"observation.image": torch.full((1, 3, 32, 32), float(t)),
+                           "observation.state": torch.zeros(1, 2), "task": ["t"]})
+    assert pairs == [(0, 0), (4, 8), (12, 16)]  # a chunk every 8 calls, each ΔI over 4
+
+
 def test_privileged_source_feeds_exactly_the_current_target_state():
     policy = make_policy("privileged")
     inputs = []
