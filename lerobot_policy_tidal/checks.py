@@ -11,7 +11,9 @@ docs/reliability.md lists every check and the message a user sees.
 
 from __future__ import annotations
 
+import hashlib
 import json
+import logging
 import math
 import os
 import shutil
@@ -72,6 +74,7 @@ class DataChecks:
         self.fps = getattr(dataset_meta, "fps", None)
         check_dataset_stats(dataset_stats, config, dataset_meta)
         check_episode_lengths(config, dataset_meta)
+        check_dataset_rate(config, self.fps)
 
     def batch(self, batch: Mapping) -> None:
         check_batch(batch, self.config, self.fps)
@@ -118,6 +121,25 @@ def check_episode_lengths(config, dataset_meta) -> None:
         f"actions from the last of latency_stages={config.latency_stages} stages, N={config.n_action_steps} apart): "
         "most samples would carry no target. Record longer episodes, or lower --policy.chunk_size / "
         "--policy.latency_stages."
+    )
+
+
+class RateMismatchError(ValueError):
+    """The policy's control rate is not the rate its data was recorded, or its env runs, at."""
+
+
+def check_dataset_rate(config, fps: float | None) -> None:
+    """TIDAL counts chunks, N, the refresh period and the deployment latency's held steps in dataset frames: they
+    are control steps only at the rate the data was recorded at, which the checkpoint then records as
+    `deployment_fps` (checked against the env or robot it runs on)."""
+    if fps is None or math.isclose(float(fps), config.deployment_fps):
+        return
+    raise RateMismatchError(
+        f"The dataset is recorded at {float(fps):g} fps and --policy.deployment_fps={config.deployment_fps:g}: "
+        "TIDAL counts its chunk, N and the deployment latency in the dataset's frames, so each would last "
+        f"{float(fps) / config.deployment_fps:.2f} times as long as it does in the data. Pass "
+        f"--policy.deployment_fps={float(fps):g} (the rate the robot or env must run at), or record at "
+        f"{config.deployment_fps:g} fps."
     )
 
 
@@ -194,77 +216,6 @@ def check_input_features(config, provided: Mapping) -> None:
                 f"env or dataset provides {got}. Evaluate with the observations it was trained on{hint}, or "
                 "retrain on these."
             )
-
-
-class EvalSettingsError(ValueError):
-    """The env's settings do not fit the evaluated policy (checked once `--policy.path` is read)."""
-
-
-class CallPatternMismatchError(EvalSettingsError):
-    """`--env.call_pattern` states another pattern than the evaluated TIDAL policy runs."""
-
-
-class DelayBeyondChunkError(EvalSettingsError):
-    """Under `async_delay` a call takes as long as the policy's whole chunk or longer."""
-
-
-def resolve_env_call_pattern(policy_cfg, env_cfg) -> None:
-    """The declared-latency env charges each call by what the policy computes in it: for a TIDAL policy that is
-    `TidalConfig.call_pattern` (its schedule and settings). A missing `call_pattern` is filled in from it; one
-    given by hand that differs is refused, naming both. Then the env's delays must fit the policy's chunk
-    (`check_delay_fits_the_chunk`)."""
-    from gym_intercept.lerobot_config import InterceptEnvConfig
-
-    from lerobot_policy_tidal.configuration_tidal import TidalConfig
-
-    if not (isinstance(policy_cfg, TidalConfig) and isinstance(env_cfg, InterceptEnvConfig)):
-        return
-    if env_cfg.protocol != "paused" and env_cfg.latency_source == "declared":
-        _fill_or_check_call_pattern(policy_cfg, env_cfg)
-    check_delay_fits_the_chunk(policy_cfg, env_cfg)
-
-
-def _fill_or_check_call_pattern(policy_cfg, env_cfg) -> None:
-    from gym_intercept.latency import kind_of_call, parse_call_schedule
-
-    own = policy_cfg.call_pattern
-    if env_cfg.call_pattern is None:
-        env_cfg.call_pattern = own
-        return
-    given = env_cfg.call_pattern
-    given_kinds, own_kinds = parse_call_schedule(given), parse_call_schedule(own)
-    # "a,b" and "a,b,a,b" are one pattern: compare the first calls and one common period after them.
-    calls = max(len(given_kinds[0]), len(own_kinds[0])) + math.lcm(len(given_kinds[1]), len(own_kinds[1]))
-    if [kind_of_call(*given_kinds, i) for i in range(calls)] != [kind_of_call(*own_kinds, i) for i in range(calls)]:
-        raise CallPatternMismatchError(
-            f"--env.call_pattern={given} differs from what this policy computes in each call, {own} "
-            f"(inference_schedule={policy_cfg.inference_schedule!r}, n_action_steps={policy_cfg.n_action_steps}, "
-            f"intent_refresh_steps={policy_cfg.resolved_refresh_steps}, skip_elapsed_actions="
-            f"{policy_cfg.skip_elapsed_actions}): the env would charge the wrong latency. Leave --env.call_pattern "
-            "out (it is filled in from the policy), or run the schedule it names with --policy.inference_schedule."
-        )
-
-
-def check_delay_fits_the_chunk(policy_cfg, env_cfg) -> None:
-    """Under `async_delay` the chunk a call computes is executed from its action d, d the call's delay in control
-    steps: a delay of the whole chunk or more leaves it nothing to execute (chunks pile up in flight)."""
-    from gym_intercept.latency import CONTROL_PERIOD_MS
-    from gym_intercept.protocol import make_latency_model
-
-    if env_cfg.protocol != "async_delay":
-        return
-    model = make_latency_model(env_cfg.protocol, env_cfg.latency_source, require_call_pattern=False,
-                               **env_cfg._latency_kwargs())
-    longest, chunk = (model.max_steps() if model is not None else 0), policy_cfg.chunk_size
-    if longest >= chunk:
-        raise DelayBeyondChunkError(
-            f"--env.protocol=async_delay with --env.latency_profile={env_cfg.latency_profile}: a call takes up to "
-            f"{longest} control steps, and this policy's chunks hold chunk_size={chunk} actions, so a chunk arrives "
-            f"after its last action's time and about {math.ceil(longest / policy_cfg.n_action_steps)} chunks would "
-            f"be in flight at once. Declare calls shorter than {chunk} steps of {CONTROL_PERIOD_MS:g} ms (< "
-            f"{chunk * CONTROL_PERIOD_MS:g} ms each), or "
-            "evaluate a policy trained with a longer --policy.chunk_size."
-        )
 
 
 # Training runs --------------------------------------------------------------------------------------
@@ -379,6 +330,52 @@ def hub_checkpoint_error(text: str, error: Exception) -> CheckpointError:
         f"from the Hub ({type(error).__name__}: {cause}): pass the pretrained_model directory of a training run, "
         "e.g. --policy.path=OUTPUT_DIR/checkpoints/last/pretrained_model, or a Hub repo id that exists."
     )
+
+
+CHECKSUM_KEY = "tidal.sha256"  # safetensors metadata: {tensor name: sha256 of its bytes}, written when a policy saves
+
+
+def tensor_sha256(tensor: Tensor) -> str:
+    return hashlib.sha256(tensor.detach().contiguous().cpu().reshape(-1).view(torch.uint8).numpy()).hexdigest()
+
+
+def write_checksums(directory: Path) -> None:
+    """Record every tensor's sha256 in the metadata of each weight file under `directory` (written anew beside
+    it, then moved over it, so an interrupted write leaves the old file)."""
+    from safetensors import safe_open
+    from safetensors.torch import load_file, save_file
+
+    for path in sorted(Path(directory).glob("model*.safetensors")):
+        with safe_open(str(path), "pt") as f:
+            metadata = dict(f.metadata() or {})
+        tensors = load_file(str(path))
+        metadata[CHECKSUM_KEY] = json.dumps({name: tensor_sha256(t) for name, t in sorted(tensors.items())})
+        partial = path.with_name(path.name + ".partial")
+        save_file(tensors, str(partial), metadata=metadata)
+        os.replace(partial, path)
+
+
+def check_checksums(path: str | os.PathLike, state: Mapping[str, Tensor]) -> None:
+    """Every tensor of a weight file must still have the sha256 recorded when it was saved: a flipped bit that
+    decodes as a finite number changes actions with no other sign. A file without checksums (written by another
+    tool) is warned about."""
+    from safetensors import safe_open
+
+    with safe_open(str(path), "pt") as f:
+        recorded = (f.metadata() or {}).get(CHECKSUM_KEY)
+    if recorded is None:
+        logging.getLogger(__name__).warning(
+            "%s records no tensor checksums (written by another tool than TidalPolicy.save_pretrained): its "
+            "weights cannot be checked for corruption that decodes as finite numbers.", path)
+        return
+    recorded = json.loads(recorded)
+    changed = sorted(name for name, tensor in state.items() if recorded.get(name) != tensor_sha256(tensor))
+    if changed:
+        raise CheckpointError(
+            f"Checkpoint file {path}: {len(changed)} tensor(s) differ from the checksums recorded when it was saved "
+            f"({', '.join(changed[:3])}{' ...' if len(changed) > 3 else ''}): its bytes are corrupt. Restore it or "
+            "use another checkpoint (e.g. an earlier step under checkpoints/)."
+        )
 
 
 def safetensors_problem(path: Path) -> str | None:

@@ -20,12 +20,10 @@ from pathlib import Path
 
 from lerobot_policy_tidal.checks import (
     CheckpointError,
-    EvalSettingsError,
     check_checkpoint_path,
     check_input_features,
     check_training_paths,
     hub_checkpoint_error,
-    resolve_env_call_pattern,
 )
 from lerobot_policy_tidal.repo_ids import is_hub_repo_id
 
@@ -46,7 +44,6 @@ def install() -> None:
     _check_checkpoints_before_loading()
     _check_the_server_checkpoint_path()
     _check_features_when_building_the_policy()
-    _fill_the_env_call_pattern_from_the_policy()
     _render_the_tidal_model_card()
     _shorten_torchcodec_warning()
 
@@ -83,7 +80,7 @@ def _surface_config_errors() -> None:
             origin = typing.get_origin(cls) or cls
             module = getattr(origin, "__module__", "")
             own = module.split(".")[0] in OWN_PACKAGES or f"{module}.{origin.__name__}" in SURFACED_LEROBOT_CONFIGS
-            if (own and isinstance(cause, (ValueError, TypeError))) or isinstance(cause, EvalSettingsError):
+            if (own and isinstance(cause, (ValueError, TypeError))):
                 raise DecodingError(tuple(path), str(cause)) from cause
             raise
 
@@ -186,25 +183,6 @@ def _check_training_inputs_before_the_first_step() -> None:
             check_training_paths(self.output_dir, getattr(self.dataset, "root", None))
 
     TrainPipelineConfig.validate = validate
-
-
-def _fill_the_env_call_pattern_from_the_policy() -> None:
-    """`lerobot-eval` reads `--policy.path` in EvalPipelineConfig.__post_init__, after the env config is parsed:
-    the wrapper then fills in, or checks, the intercept env's `call_pattern` from a TIDAL policy's config
-    (checks.resolve_env_call_pattern), before any env is built."""
-    from lerobot.configs.eval import EvalPipelineConfig
-
-    original = EvalPipelineConfig.__dict__.get("__post_init__")
-    if original is None or getattr(original, "_tidal_hook", False):
-        return
-
-    @_mark
-    @functools.wraps(original)
-    def __post_init__(self) -> None:
-        original(self)
-        resolve_env_call_pattern(self.policy, self.env)
-
-    EvalPipelineConfig.__post_init__ = __post_init__
 
 
 def _render_the_tidal_model_card() -> None:

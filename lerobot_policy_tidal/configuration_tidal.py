@@ -306,6 +306,13 @@ class TidalConfig(PreTrainedConfig):
         return call_pattern(self.inference_schedule, **self.plan_kwargs)
 
     @property
+    def call_pattern_settings(self) -> str:
+        """The settings `call_pattern` follows, for the intercept env's message when a hand-given pattern differs."""
+        return (f"inference_schedule={self.inference_schedule!r}, n_action_steps={self.n_action_steps}, "
+                f"intent_refresh_steps={self.resolved_refresh_steps}, async_intent_refresh="
+                f"{self.async_intent_refresh}, skip_elapsed_actions={self.skip_elapsed_actions}")
+
+    @property
     def stage_offsets(self) -> tuple[list[int], list[int]]:
         """(state offset, motion-partner offset) of each training stage k, in frames after the intent image.
 

@@ -22,7 +22,7 @@ from torch import Tensor, nn
 
 from lerobot_policy_tidal.backbone_base import ASSETS_DIR, BackboneCheckpoint
 from lerobot_policy_tidal.backbones import make_backbone
-from lerobot_policy_tidal.checks import CheckpointError, DataChecks
+from lerobot_policy_tidal.checks import CheckpointError, DataChecks, check_checksums, write_checksums
 from lerobot_policy_tidal.configuration_tidal import TidalConfig
 from lerobot_policy_tidal.flow_matching import (
     clean_prefix,
@@ -344,6 +344,20 @@ class TidalPolicy(PreTrainedPolicy):
                 "the previous one itself, and LeRobot blends plain chunks only. Set --policy.chunk_blend_steps=0 or "
                 "turn RTC off."
             )
+        if not 1 <= rtc.execution_horizon <= self.config.chunk_size:
+            raise ValueError(
+                f"RTC execution_horizon={rtc.execution_horizon} (--inference.rtc.execution_horizon / "
+                f"--policy.rtc_config.execution_horizon): it counts actions of this policy's chunk, which holds "
+                f"chunk_size={self.config.chunk_size}; give a value from 1 to {self.config.chunk_size} (8 is the "
+                "league's)."
+            )
+        if rtc.mode == "guided" and self.config.resolved_flow_steps == 1 and rtc.max_guidance_weight > 1:
+            logger.warning(
+                "RTC guidance with max_guidance_weight=%g on this policy's one Euler step (num_flow_steps=1): the "
+                "guided step moves the frozen prefix %g times past the previous chunk's actions instead of onto "
+                "them, which costs most of its success (docs/deployment.md, RTC with TIDAL). Set "
+                "--inference.rtc.max_guidance_weight=1 (lerobot-eval: --policy.rtc_config.max_guidance_weight=1), "
+                "unless the weight is what you are testing.", rtc.max_guidance_weight, rtc.max_guidance_weight)
         trained = self.config.rtc_training_max_delay
         if rtc.mode == "trained" and not trained:
             raise ValueError(
@@ -401,6 +415,10 @@ class TidalPolicy(PreTrainedPolicy):
             super()._save_pretrained(save_directory)
         finally:
             cfg.motion_pretrained_path, cfg.motion_trainable = saved
+        from lerobot.distributed import is_main_process
+
+        if is_main_process():  # the process that wrote the weights
+            write_checksums(Path(save_directory))  # checked when the weights load (_load_as_safetensor)
         # The backbone's weights are in model.safetensors too; what else rebuilding it needs (a `transformers`
         # backbone's config, tokenizer and image processor) goes to <dir>/backbone/, so the checkpoint loads
         # where `backbone_path` does not exist.
@@ -440,6 +458,7 @@ class TidalPolicy(PreTrainedPolicy):
                 f"({', '.join(broken[:3])}{' ...' if len(broken) > 3 else ''}): its bytes are corrupt. Restore it or use "
                 "another checkpoint (e.g. an earlier step under checkpoints/)."
             )
+        check_checksums(model_file, state)
         expected = model.state_dict()
         if model.config.motion_pretrained_path and not any(k.startswith("motion.") for k in state):
             # A checkpoint without φ_motion (trained on the privileged cue, or on none) deployed with a pretrained

@@ -50,16 +50,53 @@ def test_lerobots_act_runs_on_the_benchmark_without_the_tidal_plugin(tmp_path, a
     held_log, out = tmp_path / "held.jsonl", tmp_path / "eval"
     env = ["--env.type=intercept", "--env.task=easy", "--env.image_size=32", "--env.episode_length=40",
            f"--env.protocol={protocol}", f"--env.held_log_path={held_log}"]
-    if protocol == "non_paused":  # ACT runs a full inference, then plays the other 15 actions of its chunk
-        env += ["--env.latency_profile=orin", "--env.call_pattern=full,queued*15"]
+    if protocol == "non_paused":  # no --env.call_pattern: the env takes it from ACT's chunk_inference_spec()
+        env += ["--env.latency_profile=orin"]
     _run_without_tidal("lerobot.scripts.lerobot_eval", f"--policy.path={act_checkpoint}", "--policy.device=cpu",
                        *env, "--eval.n_episodes=1", "--eval.batch_size=1", f"--output_dir={out}")
     assert json.loads((out / "eval_info.json").read_text())["overall"]["n_episodes"] == 1
     (episode,) = [json.loads(line) for line in held_log.read_text().splitlines()]
     if protocol == "paused":
         assert set(episode["held"]) == {0} and len(episode["held"]) == 40
-    else:  # each full call holds the arm for the profile's full-inference time; queued calls hold nothing
+    else:  # ACT runs a full inference, then plays the other 15 actions of its chunk: each full call holds the arm
+        # for the profile's full-inference time, queued calls hold nothing
         expected = held_pattern(parse_call_pattern("full,queued*15"), LATENCY_PROFILES["orin"])
         assert expected[0] > 0 and set(expected[1:]) == {0}
         assert episode["held"] == [expected[i % 16] for i in range(len(episode["held"]))]
         assert sum(episode["held"]) + len(episode["held"]) == 40  # the budget counts simulated steps
+
+
+def test_a_call_pattern_other_than_acts_own_is_refused_before_the_first_episode(tmp_path, act_checkpoint):
+    """`tidal` is a registered pattern (TIDAL's plugin is importable here), but not what ACT computes per call."""
+    from conftest import run_cli
+
+    with pytest.raises(AssertionError) as err:
+        run_cli("lerobot-eval", f"--policy.path={act_checkpoint}", "--policy.device=cpu", "--env.type=intercept",
+                "--env.task=easy", "--env.image_size=32", "--env.protocol=non_paused", "--env.call_pattern=tidal",
+                "--eval.n_episodes=1", f"--output_dir={tmp_path / 'eval'}")
+    last = str(err.value).strip().splitlines()[-1]
+    assert last.startswith("error: --env.call_pattern=macro,queued*3,micro"), last
+    assert "full,queued*15 (from act's chunk_inference_spec(): prediction_steps=16, execution_steps=16)" in last
+    assert not (tmp_path / "eval").exists() or not (tmp_path / "eval" / "eval_info.json").exists()
+
+
+@pytest.mark.parametrize("overrides,pattern,source", [
+    ({}, "full,queued*15", "chunk_inference_spec(): prediction_steps=16, execution_steps=16"),
+    ({"n_action_steps": 4}, "full,queued*3", "chunk_inference_spec(): prediction_steps=16, execution_steps=4"),
+    # ACT's chunk contract refuses temporal ensembling; its select_action then computes a chunk every call.
+    ({"n_action_steps": 1, "temporal_ensemble_coeff": 0.01}, "full", "n_action_steps=1 (its chunk_inference_spec()"),
+])
+def test_the_env_reads_a_lerobot_policys_calls_from_its_chunk_contract(act_checkpoint, overrides, pattern, source):
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.policies.factory import get_policy_class
+
+    from gym_intercept.eval_hooks import policy_calls
+
+    config = PreTrainedConfig.from_pretrained(act_checkpoint)
+    for field, value in overrides.items():
+        setattr(config, field, value)
+    calls = policy_calls(config)
+    assert (calls.call_pattern, calls.chunk_size) == (pattern, 16) and source in calls.source, calls
+    if "temporal_ensemble_coeff" not in overrides:  # the same as the loaded policy's own contract
+        spec = get_policy_class("act").from_pretrained(act_checkpoint, config=config).chunk_inference_spec()
+        assert parse_call_pattern(calls.call_pattern) == ("full",) + ("queued",) * (spec.execution_steps - 1)

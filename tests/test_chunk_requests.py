@@ -152,6 +152,31 @@ def test_rtc_guidance_default_weight_extrapolates_one_step_past_the_previous_chu
     torch.testing.assert_close(guided[0, :3], free[0, :3] + 10 * (prev[:3] - free[0, :3]))
 
 
+@pytest.mark.parametrize("schedule,weight,warned", [("tidal", 10.0, True), ("tidal", 1.0, False),
+                                                     ("replan", 10.0, False)])
+def test_a_guidance_weight_above_one_on_a_one_step_head_is_warned_about(caplog, schedule, weight, warned):
+    """The default weight (10) on TIDAL's one Euler step lands ten times past the previous chunk (above); the
+    baselines' four-step integration is what LeRobot's default is made for."""
+    with caplog.at_level("WARNING", logger="lerobot_policy_tidal.modeling_tidal"):
+        _rtc_policy(schedule, max_guidance_weight=weight)
+    messages = [r.getMessage() for r in caplog.records if "max_guidance_weight" in r.getMessage()]
+    assert bool(messages) is warned, messages
+    if warned:
+        assert "max_guidance_weight=10 on this policy's one Euler step" in messages[0]
+        assert "--inference.rtc.max_guidance_weight=1" in messages[0]
+
+
+@pytest.mark.parametrize("horizon", [0, 17, 40])
+def test_an_execution_horizon_beyond_the_chunk_is_refused_when_rtc_is_set_up(horizon):
+    """lerobot-rollout and lerobot-eval both set RTC up through init_rtc_processor, before the first chunk."""
+    policy = _policy("tidal")
+    policy.config.rtc_config = RTCConfig(execution_horizon=horizon, max_guidance_weight=1.0)
+    with pytest.raises(ValueError, match=rf"execution_horizon={horizon} .*chunk_size=16; give a value from 1 to 16"):
+        policy.init_rtc_processor()
+    policy.config.rtc_config = RTCConfig(execution_horizon=16, max_guidance_weight=1.0)
+    policy.init_rtc_processor()  # the whole chunk is allowed
+
+
 def test_rtc_guides_the_baselines_multi_step_integration():
     policy = _rtc_policy("replan", max_guidance_weight=10.0)
     obs, noise = _obs(2), torch.randn(1, 16, 2, generator=torch.Generator().manual_seed(0))

@@ -106,6 +106,16 @@ def runs(tmp_path_factory):
         f.write(b"\xff" * 4096)
     jobs["eval_nan_weights"] = pool.submit(cli, "lerobot-eval", f"--policy.path={nan_weights}", *eval_args,
                                            f"--output_dir={tmp / 'o8'}")
+    # One flipped bit in a weight: the lowest mantissa bit of the file's last float32, a finite number still.
+    flipped = tmp / "flipped_bit"
+    shutil.copytree(checkpoint, flipped)
+    with open(flipped / "model.safetensors", "r+b") as f:
+        f.seek(-4, os.SEEK_END)
+        low = f.read(1)[0]
+        f.seek(-4, os.SEEK_END)
+        f.write(bytes([low ^ 0x01]))
+    jobs["eval_flipped_bit"] = pool.submit(cli, "lerobot-eval", f"--policy.path={flipped}", *eval_args,
+                                           f"--output_dir={tmp / 'o8b'}")
     # A dataset a killed collector left: its files, without the episode index it writes when it finishes.
     unfinished = tmp / "unfinished"
     shutil.copytree(data, unfinished)
@@ -146,7 +156,7 @@ def runs(tmp_path_factory):
         subprocess.run(["umount", str(mount)])
     results.update(healthy=healthy, collect=(collect.returncode, collect.stdout + collect.stderr),
                    paths={"checkpoint": checkpoint, "corrupt": corrupt, "nan": nan_root, "missing": tmp / "no_such_run",
-                          "nan_weights": nan_weights, "unfinished": unfinished, "a_file": tmp / "a_file",
+                          "nan_weights": nan_weights, "flipped": flipped, "unfinished": unfinished, "a_file": tmp / "a_file",
                           "mount_ro": tmp / "mount_ro"})
     return results
 
@@ -175,6 +185,8 @@ def test_healthy_runs_print_no_library_traceback(runs, case):
                             "observations it was trained on (for gym_intercept: --env.image_size=32)"),
         ("train_nan", "Dataset statistics of observation.state are not finite (NaN or inf in min, max, mean, std"),
         ("eval_nan_weights", "Checkpoint file {nan_weights}/model.safetensors holds NaN or inf in"),
+        ("eval_flipped_bit", "Checkpoint file {flipped}/model.safetensors: 1 tensor(s) differ from the checksums "
+                             "recorded when it was saved"),
         ("train_unfinished", "--dataset.root={unfinished} is unfinished: it has meta/info.json but no meta/episodes/"),
         ("train_output_under_a_file", "--output_dir={a_file}/out lies under {a_file}, which is a file"),
         ("train_short_episodes", "The dataset's episodes are 16-16 frames long (median 16), shorter than TIDAL's "
@@ -442,3 +454,57 @@ def test_a_collection_killed_after_a_checkpoint_is_refused_by_training_and_finis
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     assert json.loads(info.read_text())["total_episodes"] == 6
     check_training_paths(tmp_path / "out2", root)  # the finished dataset passes
+
+
+def test_a_dataset_recorded_at_another_rate_is_refused_and_its_rate_is_checked_against_the_env(tmp_path):
+    """TIDAL counts its chunk, N and latency in dataset frames: a 30 fps dataset trains only with
+    deployment_fps=30, which the checkpoint records, and the 50 Hz env then refuses it before the first episode."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+    from lerobot.utils.feature_utils import dataset_to_policy_features
+
+    from conftest import write_synthetic_dataset
+    from gym_intercept.eval_hooks import RateMismatchError as EnvRateMismatch
+    from gym_intercept.eval_hooks import resolve_call_pattern
+    from gym_intercept.lerobot_config import InterceptEnvConfig
+    from lerobot_policy_tidal import TidalConfig, TidalPolicy
+    from lerobot_policy_tidal.checks import RateMismatchError
+
+    root = write_synthetic_dataset(tmp_path / "thirty", fps=30)
+    meta = LeRobotDatasetMetadata("local/synthetic", root=root)
+    features = dataset_to_policy_features(meta.features)
+
+    def build(**overrides):
+        config = TidalConfig(device="cpu", input_features={k: f for k, f in features.items() if k != "action"},
+                             output_features={"action": features["action"]}, **overrides)
+        return TidalPolicy(config, dataset_stats=meta.stats, dataset_meta=meta)
+
+    with pytest.raises(RateMismatchError, match=r"recorded at 30 fps and --policy.deployment_fps=50: .* "
+                                                r"Pass --policy.deployment_fps=30"):
+        build(deployment_latency="orin", skip_elapsed_actions=True)
+    policy = build(deployment_fps=30)
+    policy.save_pretrained(tmp_path / "ckpt")
+    config = TidalConfig.from_pretrained(tmp_path / "ckpt")
+    assert config.deployment_fps == 30
+    with pytest.raises(EnvRateMismatch, match=r"deployment_fps=30 .* the intercept env steps at 50 Hz"):
+        resolve_call_pattern(config, InterceptEnvConfig(task="easy", protocol="paused"))
+    resolve_call_pattern(TidalConfig(device="cpu"), InterceptEnvConfig(task="easy", protocol="paused"))  # 50 Hz: runs
+
+
+def test_a_saved_policy_records_its_tensors_checksums_and_a_file_without_them_is_warned_about(tmp_path, caplog):
+    from safetensors import safe_open
+
+    from lerobot_policy_tidal import TidalPolicy
+    from lerobot_policy_tidal.checks import CHECKSUM_KEY
+
+    fixture = Path(__file__).parent / "fixtures" / "replay" / "checkpoint"  # written before checksums existed
+    with caplog.at_level("WARNING", logger="lerobot_policy_tidal.checks"):
+        policy = TidalPolicy.from_pretrained(fixture)
+    assert any("records no tensor checksums" in r.getMessage() for r in caplog.records)
+    policy.save_pretrained(tmp_path / "saved")
+    with safe_open(str(tmp_path / "saved" / "model.safetensors"), "pt") as f:
+        recorded = json.loads(f.metadata()[CHECKSUM_KEY])
+        assert set(recorded) == set(f.keys())
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="lerobot_policy_tidal.checks"):
+        TidalPolicy.from_pretrained(tmp_path / "saved")  # intact: loads, nothing to warn about
+    assert not [r for r in caplog.records if "checksum" in r.getMessage()]

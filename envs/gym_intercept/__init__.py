@@ -7,6 +7,7 @@ Importing registers the gym ids `gym_intercept/{Static,Easy,Hard}-v0` and the Le
 
 import gymnasium as gym
 
+from gym_intercept import eval_hooks
 from gym_intercept.lerobot_config import InterceptEnvConfig
 from gym_intercept.sim_robot import InterceptSim, InterceptSimConfig  # lerobot robot type `intercept_sim`
 from gym_intercept.tiers import TIERS
@@ -19,5 +20,7 @@ for _tier in TIERS.values():
             max_episode_steps=_tier.episode_steps,
             kwargs={"task": _tier.name},
         )
+
+eval_hooks.install()  # lerobot-eval fills in --env.call_pattern from the evaluated policy
 
 __all__ = ["InterceptEnvConfig", "InterceptSim", "InterceptSimConfig", "TIERS"]

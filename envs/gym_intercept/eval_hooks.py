@@ -1,0 +1,183 @@
+"""`lerobot-eval` on the intercept env: the declared-latency env charges each call by what the evaluated policy
+computes in it, so the env's `call_pattern` comes from the policy, for any LeRobot policy.
+
+LeRobot reads `--policy.path` in `EvalPipelineConfig.__post_init__`, after the env config is parsed and before any
+env is built: `install()` wraps it (the one LeRobot function this package patches) to call `resolve_call_pattern`.
+The pattern of a policy is
+- its config's own `call_pattern` where it states one (a TIDAL policy's follows its schedule and settings);
+- otherwise one full inference every `execution_steps` calls, from the policy's `chunk_inference_spec()` (LeRobot
+  0.7's chunk contract; the policy is built on the meta device to ask it, no weights are loaded);
+- for a policy whose chunk contract refuses its config (observation history, temporal ensembling), every
+  `n_action_steps` calls: how often its `select_action` refills its action queue.
+
+A missing `--env.call_pattern` is filled in; one given by hand that differs is refused, naming both. Under
+`async_delay`, a delay as long as the policy's chunk is refused, and a policy config that states the rate it counts
+control steps at (`deployment_fps`) must state the env's. Each fails before the first episode.
+"""
+
+from __future__ import annotations
+
+import functools
+import inspect
+import math
+from dataclasses import dataclass
+
+from gym_intercept.latency import CONTROL_PERIOD_MS, format_call_schedule, kind_of_call, parse_call_schedule
+
+HOOK_MARK = "_intercept_hook"
+# The LeRobot versions whose EvalPipelineConfig.__post_init__(self) this wrapper is written for.
+WRITTEN_FOR = ">=0.7.1,<0.8"
+
+
+class EvalSettingsError(ValueError):
+    """The env's settings do not fit the evaluated policy (checked once `--policy.path` is read)."""
+
+
+class CallPatternMismatchError(EvalSettingsError):
+    """`--env.call_pattern` states another pattern than the evaluated policy computes."""
+
+
+class RateMismatchError(EvalSettingsError):
+    """The policy counts control steps at another rate than the env steps at."""
+
+
+class DelayBeyondChunkError(EvalSettingsError):
+    """Under `async_delay` a call takes as long as the policy's whole chunk or longer."""
+
+
+@dataclass(frozen=True)
+class PolicyCalls:
+    """What an evaluated policy computes per call: its call pattern, chunk length, and where they come from."""
+
+    call_pattern: str
+    chunk_size: int
+    source: str  # for messages: which declaration of the policy gave them
+
+
+def policy_calls(policy_cfg) -> PolicyCalls:
+    """The call pattern and chunk length of the policy `policy_cfg` configures (see the module docstring)."""
+    stated = getattr(policy_cfg, "call_pattern", None)
+    if isinstance(stated, str):
+        settings = getattr(policy_cfg, "call_pattern_settings", "")
+        return PolicyCalls(stated, policy_cfg.chunk_size, f"{type(policy_cfg).__name__}.call_pattern ({settings})")
+    spec, why = _chunk_spec(policy_cfg)
+    if spec is not None:
+        prediction, execution = spec.prediction_steps, spec.execution_steps
+        source = (f"{policy_cfg.type}'s chunk_inference_spec(): prediction_steps={prediction}, "
+                  f"execution_steps={execution}")
+    else:
+        execution = int(getattr(policy_cfg, "n_action_steps", 1))
+        prediction = int(getattr(policy_cfg, "chunk_size", None) or getattr(policy_cfg, "horizon", execution))
+        source = f"{policy_cfg.type}'s n_action_steps={execution} (its chunk_inference_spec() refused: {why})"
+    return PolicyCalls(format_call_schedule((), ("full",) + ("queued",) * (execution - 1)), prediction, source)
+
+
+def _chunk_spec(policy_cfg):
+    """(the policy's ChunkPolicySpec, None) or (None, why not)."""
+    import torch
+    from lerobot.policies.factory import get_policy_class
+
+    try:
+        policy_class = get_policy_class(policy_cfg.type)
+        with torch.device("meta"):
+            policy = policy_class(policy_cfg)
+        return policy.chunk_inference_spec(), ""
+    except (ValueError, ImportError, NotImplementedError, TypeError) as e:
+        return None, str(e).splitlines()[0] if str(e) else type(e).__name__
+
+
+def resolve_call_pattern(policy_cfg, env_cfg) -> None:
+    """Fill in or check the intercept env's `call_pattern` from the evaluated policy, then check that its
+    `async_delay` delays fit the policy's chunk."""
+    from gym_intercept.lerobot_config import InterceptEnvConfig
+
+    if policy_cfg is None or not isinstance(env_cfg, InterceptEnvConfig):
+        return
+    check_control_rate(policy_cfg, env_cfg)
+    needs_pattern = env_cfg.protocol != "paused" and env_cfg.latency_source == "declared"
+    if not needs_pattern and env_cfg.protocol != "async_delay":
+        return
+    calls = policy_calls(policy_cfg)
+    if needs_pattern:
+        _fill_or_check(calls, env_cfg)
+    check_delay_fits_the_chunk(calls, env_cfg)
+
+
+def check_control_rate(policy_cfg, env_cfg) -> None:
+    """A policy config that states the rate it counts control steps at (`deployment_fps`, TIDAL's: its training
+    data's) runs only on an env stepping at that rate."""
+    rate = getattr(policy_cfg, "deployment_fps", None)
+    if isinstance(rate, (int, float)) and not math.isclose(float(rate), float(env_cfg.fps)):
+        raise RateMismatchError(
+            f"This policy counts its control steps at deployment_fps={rate:g} (the rate its training data was "
+            f"recorded at), and the intercept env steps at {env_cfg.fps} Hz: every action would last "
+            f"{rate / env_cfg.fps:.2f} times as long as it did in the data. Evaluate a policy trained on data "
+            f"recorded at {env_cfg.fps} Hz (gym_intercept.collect's)."
+        )
+
+
+def _fill_or_check(calls: PolicyCalls, env_cfg) -> None:
+    if env_cfg.call_pattern is None:
+        env_cfg.call_pattern = calls.call_pattern
+        return
+    given, own = parse_call_schedule(env_cfg.call_pattern), parse_call_schedule(calls.call_pattern)
+    # "a,b" and "a,b,a,b" are one pattern: compare the first calls and one common period after them.
+    n = max(len(given[0]), len(own[0])) + math.lcm(len(given[1]), len(own[1]))
+    if [kind_of_call(*given, i) for i in range(n)] != [kind_of_call(*own, i) for i in range(n)]:
+        raise CallPatternMismatchError(
+            f"--env.call_pattern={env_cfg.call_pattern} differs from what this policy computes in each call, "
+            f"{calls.call_pattern} (from {calls.source}): the env would charge the wrong latency. Leave "
+            "--env.call_pattern out (it is filled in from the policy), or change the policy's settings."
+        )
+
+
+def check_delay_fits_the_chunk(calls: PolicyCalls, env_cfg) -> None:
+    """Under `async_delay` the chunk a call computes is executed from its action d, d the call's delay in control
+    steps: a delay of the whole chunk or more leaves it nothing to execute (chunks pile up in flight)."""
+    from gym_intercept.protocol import make_latency_model
+
+    if env_cfg.protocol != "async_delay":
+        return
+    model = make_latency_model(env_cfg.protocol, env_cfg.latency_source, require_call_pattern=False,
+                               **env_cfg._latency_kwargs())
+    longest, chunk = (model.max_steps() if model is not None else 0), calls.chunk_size
+    if longest >= chunk:
+        execution = len(parse_call_schedule(calls.call_pattern)[1])
+        raise DelayBeyondChunkError(
+            f"--env.protocol=async_delay with --env.latency_profile={env_cfg.latency_profile}: a call takes up to "
+            f"{longest} control steps, and this policy's chunks hold chunk_size={chunk} actions, so a chunk arrives "
+            f"after its last action's time and about {math.ceil(longest / execution)} chunks would be in flight at "
+            f"once. Declare calls shorter than {chunk} steps of {CONTROL_PERIOD_MS:g} ms (< "
+            f"{chunk * CONTROL_PERIOD_MS:g} ms each), or evaluate a policy trained with a longer chunk."
+        )
+
+
+def install() -> None:
+    """Wrap `EvalPipelineConfig.__post_init__` to run `resolve_call_pattern` after LeRobot has read the policy.
+    A refusal is raised as draccus's DecodingError, which LeRobot's parser prints as `error: ...` (exit 1)."""
+    from draccus.utils import DecodingError
+    from lerobot.configs.eval import EvalPipelineConfig
+
+    original = EvalPipelineConfig.__dict__.get("__post_init__")
+    if original is not None and getattr(original, HOOK_MARK, False):
+        return
+    if original is None or list(inspect.signature(original).parameters) != ["self"]:
+        import lerobot
+
+        found = "no __post_init__" if original is None else f"__post_init__{inspect.signature(original)}"
+        raise RuntimeError(
+            f"gym_intercept.eval_hooks is written for LeRobot {WRITTEN_FOR}, whose EvalPipelineConfig.__post_init__"
+            f"(self) reads --policy.path; LeRobot {lerobot.__version__} has {found}. The intercept env cannot fill "
+            "in --env.call_pattern from the policy: update lerobot_env_intercept, or install a LeRobot it supports."
+        )
+
+    @functools.wraps(original)
+    def __post_init__(self) -> None:
+        original(self)
+        try:
+            resolve_call_pattern(self.policy, self.env)
+        except EvalSettingsError as e:
+            raise DecodingError((), str(e)) from e
+
+    setattr(__post_init__, HOOK_MARK, True)
+    EvalPipelineConfig.__post_init__ = __post_init__
