@@ -27,7 +27,7 @@ import tempfile
 import time
 
 import torch
-from gym_intercept.latency import CONTROL_PERIOD_MS
+from chunk_timing import CONTROL
 from lerobot.configs.types import FeatureType, PolicyFeature
 
 from lerobot_policy_tidal import TidalConfig, TidalPolicy
@@ -105,7 +105,7 @@ def main() -> None:
     parser.add_argument("--image-size", type=int, default=224, help="the ViT's input size (cameras are resized)")
     parser.add_argument("--patch", type=int, default=16)
     parser.add_argument("--camera", type=int, default=96, help="camera image size in px")
-    parser.add_argument("--period-ms", type=float, default=CONTROL_PERIOD_MS, help="control period of the loop")
+    parser.add_argument("--period-ms", type=float, default=CONTROL.period_ms, help="control period of the loop")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     period_s = args.period_ms / 1e3

@@ -15,7 +15,7 @@ import statistics
 import time
 
 import torch
-from gym_intercept.latency import CONTROL_PERIOD_MS
+from chunk_timing import CONTROL
 from lerobot.configs.types import FeatureType, PolicyFeature
 
 from lerobot_policy_tidal import TidalConfig, TidalPolicy
@@ -101,7 +101,7 @@ def main() -> None:
     print(f"| ratio micro / full | {micro / full:.3f} |\n")
 
     print(f"| schedule | backbone calls / {STEPS} steps | head evals / {STEPS} steps | select_action median (ms/step) "
-          f"| outside forwards | mean T_inf per update (ms) | update rate at {1e3 / CONTROL_PERIOD_MS:g} Hz |")
+          f"| outside forwards | mean T_inf per update (ms) | update rate at {CONTROL.fps:g} Hz |")
     print("|---|---|---|---|---|---|---|")
     for schedule in ("open_loop", "replan", "tidal"):
         pol = make_policy(schedule, args.image_size, args.state_dim, args.action_dim)
@@ -112,7 +112,7 @@ def main() -> None:
         outside = statistics.median((r[0] - r[1]) / r[0] for r in runs)
         execute = plan_step(schedule, 0, **pol.config.plan_kwargs).execute  # actions run per chunk update
         t_inf = total / counts.chunks  # compute time per chunk update
-        rate = 1e3 / (t_inf + execute * CONTROL_PERIOD_MS)
+        rate = 1e3 / (t_inf + execute * CONTROL.period_ms)
         print(f"| {schedule} | {counts.backbone_calls} | {counts.head_evals} | {total / STEPS:.3f} | "
               f"{outside * 100:.2f} % | {t_inf:.2f} | {rate:.1f} Hz |")
 

@@ -24,9 +24,10 @@ from lerobot.policies.factory import make_pre_post_processors  # noqa: E402
 
 from gym_intercept.sim_robot import ACTION_KEYS, CAMERA_KEY, STATE_KEYS, InterceptSim, InterceptSimConfig  # noqa: E402
 from gym_intercept.tiers import TIERS  # noqa: E402
+from chunk_timing import CONTROL  # noqa: E402
 from lerobot_policy_tidal import TidalPolicy  # noqa: E402
 
-DT = 0.02
+DT = CONTROL.dt
 
 
 def run(checkpoint: str, episodes: int, seed: int, reset: bool) -> tuple[list[dict], list[tuple[float, float]]]:

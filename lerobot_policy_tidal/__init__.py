@@ -1,12 +1,12 @@
 """TIDAL (Temporally Interleaved Diffusion and Action Loop) as a LeRobot policy plugin.
 
-Importing the package registers the `tidal` policy type, the `intercept` env (gym_intercept) and
-the env's call patterns `tidal`, `open_loop` and `replan` (each schedule at TidalConfig's defaults);
-lerobot's plugin discovery imports it because the distribution is named `lerobot_policy_tidal`.
+Importing the package registers the `tidal` policy type and the call patterns `tidal`, `open_loop` and `replan`
+(each schedule at TidalConfig's defaults, in chunk_timing); lerobot's plugin discovery imports it because the
+distribution is named `lerobot_policy_tidal`. It does not need the interception benchmark (the `sim` extra,
+lerobot_env_intercept), which registers `--env.type=intercept` through its own plugin.
 """
 
-import gym_intercept  # noqa: F401  (registers the interception env with gymnasium and lerobot)
-from gym_intercept.latency import register_call_pattern
+from chunk_timing import register_call_pattern
 
 from lerobot_policy_tidal import cli_hooks
 from lerobot_policy_tidal.configuration_tidal import TidalConfig

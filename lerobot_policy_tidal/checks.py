@@ -29,12 +29,9 @@ from lerobot.configs.types import FeatureType
 from lerobot.utils.constants import ACTION, OBS_IMAGE
 from torch import Tensor
 
-from gym_intercept.lerobot_config import CAMERA_KEY
 from lerobot_policy_tidal.repo_ids import is_hub_repo_id
 
 CONFIG_NAME = "config.json"
-# Checkpoints trained on datasets collected before the env named its camera read it as `observation.image`.
-LEGACY_CAMERA_RENAME = {OBS_IMAGE: CAMERA_KEY}
 WEIGHTS_NAME = "model.safetensors"
 
 
@@ -189,6 +186,15 @@ def check_loss(loss: Tensor, batch: Mapping, policy) -> None:
 # Observations against the checkpoint ---------------------------------------------------------------
 
 
+def _benchmark_camera() -> str | None:
+    """The interception env's camera key, where the benchmark is installed (the policy runs without it)."""
+    try:
+        from gym_intercept.lerobot_config import CAMERA_KEY
+    except ImportError:
+        return None
+    return CAMERA_KEY
+
+
 def check_input_features(config, provided: Mapping) -> None:
     """`config.input_features` (the trained shapes) against the features of the env or dataset."""
     trained = config.input_features
@@ -196,9 +202,11 @@ def check_input_features(config, provided: Mapping) -> None:
     if missing:
         key = missing[0]
         hint = "Evaluate on the observations it was trained on, or retrain on these."
-        if key == OBS_IMAGE and LEGACY_CAMERA_RENAME[OBS_IMAGE] in provided:
+        camera = _benchmark_camera()
+        if key == OBS_IMAGE and camera in provided:
+            # Checkpoints trained on interception data collected before the env named its camera read `observation.image`.
             hint = ("It was trained on data collected before the camera was named: pass "
-                    f"--rename_map='{json.dumps({v: k for k, v in LEGACY_CAMERA_RENAME.items()})}'.")
+                    f"--rename_map='{json.dumps({camera: OBS_IMAGE})}'.")
         raise ObservationMismatchError(
             f"The policy was trained with {key} (shape {tuple(trained[key].shape)}), which the env or dataset "
             f"does not provide (it provides {sorted(k for k in provided if k != ACTION)}). {hint}"

@@ -4,15 +4,17 @@
 Why wrappers: lerobot's CLIs parse with draccus and load checkpoints in lerobot code that the plugin cannot
 change; lerobot imports the plugin before it parses (plugin discovery). Each wrapper
 - calls the wrapped function unchanged for valid input and only adds a check or a clearer error;
-- is installed at most once (marked with `_tidal_hook`), and is skipped where lerobot no longer has the
-  wrapped name (the plugin then works as without it; tests/test_errors.py notices).
+- is installed at most once (marked with `_tidal_hook`);
+- checks the name and signature of what it wraps against LeRobot WRITTEN_FOR and fails, naming itself and the
+  installed LeRobot, where they changed (`HookSignatureError`).
 
-docs/reliability.md lists the messages.
+docs/reliability.md tables the wrappers and lists the messages.
 """
 
 from __future__ import annotations
 
 import functools
+import inspect
 import logging
 import sys
 import typing
@@ -27,6 +29,7 @@ from lerobot_policy_tidal.checks import (
 )
 from lerobot_policy_tidal.repo_ids import is_hub_repo_id
 
+WRITTEN_FOR = ">=0.7.1,<0.8"  # the LeRobot versions whose functions the wrappers below are written against
 OWN_PACKAGES = ("lerobot_policy_tidal", "gym_intercept")
 # LeRobot configs whose own __post_init__ messages draccus would bury the same way (lerobot-rollout's).
 SURFACED_LEROBOT_CONFIGS = ("lerobot.rollout.configs.RolloutConfig",)
@@ -53,6 +56,28 @@ def _mark(fn):
     return fn
 
 
+class HookSignatureError(RuntimeError):
+    """A function a wrapper is written for is gone from the installed LeRobot, or takes other parameters."""
+
+
+def _wrappable(original, where: str, parameters: tuple[str, ...], hook: str):
+    """`original`, checked: None where it is already wrapped; a HookSignatureError where it is missing or its
+    first parameters are not `parameters`."""
+    if getattr(original, "_tidal_hook", False):
+        return None
+    found = None if original is None else tuple(inspect.signature(original).parameters)
+    if found is None or found[:len(parameters)] != parameters:
+        import lerobot
+
+        has = "no such function" if found is None else f"({', '.join(found)})"
+        raise HookSignatureError(
+            f"lerobot_policy_tidal's {hook} wraps {where}({', '.join(parameters)}) as in LeRobot {WRITTEN_FOR}; the "
+            f"installed LeRobot {getattr(lerobot, '__version__', '?')} has {has}. Install a LeRobot {WRITTEN_FOR} or a "
+            "lerobot_policy_tidal written for this one (docs/reliability.md lists every wrapper)."
+        )
+    return original
+
+
 def _surface_config_errors() -> None:
     """draccus turns a ValueError raised by a config's __post_init__ into "Couldn't instantiate class X using
     the given arguments." and drops the message (draccus.parsers.decoding.decode_dataclass). For the plugin's
@@ -64,8 +89,9 @@ def _surface_config_errors() -> None:
         from draccus.utils import DecodingError, ParsingError
     except ImportError:
         return
-    original = getattr(decoding, "decode_dataclass", None)
-    if original is None or getattr(original, "_tidal_hook", False):
+    original = _wrappable(getattr(decoding, "decode_dataclass", None), "draccus.parsers.decoding.decode_dataclass",
+                          ("cls", "d", "path"), "parser hook")
+    if original is None:
         return
 
     @_mark
@@ -95,8 +121,9 @@ def _check_checkpoints_before_loading() -> None:
     from lerobot.configs.policies import PreTrainedConfig
 
     bound = PreTrainedConfig.__dict__.get("from_pretrained")
-    original = getattr(bound, "__func__", None)
-    if original is None or getattr(original, "_tidal_hook", False):
+    original = _wrappable(getattr(bound, "__func__", None), "lerobot.configs.policies.PreTrainedConfig.from_pretrained",
+                          ("cls", "pretrained_name_or_path"), "checkpoint hook")
+    if original is None:
         return
 
     @_mark
@@ -120,8 +147,10 @@ def _check_the_server_checkpoint_path() -> None:
     deployment = sys.modules.get("lerobot.remote_inference.deployment")
     if deployment is None:
         return
-    original = getattr(deployment, "resolve_artifact", None)
-    if original is None or getattr(original, "_tidal_hook", False):
+    original = _wrappable(getattr(deployment, "resolve_artifact", None),
+                          "lerobot.remote_inference.deployment.resolve_artifact", ("repo_or_path", "revision"),
+                          "server checkpoint hook")
+    if original is None:
         return
 
     @_mark
@@ -146,8 +175,10 @@ def _check_features_when_building_the_policy() -> None:
     `--rename_map` is given."""
     from lerobot.policies import factory
 
-    original = getattr(factory, "validate_visual_features_consistency", None)
-    if original is None or getattr(original, "_tidal_hook", False):
+    original = _wrappable(getattr(factory, "validate_visual_features_consistency", None),
+                          "lerobot.policies.factory.validate_visual_features_consistency", ("cfg", "features"),
+                          "feature hook")
+    if original is None:
         return
 
     @_mark
@@ -169,8 +200,9 @@ def _check_training_inputs_before_the_first_step() -> None:
     in a Hub-offline error naming no cause), each naming the fix (checks.check_training_paths)."""
     from lerobot.configs.train import TrainPipelineConfig
 
-    original = TrainPipelineConfig.__dict__.get("validate")
-    if original is None or getattr(original, "_tidal_hook", False):
+    original = _wrappable(TrainPipelineConfig.__dict__.get("validate"), "lerobot.configs.train.TrainPipelineConfig.validate",
+                          ("self",), "training-input hook")
+    if original is None:
         return
 
     @_mark
@@ -191,8 +223,10 @@ def _render_the_tidal_model_card() -> None:
     validated against HF_ENDPOINT (hub.generate_model_card)."""
     from lerobot.common import train_utils
 
-    original = getattr(train_utils, "generate_model_card", None)
-    if original is None or getattr(original, "_tidal_hook", False):
+    original = _wrappable(getattr(train_utils, "generate_model_card", None),
+                          "lerobot.common.train_utils.generate_model_card", ("model_cfg", "cfg", "dataset_meta"),
+                          "model-card hook")
+    if original is None:
         return
 
     @_mark

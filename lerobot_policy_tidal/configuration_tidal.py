@@ -12,7 +12,7 @@ from lerobot.optim import AdamWConfig
 from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 from lerobot.policies.rtc.configuration_rtc import RTCConfig
 
-from gym_intercept.latency import held_pattern, held_steps_for, parse_latency_profile
+from chunk_timing import CALL_KINDS, CONTROL, ControlClock, LatencyProfile
 
 from lerobot_policy_tidal.latency_sampler import deployment_offsets, observation_offsets
 from lerobot_policy_tidal.inference_schedule import SCHEDULES, InferenceSchedule, call_kinds, call_pattern, first_plan
@@ -52,7 +52,9 @@ class TidalConfig(PreTrainedConfig):
 
     # Deployment latency: the time that passes while a call computes, in the env's declared-latency format.
     deployment_latency: str | None = None  # None: paused (none passes) | orin | heavy | "full=93,macro=63,micro=19,queued=0"
-    deployment_fps: float = 50.0  # control rate the latency is counted in (held steps = round(ms * fps / 1000))
+    # Control rate the latency, N and the chunk are counted in (held steps = round(ms * fps / 1000)): the training
+    # data's frame rate, which training checks.
+    deployment_fps: float = CONTROL.fps
     latency_matched_training: bool = False  # stage k's state/targets/motion pair at the deployment timeline's offsets, not kN
     skip_elapsed_actions: bool = False  # execute a chunk from action d, d = control steps its call took
     # Asynchronous chunking's blending, as LeRobot 0.7's remote client merges an aligned chunk: the first
@@ -180,7 +182,7 @@ class TidalConfig(PreTrainedConfig):
         _require(self.deployment_fps > 0, "deployment_fps", f"must be > 0, got {self.deployment_fps}")
         if self.deployment_latency is not None:
             try:
-                parse_latency_profile(self.deployment_latency, "TidalConfig.deployment_latency")
+                self.deployment_profile
             except ValueError as err:
                 raise ValueError(str(err)) from None
         for name in ("latency_matched_training", "skip_elapsed_actions"):
@@ -283,12 +285,22 @@ class TidalConfig(PreTrainedConfig):
 
     # Derived quantities.
     @property
+    def control_clock(self) -> ControlClock:
+        """The deployment's control clock, at `deployment_fps`."""
+        return ControlClock(self.deployment_fps)
+
+    @property
+    def deployment_profile(self) -> LatencyProfile | None:
+        """`deployment_latency` parsed (None: paused)."""
+        if self.deployment_latency is None:
+            return None
+        return LatencyProfile.parse(self.deployment_latency, "TidalConfig.deployment_latency")
+
+    @property
     def elapsed_steps(self) -> dict[str, int]:
         """Control steps that pass while a call of each kind computes under `deployment_latency` (0 if None)."""
-        if self.deployment_latency is None:
-            return {kind: 0 for kind in ("full", "macro", "micro", "queued")}
-        profile = parse_latency_profile(self.deployment_latency, "TidalConfig.deployment_latency")
-        return {kind: held_steps_for(ms, 1000.0 / self.deployment_fps) for kind, ms in profile.items()}
+        profile = self.deployment_profile
+        return profile.held_steps(self.control_clock) if profile is not None else dict.fromkeys(CALL_KINDS, 0)
 
     def _plan_kwargs(self, elapsed) -> dict:
         return dict(chunk_size=self.chunk_size, n_action_steps=self.n_action_steps,
@@ -317,12 +329,12 @@ class TidalConfig(PreTrainedConfig):
         """(state offset, motion-partner offset) of each training stage k, in frames after the intent image.
 
         kN and kN - N (paused); with `latency_matched_training`, the frames the deployment timeline
-        of this schedule and `deployment_latency` observes (gym_intercept.latency.observation_steps).
+        of this schedule and `deployment_latency` observes (chunk_timing.observation_steps).
         """
         held = [0]
         if self.latency_matched_training:
             kinds = call_kinds(self.inference_schedule, **self.plan_kwargs)
-            held = held_pattern(kinds, parse_latency_profile(self.deployment_latency), 1000.0 / self.deployment_fps)
+            held = [self.deployment_profile.held(kind, self.control_clock) for kind in kinds]
         return deployment_offsets(held, self.n_action_steps, self.sampled_stages, self.resolved_refresh_steps)
 
     @property

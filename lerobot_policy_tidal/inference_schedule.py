@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from enum import Enum
 from typing import Any, Callable
 
-from gym_intercept.latency import format_call_schedule
+from chunk_timing import CallKind, format_call_schedule
 
 
 class InferenceSchedule(str, Enum):
@@ -26,15 +26,6 @@ class InferenceSchedule(str, Enum):
 
 
 SCHEDULES = tuple(s.value for s in InferenceSchedule)
-
-
-class CallKind(str, Enum):
-    """What one control step costs; its value is the call kind of `gym_intercept.latency`'s profiles."""
-
-    FULL = "full"  # backbone + multi-step integration (open_loop / replan inference)
-    MACRO = "macro"  # backbone + the micro step that follows it (start of a TIDAL macro cycle)
-    MICRO = "micro"  # action head only, on the cached intent
-    QUEUED = "queued"  # pop a queued action, no network
 
 
 @dataclass(frozen=True)
@@ -100,7 +91,7 @@ def call_period(schedule: InferenceSchedule | str, *, chunk_size: int, n_action_
 
 
 def call_kinds(schedule: InferenceSchedule | str, **plan) -> tuple[str, ...]:
-    """One period of call kinds: what a declared-latency env charges (see gym_intercept.latency)."""
+    """One period of call kinds: what a declared-latency env charges (see chunk_timing)."""
     return tuple(plan_step(schedule, step, **plan).kind.value for step in range(call_period(schedule, **plan)))
 
 

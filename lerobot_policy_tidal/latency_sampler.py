@@ -14,7 +14,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
-from gym_intercept.latency import observation_steps
+from chunk_timing import observation_steps
 from torch import Tensor
 
 

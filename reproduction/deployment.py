@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import yaml
+from chunk_timing import CONTROL
 
 from gym_intercept.lerobot_config import CAMERA_KEY
 from gym_intercept.tiers import TIERS
@@ -89,7 +90,7 @@ def rollout_argv(cell: Cell, ckpt: Path, cfg: dict | None, run_dir: Path, image_
              "--robot.float_observations=state", f"--robot.seed={test_seed_base(0)}",
              f"--robot.episode_log_path={run_dir / 'episodes.jsonl'}", "--robot.log_command_times=true",
              f"--robot.calibration_dir={run_dir / 'calibration'}"]
-    common = ["--fps=50", f"--duration={seconds:g}", "--return_to_initial_position=false",
+    common = [f"--fps={CONTROL.fps:g}", f"--duration={seconds:g}", "--return_to_initial_position=false",
               f"--task={TIERS[TIER].description}"]
     if cell.path == "sync":
         return [str(stages.BIN / "lerobot-rollout"), "--strategy.type=base", *robot, f"--policy.path={ckpt}",

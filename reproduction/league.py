@@ -35,14 +35,13 @@ import math
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
-from gym_intercept.latency import held_steps_for, parse_latency_profile
+from chunk_timing import CONTROL, LATENCY_PROFILES, LatencyProfile
 
 from reproduction.cells import NATIVE_REFRESH
 from reproduction.presets import PRESETS, Preset
 from reproduction.seeds import MAX_EPISODES, episode_seeds, validation_seed_base
 
-CONTROL_MS = 20  # one control step at 50 Hz
-HEAD_MS = 19  # one action-head call (the orin and heavy profiles' micro): one control step
+HEAD_MS = LATENCY_PROFILES["orin"]["micro"]  # one action-head call (the orin and heavy profiles' micro): one control step
 DELAYS = (0, 2, 4, 6, 8)  # control steps a backbone call takes under the async protocol
 N_ACTION_STEPS = 4  # N of the league's models (TidalConfig's default): TIDAL's micro stride
 ASYNC_HORIZON = 8  # s: actions of a chunk executed before the next one takes over (asynchronous chunking, RTC)
@@ -62,7 +61,8 @@ LEAGUE = PRESETS["league"]
 def delay_profile(d: int) -> str:
     """Declared latency of the async sweep: a backbone call (full or macro) takes d control steps, an
     action-head call one (none at d = 0)."""
-    return f"full={CONTROL_MS * d},macro={CONTROL_MS * d},micro={min(CONTROL_MS * d, HEAD_MS)},queued=0"
+    backbone = CONTROL.period_ms * d
+    return str(LatencyProfile({"full": backbone, "macro": backbone, "micro": min(backbone, HEAD_MS), "queued": 0}))
 
 
 @dataclass(frozen=True)
@@ -158,7 +158,7 @@ class LeagueCell:
         of N that covers the backbone's steps (a call takes at least one step, so the backbone has finished)."""
         if not self.spec.async_refresh:
             return None
-        backbone = held_steps_for(parse_latency_profile(self.latency)["macro"])
+        backbone = LatencyProfile.parse(self.latency).held("macro")
         return N_ACTION_STEPS * max(1, math.ceil(backbone / N_ACTION_STEPS))
 
     def policy_settings(self) -> dict:
@@ -496,16 +496,15 @@ def held_summary(episodes: list[dict], argv: list[str]) -> dict:
     """The env's held-step log of one seed's episodes, checked against the latency the cell declared: per episode
     its seed, end and calls, and whether every call held (sync) or was delayed (async) the steps its kind declares
     (a sync episode's last call may hold less: the episode ended during it)."""
-    from gym_intercept.latency import held_pattern, kind_of_call, parse_call_schedule, parse_latency_profile
+    from chunk_timing import CallPattern, LatencyProfile
 
     from reproduction.eval_worker import flag
 
-    profile = parse_latency_profile(flag(argv, "env.latency_profile"))
-    first, period = (held_pattern(kinds, profile) for kinds in parse_call_schedule(flag(argv, "env.call_pattern")))
+    declared = CallPattern.parse(flag(argv, "env.call_pattern")).held(LatencyProfile.parse(flag(argv, "env.latency_profile")))
     exact = flag(argv, "env.protocol") == "async_delay"
 
     def matches(held: list[int]) -> bool:
-        expected = [kind_of_call(first, period, i) for i in range(len(held))]
+        expected = [declared.kind(i) for i in range(len(held))]
         return held == expected if exact else held[:-1] == expected[:-1] and held[-1] <= expected[-1]
 
     return {"episodes": [{"seed": e["seed"], "end": e["end"], "calls": len(e["held"])} for e in episodes],
@@ -756,7 +755,7 @@ def _plot(cells: dict, target: Path) -> None:
         high = [r["ci95"][1] - r["mean"] if r["ci95"] else 0 for _, r in points]
         ax.errorbar(xs, means, yerr=[low, high], marker="o", capsize=3, label=method.row)
         top = max(top, *(m + h for m, h in zip(means, high)))
-    ax.set_xlabel("delay d (control steps of a backbone call, 20 ms each)")
+    ax.set_xlabel(f"delay d (control steps of a backbone call, {CONTROL.period_ms:g} ms each)")
     ax.set_ylabel("success rate (hard)")
     ax.set_xticks(list(DELAYS))
     ax.set_ylim(0, min(1.0, max(0.7, top + 0.05)))

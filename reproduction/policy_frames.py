@@ -21,6 +21,8 @@ import json
 import shutil
 from pathlib import Path
 
+from chunk_timing import CONTROL
+
 from reproduction.seeds import policy_seed
 
 REPO_ID = "local/policy_frames"
@@ -58,7 +60,7 @@ def record(policy_path: Path, root: Path, tiers: list[str], episodes: int, first
         env = next(iter(next(iter(make_env(cfg, n_envs=1).values())).values()))
         envs[tier] = (env, *make_env_pre_post_processors(cfg, policy.config))
     shutil.rmtree(root, ignore_errors=True)
-    dataset = LeRobotDataset.create(REPO_ID, fps=50, features=dataset_features(image_size, False), root=root,
+    dataset = LeRobotDataset.create(REPO_ID, fps=int(CONTROL.fps), features=dataset_features(image_size, False), root=root,
                                     robot_type="panda", use_videos=False, video_backend=READ_BACKEND)
     successes = 0
     with torch.no_grad():

@@ -10,6 +10,8 @@ import subprocess
 from dataclasses import asdict
 from pathlib import Path
 
+from chunk_timing import CONTROL
+
 from reproduction import stats
 from reproduction.cells import (CUE_ROWS, DEPLOYABLE_ROWS, MAIN_ROWS, MARGIN_CLAIMS, MOVING_TIERS, NATIVE_REFRESH, Cell,
                                cells_for)
@@ -59,7 +61,7 @@ def cpu() -> str:
 
 def collect_results(preset_name: str, preset: Preset, out: Path, device: str, split: str = "test") -> dict:
     """Everything the report shows, from the run directory `out`; a cell not evaluated yet has no seeds."""
-    from gym_intercept.latency import LATENCY_PROFILES
+    from chunk_timing import LATENCY_PROFILES
 
     cells = []
     for cell in cells_for(preset):
@@ -82,7 +84,7 @@ def collect_results(preset_name: str, preset: Preset, out: Path, device: str, sp
         "commit": commit(),
         "machine": machine(device),
         "stage_times": json.loads(times.read_text()) if times.exists() else [],
-        "declared_profiles": {p: LATENCY_PROFILES[p] for p in preset.profiles},
+        "declared_profiles": {p: dict(LATENCY_PROFILES[p]) for p in preset.profiles},
         "motion_pretraining": {i: pretraining_report(w) for i, w in motion_reports.items()
                                if w.with_suffix(".json").exists()},
         "latency_table": (out / "latency.md").read_text() if (out / "latency.md").exists() else None,
@@ -237,8 +239,8 @@ def _updates(preset: dict) -> str:
 
 
 def _table_one(results: dict) -> list[str]:
-    md = ["## Table I — latency", "", "Declared profiles (what the non-paused env charges per call; 20 ms control "
-          "steps; `gym_intercept.latency`):", "",
+    md = ["## Table I — latency", "", f"Declared profiles (what the non-paused env charges per call; {CONTROL.period_ms:g} ms control "
+          "steps; `chunk_timing`):", "",
           "| profile | schedule | T_inf (ms) | T_exec (ms) | T_cycle (ms) | update rate |", "|---|---|---|---|---|---|"]
     for profile, ms in results["declared_profiles"].items():
         for schedule, t_inf, execute in (("open_loop", ms["full"], 16), ("replan", ms["full"], 4),

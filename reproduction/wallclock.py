@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from chunk_timing import CONTROL
 from gym_intercept.tiers import TIERS
 from reproduction import stages
 from reproduction.deployment import READY, gaps_ms, run_rollout, write_results
@@ -136,7 +137,7 @@ def rollout_argv(row: Row, ckpt: Path, server: dict | None, run_dir: Path, image
              f"--robot.calibration_dir={run_dir / 'calibration'}"]
     inference = ([*remote_inference_args(server), *SCHEDULE_FLAGS] if row.path == "remote"
                  else [f"--policy.path={ckpt}", *row.flags, "--device=cpu"])
-    return [str(stages.BIN / "lerobot-rollout"), "--strategy.type=base", *robot, *inference, "--fps=50",
+    return [str(stages.BIN / "lerobot-rollout"), "--strategy.type=base", *robot, *inference, f"--fps={CONTROL.fps:g}",
             f"--duration={seconds:g}", "--return_to_initial_position=false", f"--task={TIERS[TIER].description}"]
 
 

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# Create (or reuse) the project venv .venv with Python >= 3.12 and install both distributions into it, editable:
-# the env (envs/: the distribution lerobot_env_intercept, package gym_intercept) first, then the policy plugin that depends on it.
+# Create (or reuse) the project venv .venv with Python >= 3.12 and install the three distributions into it, editable:
+# the timing (timing/: chunk_timing) both others depend on, the env (envs/: the distribution lerobot_env_intercept,
+# package gym_intercept), then the policy plugin with its sim extra (the env) and the test tools.
 # Idempotent: a second run with both pyproject.toml files unchanged only checks that the venv imports.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -24,9 +25,9 @@ find_python() {
 }
 
 stamp="$VENV/.tidal-install-stamp"
-want="$(cat envs/pyproject.toml pyproject.toml | sha256sum | cut -d' ' -f1)"
+want="$(cat timing/pyproject.toml envs/pyproject.toml pyproject.toml | sha256sum | cut -d' ' -f1)"
 if [ -x "$VENV/bin/python" ] && [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ] \
-   && "$VENV/bin/python" -c 'import gym_intercept, lerobot_env_intercept, lerobot_policy_tidal' 2>/dev/null; then
+   && "$VENV/bin/python" -c 'import chunk_timing, gym_intercept, lerobot_env_intercept, lerobot_policy_tidal' 2>/dev/null; then
   echo "setup: reusing $VENV ($("$VENV/bin/python" --version))"
   exit 0
 fi
@@ -37,6 +38,7 @@ if [ ! -x "$VENV/bin/python" ]; then
   "$PY" -m venv "$VENV"
 fi
 "$VENV/bin/python" -m pip install --quiet --upgrade pip
+"$VENV/bin/python" -m pip install --quiet -e ./timing
 "$VENV/bin/python" -m pip install --quiet -e ./envs
 "$VENV/bin/python" -m pip install --quiet -e '.[test,hf]'
 echo "$want" > "$stamp"

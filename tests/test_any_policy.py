@@ -7,7 +7,7 @@ import subprocess
 import sys
 
 import pytest
-from gym_intercept.latency import LATENCY_PROFILES, held_pattern, parse_call_pattern
+from chunk_timing import LATENCY_PROFILES, held_pattern, parse_call_pattern
 from helpers.cli import BLOCK_TIDAL
 
 # Runs a lerobot CLI module with lerobot_policy_tidal blocked: plugin discovery then logs its failed import.

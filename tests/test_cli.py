@@ -3,7 +3,7 @@
 import json
 
 import pytest
-from gym_intercept.latency import LATENCY_PROFILES, held_pattern, parse_call_pattern
+from chunk_timing import LATENCY_PROFILES, held_pattern, parse_call_pattern
 
 import lerobot_policy_tidal  # noqa: F401  (registers the call pattern names)
 from conftest import run_cli

@@ -122,7 +122,7 @@ def test_readme_timeline_is_what_the_inference_schedule_plans():
 
 def test_env_md_held_steps_example_follows_the_orin_profile():
     import lerobot_policy_tidal  # noqa: F401  (registers the call patterns)
-    from gym_intercept.latency import LATENCY_PROFILES, held_pattern, parse_call_pattern
+    from chunk_timing import LATENCY_PROFILES, held_pattern, parse_call_pattern
 
     def held(pattern):
         return held_pattern(parse_call_pattern(pattern), LATENCY_PROFILES["orin"])

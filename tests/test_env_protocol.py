@@ -8,7 +8,7 @@ import pytest
 
 import lerobot_policy_tidal  # noqa: F401  (registers the call patterns tidal, open_loop, replan)
 from gym_intercept.env import InterceptEnv
-from gym_intercept.latency import held_steps_for
+from chunk_timing import held_steps_for
 from gym_intercept.oracle import InterceptOracle
 
 PARK = np.array([0.40, 0.0, 0.25, -1.0])

@@ -381,7 +381,7 @@ def test_checkpoint_paths_name_what_is_wrong(runs, tmp_path, monkeypatch):
 
 
 def test_a_pattern_name_before_the_plugin_registers_any_says_how_to_register_them():
-    proc = subprocess.run([sys.executable, "-c", "from gym_intercept.latency import parse_call_pattern\n"
+    proc = subprocess.run([sys.executable, "-c", "from chunk_timing import parse_call_pattern\n"
                            "parse_call_pattern('tidal')"], capture_output=True, text=True, timeout=120, env=ENV)
     assert "registered pattern (none yet: importing lerobot_policy_tidal registers tidal, open_loop, replan)" in \
         last_line(proc.stderr), proc.stderr[-2000:]

@@ -177,7 +177,7 @@ def test_rtc_is_given_the_previous_chunks_actions_from_the_new_observation_on(sc
 def test_lerobot_eval_runs_a_tidal_checkpoint_under_async_delay_with_rtc(tmp_path):
     from pathlib import Path
 
-    from gym_intercept.latency import LATENCY_PROFILES, held_pattern, parse_call_pattern
+    from chunk_timing import LATENCY_PROFILES, held_pattern, parse_call_pattern
 
     from conftest import run_cli
 

@@ -25,6 +25,7 @@ from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
+from chunk_timing import CONTROL
 from tqdm import tqdm
 
 from gym_intercept.lerobot_config import ACTION_NAMES, AGENT_POS_NAMES, CAMERA, CAMERA_KEY, ENV_STATE_NAMES
@@ -180,7 +181,7 @@ def collect(
 
     if state is None:
         dataset = LeRobotDataset.create(
-            repo_id, fps=50, features=dataset_features(image_size, video), root=root, robot_type="panda",
+            repo_id, fps=int(CONTROL.fps), features=dataset_features(image_size, video), root=root, robot_type="panda",
             use_videos=video, video_backend=READ_BACKEND,
         )
         state = checkpoints.save(

@@ -10,6 +10,7 @@ from collections import deque
 import gymnasium as gym
 import mujoco
 import numpy as np
+from chunk_timing import CONTROL
 from gymnasium import spaces
 
 from gym_intercept.lerobot_config import ACTION_NAMES, AGENT_POS_NAMES, CAMERA, ENV_STATE_NAMES, check_image_size
@@ -93,7 +94,7 @@ class InterceptEnv(gym.Env):
     - v0: initial release; `pixels` became a dict of named cameras with LeRobot 0.7.
     """
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 50}
+    metadata = {"render_modes": ["rgb_array"], "render_fps": CONTROL.fps}
 
     HAND_SPEED = 0.5  # m/s, the mocap's speed limit
     ACTION_LOW = np.array([0.15, -0.45, 0.035, -1.0])

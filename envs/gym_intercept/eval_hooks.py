@@ -22,7 +22,7 @@ import inspect
 import math
 from dataclasses import dataclass
 
-from gym_intercept.latency import CONTROL_PERIOD_MS, format_call_schedule, kind_of_call, parse_call_schedule
+from chunk_timing import CONTROL, CallPattern
 
 HOOK_MARK = "_intercept_hook"
 # The LeRobot versions whose EvalPipelineConfig.__post_init__(self) this wrapper is written for.
@@ -49,7 +49,7 @@ class DelayBeyondChunkError(EvalSettingsError):
 class PolicyCalls:
     """What an evaluated policy computes per call: its call pattern, chunk length, and where they come from."""
 
-    call_pattern: str
+    call_pattern: CallPattern
     chunk_size: int
     source: str  # for messages: which declaration of the policy gave them
 
@@ -57,9 +57,9 @@ class PolicyCalls:
 def policy_calls(policy_cfg) -> PolicyCalls:
     """The call pattern and chunk length of the policy `policy_cfg` configures (see the module docstring)."""
     stated = getattr(policy_cfg, "call_pattern", None)
-    if isinstance(stated, str):
+    if isinstance(stated, (str, CallPattern)):
         settings = getattr(policy_cfg, "call_pattern_settings", "")
-        return PolicyCalls(stated, policy_cfg.chunk_size, f"{type(policy_cfg).__name__}.call_pattern ({settings})")
+        return PolicyCalls(CallPattern.parse(stated), policy_cfg.chunk_size, f"{type(policy_cfg).__name__}.call_pattern ({settings})")
     spec, why = _chunk_spec(policy_cfg)
     if spec is not None:
         prediction, execution = spec.prediction_steps, spec.execution_steps
@@ -69,7 +69,7 @@ def policy_calls(policy_cfg) -> PolicyCalls:
         execution = int(getattr(policy_cfg, "n_action_steps", 1))
         prediction = int(getattr(policy_cfg, "chunk_size", None) or getattr(policy_cfg, "horizon", execution))
         source = f"{policy_cfg.type}'s n_action_steps={execution} (its chunk_inference_spec() refused: {why})"
-    return PolicyCalls(format_call_schedule((), ("full",) + ("queued",) * (execution - 1)), prediction, source)
+    return PolicyCalls(CallPattern((), ("full",) + ("queued",) * (execution - 1)), prediction, source)
 
 
 def _chunk_spec(policy_cfg):
@@ -118,12 +118,9 @@ def check_control_rate(policy_cfg, env_cfg) -> None:
 
 def _fill_or_check(calls: PolicyCalls, env_cfg) -> None:
     if env_cfg.call_pattern is None:
-        env_cfg.call_pattern = calls.call_pattern
+        env_cfg.call_pattern = str(calls.call_pattern)
         return
-    given, own = parse_call_schedule(env_cfg.call_pattern), parse_call_schedule(calls.call_pattern)
-    # "a,b" and "a,b,a,b" are one pattern: compare the first calls and one common period after them.
-    n = max(len(given[0]), len(own[0])) + math.lcm(len(given[1]), len(own[1]))
-    if [kind_of_call(*given, i) for i in range(n)] != [kind_of_call(*own, i) for i in range(n)]:
+    if not CallPattern.parse(env_cfg.call_pattern).calls_like(calls.call_pattern):
         raise CallPatternMismatchError(
             f"--env.call_pattern={env_cfg.call_pattern} differs from what this policy computes in each call, "
             f"{calls.call_pattern} (from {calls.source}): the env would charge the wrong latency. Leave "
@@ -142,13 +139,13 @@ def check_delay_fits_the_chunk(calls: PolicyCalls, env_cfg) -> None:
                                **env_cfg._latency_kwargs())
     longest, chunk = (model.max_steps() if model is not None else 0), calls.chunk_size
     if longest >= chunk:
-        execution = len(parse_call_schedule(calls.call_pattern)[1])
+        execution = len(calls.call_pattern.period)
         raise DelayBeyondChunkError(
             f"--env.protocol=async_delay with --env.latency_profile={env_cfg.latency_profile}: a call takes up to "
             f"{longest} control steps, and this policy's chunks hold chunk_size={chunk} actions, so a chunk arrives "
             f"after its last action's time and about {math.ceil(longest / execution)} chunks would be in flight at "
-            f"once. Declare calls shorter than {chunk} steps of {CONTROL_PERIOD_MS:g} ms (< "
-            f"{chunk * CONTROL_PERIOD_MS:g} ms each), or evaluate a policy trained with a longer chunk."
+            f"once. Declare calls shorter than {chunk} steps of {CONTROL.period_ms:g} ms (< "
+            f"{chunk * CONTROL.period_ms:g} ms each), or evaluate a policy trained with a longer chunk."
         )
 
 

@@ -7,11 +7,11 @@ LeRobot keys and keeps a finished env frozen until its next reset.
 from dataclasses import dataclass, field
 from typing import Any
 
+from chunk_timing import CONTROL, CallPattern
 from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
 
-from gym_intercept.latency import format_call_schedule, parse_call_schedule
 from gym_intercept.protocol import make_latency_model
 from gym_intercept.tiers import get_tier
 
@@ -33,7 +33,7 @@ def check_image_size(name: str, size: int | None) -> None:
 @dataclass
 class InterceptEnvConfig(EnvConfig):
     task: str | None = "easy"  # static | easy | hard
-    fps: int = 50
+    fps: int = int(CONTROL.fps)  # the env's control rate, chunk_timing.CONTROL: not a free setting
     episode_length: int | None = None  # budget in simulated control steps; None = the tier's (300/400/400)
     image_size: int = 64
     render_size: int | None = None  # video frames; None = image_size
@@ -71,8 +71,9 @@ class InterceptEnvConfig(EnvConfig):
 
     def __post_init__(self):
         tier = get_tier(self.task)
-        if self.fps != 50:
-            raise ValueError(f"fps={self.fps}: the interception env runs at 50 Hz (20 ms steps); leave env.fps at 50.")
+        if self.fps != CONTROL.fps:
+            raise ValueError(f"fps={self.fps}: the interception env runs at {CONTROL.fps:g} Hz ({CONTROL.period_ms:g} ms "
+                             f"steps); leave env.fps at {CONTROL.fps:g}.")
         check_image_size("image_size", self.image_size)
         check_image_size("render_size", self.render_size)
         if self.episode_length is None:
@@ -82,7 +83,7 @@ class InterceptEnvConfig(EnvConfig):
         self.features["pixels"] = PolicyFeature(type=FeatureType.VISUAL, shape=(self.image_size, self.image_size, 3))
         if self.call_pattern is not None:
             # Resolved here, where the policy plugin has registered its names; env workers get the kinds.
-            self.call_pattern = format_call_schedule(*parse_call_schedule(self.call_pattern, "call_pattern"))
+            self.call_pattern = str(CallPattern.parse(self.call_pattern))
         # A missing pattern is refused when the env is built (sim_settings), after a policy plugin could fill it in.
         make_latency_model(self.protocol, self.latency_source, require_call_pattern=False, **self._latency_kwargs())
 

@@ -13,7 +13,7 @@ the arm holds d_0 steps first. The env, not the policy, decides the delay. Where
 (`latency_source`):
 
 - `declared`: deterministic, from the policy's declared call pattern (`call_pattern`, see
-  `gym_intercept.latency`): call `i` (0-based since reset; one env.step == one `select_action` in
+  `chunk_timing`): call `i` (0-based since reset; one env.step == one `select_action` in
   lerobot-eval) has the kind full | macro | micro | queued at position i of the periodic pattern,
   and a latency profile maps kinds to ms (presets `orin`, `heavy`, `zero`, or a custom
   "full=93,macro=63,micro=19,queued=0"). E.g. `orin` + TIDAL's pattern holds 3, 0, 0, 0, 1, 0, 0, 0, 1, ...
@@ -39,14 +39,7 @@ import math
 import time
 from pathlib import Path
 
-from gym_intercept.latency import (
-    CALL_PATTERNS,
-    held_pattern,
-    held_steps_for,
-    kind_of_call,
-    parse_call_schedule,
-    parse_latency_profile,
-)
+from chunk_timing import CALL_PATTERNS, CONTROL, CallPattern, LatencyProfile
 
 PROTOCOLS = ("paused", "non_paused", "async_delay")
 LATENCY_SOURCES = ("declared", "measured", "replay")
@@ -78,19 +71,18 @@ class Paused(LatencyModel):
 
 
 class DeclaredLatency(LatencyModel):
-    def __init__(self, profile, call_pattern: str):
-        self.profile = parse_latency_profile(profile)
-        self.first, self.pattern = parse_call_schedule(call_pattern)
-        self._held_first, self._held = held_pattern(self.first, self.profile), held_pattern(self.pattern, self.profile)
+    def __init__(self, profile: LatencyProfile, call_pattern: CallPattern):
+        self.profile, self.pattern = profile, call_pattern
+        self._held = call_pattern.held(profile)
 
     def kind(self, call: int) -> str:
-        return kind_of_call(self.first, self.pattern, call)
+        return self.pattern.kind(call)
 
     def held_steps(self, call: int) -> int:
-        return kind_of_call(self._held_first, self._held, call)
+        return self._held.kind(call)
 
     def max_steps(self) -> int:
-        return max(self._held_first + self._held)
+        return max(self._held.first + self._held.period)
 
 
 class MeasuredLatency(LatencyModel):
@@ -110,7 +102,7 @@ class MeasuredLatency(LatencyModel):
 
     def held_steps(self, call: int) -> int:
         gap_s = max(0.0, time.perf_counter() - self._since - self._rendering)
-        return held_steps_for(1000.0 * gap_s * self.scale)
+        return CONTROL.steps_during(1000.0 * gap_s * self.scale)
 
 
 class ReplayLatency(LatencyModel):
@@ -183,10 +175,10 @@ def make_latency_model(
         raise ValueError(f"Unknown protocol={protocol!r}; choose one of {list(PROTOCOLS)}.")
     if latency_source not in LATENCY_SOURCES:
         raise ValueError(f"Unknown latency_source={latency_source!r}; choose one of {list(LATENCY_SOURCES)}.")
-    # Settings are validated even where the protocol ignores them, so a typo never passes silently.
-    parse_latency_profile(latency_profile)
+    # Settings are parsed even where the protocol ignores them, so a typo never passes silently.
+    latency_profile = LatencyProfile.parse(latency_profile)
     if call_pattern is not None:
-        parse_call_schedule(call_pattern)
+        call_pattern = CallPattern.parse(call_pattern)
     if latency_source == "replay" and replay_log_path is None:
         raise ValueError("latency_source='replay' needs replay_log_path= (a log written with held_log_path=).")
     if protocol == "paused":

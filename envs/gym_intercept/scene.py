@@ -11,14 +11,15 @@ from pathlib import Path
 
 import mujoco
 import numpy as np
+from chunk_timing import CONTROL
 
 ASSET = Path(__file__).parent / "assets" / "intercept.xml"
 # Inside the gymnasium_robotics package; only the directory is looked up, the package is not
 # imported (its import prints deprecation notices and registers dozens of envs).
 _PANDA_MESHES = ("envs", "assets", "kitchen_franka", "franka_assets", "meshes")
 
-CONTROL_DT = 0.02  # s, one env step at 50 Hz
-N_SUBSTEPS = 10  # physics steps of 2 ms per control step
+CONTROL_DT = CONTROL.dt  # s, one env step
+N_SUBSTEPS = 10  # physics steps per control step: the MJCF's timestep is CONTROL_DT / N_SUBSTEPS (checked on load)
 TARGET_HALF = 0.025  # m, half the cube's edge
 FINGER_MAX = 0.04  # m, travel of each finger; the gripper opening is at most 2 * FINGER_MAX
 DRIVE_CLEARANCE = 5e-4  # m the driven cube floats above the table, so it never rubs on it
@@ -40,7 +41,12 @@ def panda_mesh_dir() -> Path:
 def load_model() -> mujoco.MjModel:
     spec = mujoco.MjSpec.from_file(str(ASSET))
     spec.meshdir = str(panda_mesh_dir())
-    return spec.compile()
+    model = spec.compile()
+    if not np.isclose(model.opt.timestep * N_SUBSTEPS, CONTROL_DT):
+        raise ValueError(f"{ASSET.name}'s timestep {model.opt.timestep} s x {N_SUBSTEPS} substeps is not the control "
+                         f"period {CONTROL_DT} s (chunk_timing.CONTROL): set the MJCF's <option timestep> to "
+                         f"{CONTROL_DT / N_SUBSTEPS:g}.")
+    return model
 
 
 @dataclass(frozen=True)

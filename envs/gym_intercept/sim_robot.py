@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from chunk_timing import CONTROL
 from lerobot.robots.config import RobotConfig
 from lerobot.robots.robot import Robot
 from lerobot.utils.decorators import check_if_already_connected, check_if_not_connected
@@ -70,7 +71,8 @@ class InterceptSimConfig(RobotConfig):
             )
         check_image_size("image_size", self.image_size)
         if self.episode_steps is not None and self.episode_steps < 1:
-            raise ValueError(f"episode_steps={self.episode_steps} must be >= 1 (ticks of 20 ms), or None.")
+            raise ValueError(f"episode_steps={self.episode_steps} must be >= 1 (ticks of {CONTROL.period_ms:g} ms), "
+                             "or None.")
 
 
 class InterceptSim(Robot):
@@ -150,8 +152,8 @@ class InterceptSim(Robot):
             self._stop.set()
             self._thread.join(timeout=10)
             raise RuntimeError("intercept_sim: the physics thread did not start") from self._error
-        logger.info("%s connected: tier %s, %d px camera, 50 Hz physics",
-                    self.name, self.tier.name, self.config.image_size)
+        logger.info("%s connected: tier %s, %d px camera, %g Hz physics",
+                    self.name, self.tier.name, self.config.image_size, CONTROL.fps)
 
     @check_if_not_connected
     def disconnect(self) -> None:

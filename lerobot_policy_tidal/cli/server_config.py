@@ -1,4 +1,5 @@
-"""Write the `lerobot-policy-server` YAML that serves a TIDAL checkpoint to `intercept_sim`, and print both commands.
+"""Write the `lerobot-policy-server` YAML that serves a TIDAL checkpoint to `intercept_sim`, and print both commands
+(the benchmark's simulated robot: needs the `sim` extra, lerobot_env_intercept).
 
     python -m lerobot_policy_tidal.cli.server_config --checkpoint DIR [--out server.yaml] [--port 7447] \\
         [--deployment tidal-intercept] [--n-action-steps K] [--device cpu]
@@ -13,16 +14,17 @@ import shlex
 import sys
 from pathlib import Path
 
+from chunk_timing import CONTROL
 from gym_intercept.lerobot_config import CAMERA_KEY as CAMERA_FEATURE
 from gym_intercept.lerobot_config import SEMANTICS
 from gym_intercept.sim_robot import ACTION_KEYS, STATE_KEYS
 from gym_intercept.tiers import TIERS
 
-ACTION_FPS = 50.0  # intercept_sim's physics and the collected data
+ACTION_FPS = CONTROL.fps  # intercept_sim's physics and the collected data
 DEFAULT_PORT = 7447
 # The client requests when about one tick of the slice is left and appends the reply: each request then executes the
 # whole served slice, which is what TIDAL's schedule counts it as (LeRobot's aligned default requests every tick).
-SCHEDULE_FLAGS = ("--inference.chunk_merge=append", "--inference.refill_seconds=0.02")
+SCHEDULE_FLAGS = ("--inference.chunk_merge=append", f"--inference.refill_seconds={CONTROL.dt:g}")
 DEPLOYMENT_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,127}")  # one Zenoh key segment, as LeRobot checks it
 
 
@@ -177,7 +179,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--n-action-steps", type=int, default=None,
                         help="actions the server sends per request (execution.n_action_steps; default: the "
                              "checkpoint's N, or chunk_size for open_loop). A reply must arrive within this many "
-                             "20 ms ticks of its observation (the client's queue runs dry, or its aligned merge "
+                             f"{CONTROL.period_ms:g} ms ticks of its observation (the client's queue runs dry, or its aligned merge "
                              "drops the reply): raise it when the turnaround is longer (docs/deployment.md)")
     parser.add_argument("--device", default="cpu", help="model.device on the server (cpu, cuda, ...)")
     parser.add_argument("--warmup-calls", type=int, default=2, help="predictions before the server reports ready")
