@@ -226,6 +226,24 @@ def check_input_features(config, provided: Mapping) -> None:
             )
 
 
+def check_frame_shapes(config, batch: Mapping) -> None:
+    """The first observation of a run against the trained camera shapes: where no env or dataset features were
+    compared before the policy was built (lerobot-rollout on a robot, a policy server), a camera of another size
+    would otherwise run with every action changed."""
+    for key in config.visual_keys:
+        frame = batch.get(key)
+        if frame is None or not hasattr(frame, "shape"):
+            continue
+        want, got = tuple(config.input_features[key].shape), tuple(frame.shape[-3:])
+        if want != got:
+            raise ObservationMismatchError(
+                f"The policy was trained on {key} of shape {want} (channels, height, width; input_features in its "
+                f"config.json), but this run's first observation has {got}. Give it frames of that size (for "
+                f"intercept_sim: --robot.image_size={want[1]}; for gym_intercept: --env.image_size={want[1]}), or "
+                "retrain on these."
+            )
+
+
 # Training runs --------------------------------------------------------------------------------------
 
 MIN_FREE_BYTES = 200 * 2**20  # a TIDAL checkpoint with its training state, several times over

@@ -150,6 +150,15 @@ class TidalConfig(PreTrainedConfig):
 
     def __post_init__(self):
         super().__post_init__()
+        # One validator per section of the fields above, each message naming its field and the fix.
+        self._validate_chunking()
+        self._validate_training()
+        self._validate_model()
+        self._validate_motion()
+        self._validate_execution()
+
+    def _validate_chunking(self) -> None:
+        """H, N, K, the schedule, the refresh period and the flow steps."""
         _require(self.chunk_size >= 1, "chunk_size", f"must be >= 1, got {self.chunk_size}")
         _require(
             self.n_action_steps >= 1, "n_action_steps", f"must be >= 1, got {self.n_action_steps}"
@@ -162,6 +171,23 @@ class TidalConfig(PreTrainedConfig):
         )
         _require(self.latency_stages >= 1, "latency_stages", f"must be >= 1, got {self.latency_stages}")
         _require_choice(self.inference_schedule, "inference_schedule", SCHEDULES)
+        refresh = self.resolved_refresh_steps
+        _require(
+            refresh >= self.n_action_steps and refresh % self.n_action_steps == 0,
+            "intent_refresh_steps",
+            f"({refresh}) must be a positive multiple of n_action_steps ({self.n_action_steps}), "
+            "so that every macro refresh falls on a micro boundary",
+        )
+        if self.num_flow_steps is not None:
+            _require(self.num_flow_steps >= 1, "num_flow_steps", f"must be >= 1, got {self.num_flow_steps}")
+        if self.n_obs_steps != 1:
+            raise ValueError(
+                f"`n_obs_steps` must be 1 for TIDAL (got {self.n_obs_steps}); the observation window is "
+                "derived from chunk_size, n_action_steps and latency_stages."
+            )
+
+    def _validate_training(self) -> None:
+        """Sample alignment, stages per window, flow time, loss weights, training-time RTC."""
         _require_choice(self.training_alignment, "training_alignment", ALIGNMENTS)
         _require(
             1 <= self.stages_per_window <= self.sampled_stages,
@@ -170,15 +196,55 @@ class TidalConfig(PreTrainedConfig):
             "latency_stages with training_alignment='misaligned', 1 with 'aligned')",
         )
         _require_choice(self.flow_time_sampling, "flow_time_sampling", FLOW_TIME_SAMPLINGS)
+        _require(
+            0 <= self.rtc_training_max_delay < self.chunk_size,
+            "rtc_training_max_delay",
+            f"is the longest clean action prefix a training chunk starts with and must be in [0, chunk_size) = "
+            f"[0, {self.chunk_size}), got {self.rtc_training_max_delay} (0: off)",
+        )
+        _require(
+            self.flow_beta_alpha > 0 and self.flow_beta_beta > 0,
+            "flow_beta_alpha/flow_beta_beta",
+            f"Beta parameters must be > 0, got ({self.flow_beta_alpha}, {self.flow_beta_beta})",
+        )
+        for name in ("horizon_prefix_weight", "horizon_tail_weight"):
+            weight = getattr(self, name)
+            _require(math.isfinite(weight) and weight >= 0, name,
+                     f"is a loss weight and must be a finite number >= 0, got {weight!r} (the paper's: prefix 2, tail 1)")
+
+    def _validate_model(self) -> None:
+        """The intent backbone and the action head's widths."""
         _require_choice(self.backbone, "backbone", BACKBONES)
         _require(
             self.backbone != "transformers" or bool(self.backbone_path),
             "backbone_path",
             "must name a local directory or Hub repo id when backbone='transformers'",
         )
+        for name in ("backbone_dim", "dim_model"):
+            heads = self.backbone_heads if name == "backbone_dim" else self.n_heads
+            _require(
+                getattr(self, name) % heads == 0,
+                name,
+                f"({getattr(self, name)}) must be divisible by its number of attention heads ({heads})",
+            )
+
+    def _validate_motion(self) -> None:
+        """The motion cue: its source, representation, input, frame size and frame lag."""
         _require_choice(self.motion_source, "motion_source", MOTION_SOURCES)
         _require_choice(self.motion_representation, "motion_representation", MOTION_REPRESENTATIONS)
         _require_choice(self.motion_input, "motion_input", MOTION_INPUTS)
+        if self.motion_frame_lag is not None:
+            _require(self.motion_frame_lag >= 1, "motion_frame_lag",
+                     f"must be >= 1 (calls between φ_motion's two frames), got {self.motion_frame_lag}")
+        _require(
+            self.motion_image_size % 16 == 0 and self.motion_image_size >= 16,
+            "motion_image_size",
+            f"must be a positive multiple of 16 (four stride-2 convolutions), got {self.motion_image_size}",
+        )
+
+    def _validate_execution(self) -> None:
+        """Deployment latency and rate, skipping, asynchronous refresh, blending, compute repeats."""
+        refresh = self.resolved_refresh_steps
         _require(self.deployment_fps > 0, "deployment_fps", f"must be > 0, got {self.deployment_fps}")
         if self.deployment_latency is not None:
             try:
@@ -192,18 +258,6 @@ class TidalConfig(PreTrainedConfig):
                 "needs deployment_latency (a profile such as orin, or the measured ms of each call kind "
                 "'full=..,macro=..,micro=..,queued=..'); without one no time passes while the policy computes",
             )
-        refresh = self.resolved_refresh_steps
-        _require(
-            refresh >= self.n_action_steps and refresh % self.n_action_steps == 0,
-            "intent_refresh_steps",
-            f"({refresh}) must be a positive multiple of n_action_steps ({self.n_action_steps}), "
-            "so that every macro refresh falls on a micro boundary",
-        )
-        if self.num_flow_steps is not None:
-            _require(self.num_flow_steps >= 1, "num_flow_steps", f"must be >= 1, got {self.num_flow_steps}")
-        if self.motion_frame_lag is not None:
-            _require(self.motion_frame_lag >= 1, "motion_frame_lag",
-                     f"must be >= 1 (calls between φ_motion's two frames), got {self.motion_frame_lag}")
         _require(
             not self.async_intent_refresh or InferenceSchedule(self.inference_schedule) is InferenceSchedule.TIDAL,
             "async_intent_refresh",
@@ -237,33 +291,6 @@ class TidalConfig(PreTrainedConfig):
                 f"intent_refresh_steps ({refresh}), so that the swap falls on a micro step before the next refresh; "
                 "or null to swap as soon as the intent is ready",
             )
-        _require(
-            0 <= self.rtc_training_max_delay < self.chunk_size,
-            "rtc_training_max_delay",
-            f"is the longest clean action prefix a training chunk starts with and must be in [0, chunk_size) = "
-            f"[0, {self.chunk_size}), got {self.rtc_training_max_delay} (0: off)",
-        )
-        _require(
-            self.flow_beta_alpha > 0 and self.flow_beta_beta > 0,
-            "flow_beta_alpha/flow_beta_beta",
-            f"Beta parameters must be > 0, got ({self.flow_beta_alpha}, {self.flow_beta_beta})",
-        )
-        for name in ("horizon_prefix_weight", "horizon_tail_weight"):
-            weight = getattr(self, name)
-            _require(math.isfinite(weight) and weight >= 0, name,
-                     f"is a loss weight and must be a finite number >= 0, got {weight!r} (the paper's: prefix 2, tail 1)")
-        for name in ("backbone_dim", "dim_model"):
-            heads = self.backbone_heads if name == "backbone_dim" else self.n_heads
-            _require(
-                getattr(self, name) % heads == 0,
-                name,
-                f"({getattr(self, name)}) must be divisible by its number of attention heads ({heads})",
-            )
-        _require(
-            self.motion_image_size % 16 == 0 and self.motion_image_size >= 16,
-            "motion_image_size",
-            f"must be a positive multiple of 16 (four stride-2 convolutions), got {self.motion_image_size}",
-        )
         if self.skip_elapsed_actions:
             plan = self._plan_kwargs(elapsed=None)
             kinds = {*call_kinds(self.inference_schedule, **plan), first_plan(self.inference_schedule, **plan).kind.value}
@@ -277,11 +304,6 @@ class TidalConfig(PreTrainedConfig):
                     f"({d} + {self.n_action_steps}) must not exceed chunk_size ({self.chunk_size}): raise chunk_size, "
                     "lower n_action_steps or turn skip_elapsed_actions off",
                 )
-        if self.n_obs_steps != 1:
-            raise ValueError(
-                f"`n_obs_steps` must be 1 for TIDAL (got {self.n_obs_steps}); the observation window is "
-                "derived from chunk_size, n_action_steps and latency_stages."
-            )
 
     # Derived quantities.
     @property

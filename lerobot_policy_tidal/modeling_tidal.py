@@ -22,7 +22,13 @@ from torch import Tensor, nn
 
 from lerobot_policy_tidal.backbone_base import ASSETS_DIR, BackboneCheckpoint
 from lerobot_policy_tidal.backbones import make_backbone
-from lerobot_policy_tidal.checks import CheckpointError, DataChecks, check_checksums, write_checksums
+from lerobot_policy_tidal.checks import (
+    CheckpointError,
+    DataChecks,
+    check_checksums,
+    check_frame_shapes,
+    write_checksums,
+)
 from lerobot_policy_tidal.configuration_tidal import TidalConfig
 from lerobot_policy_tidal.flow_matching import (
     clean_prefix,
@@ -259,6 +265,8 @@ class TidalPolicy(PreTrainedPolicy):
         first actions are guided towards the previous chunk's actions still to come.
         """
         cfg = self.config
+        if self._loop.counts.steps == 0:
+            check_frame_shapes(cfg, batch)
         rtc = self._rtc_kwargs(inference_delay, prev_chunk_left_over, execution_horizon)
         if not continue_schedule:
             return self.generate_chunk(self.encode_intent(batch), batch, cfg.resolved_flow_steps, noise, **rtc)
@@ -393,6 +401,8 @@ class TidalPolicy(PreTrainedPolicy):
 
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
         """Algorithm 1: the inference loop decides between backbone, head and queue (both run without grad). (B, A)"""
+        if self._loop.counts.steps == 0:
+            check_frame_shapes(self.config, batch)
         if self.motion is not None:
             # Micro-cam: every call feeds the buffer, so a chunk computed in any call pairs its frame with the
             # frame N calls earlier, whatever the schedule computes when.

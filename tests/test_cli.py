@@ -89,3 +89,13 @@ def test_privileged_motion_without_environment_state_is_refused_at_startup(tmp_p
                 *TRAIN_FLAGS, "--num_workers=0", f"--output_dir={tmp_path / 'out'}")
     assert "motion_source='privileged' reads `observation.environment_state`" in str(err.value)
     assert "step:" not in str(err.value)  # refused before the first training step
+
+
+def test_the_reproduction_runs_from_outside_the_repository(tmp_path):
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, "-m", "reproduction", "--help"], cwd=tmp_path, capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "--preset" in proc.stdout

@@ -192,8 +192,9 @@ def test_healthy_runs_print_no_library_traceback(runs, case):
         ("train_short_episodes", "The dataset's episodes are 16-16 frames long (median 16), shorter than TIDAL's "
                                  "training window of 28 frames"),
         ("rollout_no_policy", "error: --policy.path is required for rollout"),
-        ("eval_action_size", "the checkpoint predicts (14,), its environment processors command (14,) and the "
-                             "simulator expects (4,)"),
+        ("eval_action_size", "error: This policy predicts actions of shape (14,) and the intercept env takes (4,): "
+                             "tcp_target_x, tcp_target_y, tcp_target_z, gripper. It was trained on another robot's "
+                             "data: evaluate it where its actions come from, or train on the env's demonstrations"),
         ("train_latency_value", "Bad TidalConfig.deployment_latency='full=abc' (missing ['macro', 'micro', 'queued'])"),
         ("train_output_ro", "cannot be written ({mount_ro}: Read-only file system)"),
         ("train_output_full", "MB free on its disk, less than the 200 MB the checkpoints need"),
@@ -508,3 +509,50 @@ def test_a_saved_policy_records_its_tensors_checksums_and_a_file_without_them_is
     with caplog.at_level("WARNING", logger="lerobot_policy_tidal.checks"):
         TidalPolicy.from_pretrained(tmp_path / "saved")  # intact: loads, nothing to warn about
     assert not [r for r in caplog.records if "checksum" in r.getMessage()]
+
+
+def test_ctrl_c_during_lerobot_eval_keeps_the_finished_episodes_and_ends_in_one_line(tmp_path):
+    import signal
+    import time
+
+    from conftest import BIN
+
+    checkpoint = Path(__file__).parent / "fixtures" / "replay" / "checkpoint"
+    out = tmp_path / "eval"
+    proc = subprocess.Popen([str(BIN / "lerobot-eval"), f"--policy.path={checkpoint}", "--policy.device=cpu",
+                             "--env.type=intercept", "--env.task=easy", "--env.image_size=32",
+                             "--env.episode_length=30", "--eval.n_episodes=50", "--eval.batch_size=1",
+                             f"--output_dir={out}"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    log = out / "episodes.jsonl"
+    deadline = time.monotonic() + 240
+    while time.monotonic() < deadline and not (log.is_file() and len(log.read_text().splitlines()) >= 2):
+        time.sleep(0.5)
+    proc.send_signal(signal.SIGINT)
+    stdout, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 130, stderr[-3000:]
+    records = [r for r in map(json.loads, log.read_text().splitlines()) if r["end"] != "interrupted"]
+    assert len(records) >= 2 and all(r["end"] in ("terminated", "truncated") for r in records)
+    assert [r["seed"] for r in records] == list(range(1000, 1000 + len(records)))  # lerobot-eval's episode seeds
+    last = stderr.strip().splitlines()[-1]
+    assert last == (f"lerobot-eval interrupted: {len(records)} finished episode(s) recorded in {log} (one JSON line "
+                    "each: seed, end 'terminated' = success, held steps); eval_info.json was not written."), last
+    assert not (out / "eval_info.json").exists()
+
+
+def test_a_first_frame_of_another_size_is_refused_where_no_features_were_compared():
+    """lerobot-rollout builds the policy from its checkpoint alone (intercept_sim is no LeRobot SimRobot, so no
+    descriptor check runs): the first observation of a run is checked against the trained camera shape."""
+    from lerobot_policy_tidal import TidalPolicy
+    from lerobot_policy_tidal.checks import ObservationMismatchError
+
+    policy = TidalPolicy.from_pretrained(Path(__file__).parent / "fixtures" / "replay" / "checkpoint").eval()
+    obs = {key: torch.rand(1, *feature.shape) for key, feature in policy.config.input_features.items()}
+    camera = policy.config.visual_keys[0]
+    wide = {**obs, camera: torch.rand(1, 3, 64, 64), "task": ["t"]}
+    for call in (policy.select_action, policy.predict_action_chunk):
+        policy.reset()
+        with pytest.raises(ObservationMismatchError, match=rf"{camera} of shape \(3, 32, 32\) .* first observation has "
+                                                           r"\(3, 64, 64\).*--robot.image_size=32"):
+            call(wide)
+    policy.reset()
+    assert policy.select_action({**obs, "task": ["t"]}).shape == (1, 4)

@@ -12,15 +12,17 @@ from gym_intercept.lerobot_config import InterceptEnvConfig
 from gym_intercept.sim_robot import InterceptSim, InterceptSimConfig  # lerobot robot type `intercept_sim`
 from gym_intercept.tiers import TIERS
 
-for _tier in TIERS.values():
-    if _tier.gym_id not in gym.registry:
-        gym.register(
-            id=_tier.gym_id,
-            entry_point="gym_intercept.env:InterceptEnv",
-            max_episode_steps=_tier.episode_steps,
-            kwargs={"task": _tier.name},
-        )
+
+def register_tiers() -> None:
+    """Register the gym id of every tier in TIERS that is not registered yet."""
+    for tier in TIERS.values():
+        if tier.gym_id not in gym.registry:
+            gym.register(id=tier.gym_id, entry_point="gym_intercept.env:InterceptEnv",
+                         max_episode_steps=tier.episode_steps, kwargs={"task": tier.name})
+
+
+register_tiers()
 
 eval_hooks.install()  # lerobot-eval fills in --env.call_pattern from the evaluated policy
 
-__all__ = ["InterceptEnvConfig", "InterceptSim", "InterceptSimConfig", "TIERS"]
+__all__ = ["InterceptEnvConfig", "InterceptSim", "InterceptSimConfig", "TIERS", "register_tiers"]

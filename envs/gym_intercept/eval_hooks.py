@@ -41,6 +41,10 @@ class RateMismatchError(EvalSettingsError):
     """The policy counts control steps at another rate than the env steps at."""
 
 
+class ActionSizeError(EvalSettingsError):
+    """The policy's action is not the env's."""
+
+
 class DelayBeyondChunkError(EvalSettingsError):
     """Under `async_delay` a call takes as long as the policy's whole chunk or longer."""
 
@@ -94,6 +98,7 @@ def resolve_call_pattern(policy_cfg, env_cfg) -> None:
     if policy_cfg is None or not isinstance(env_cfg, InterceptEnvConfig):
         return
     check_control_rate(policy_cfg, env_cfg)
+    check_action_size(policy_cfg, env_cfg)
     needs_pattern = env_cfg.protocol != "paused" and env_cfg.latency_source == "declared"
     if not needs_pattern and env_cfg.protocol != "async_delay":
         return
@@ -113,6 +118,19 @@ def check_control_rate(policy_cfg, env_cfg) -> None:
             f"recorded at), and the intercept env steps at {env_cfg.fps} Hz: every action would last "
             f"{rate / env_cfg.fps:.2f} times as long as it did in the data. Evaluate a policy trained on data "
             f"recorded at {env_cfg.fps} Hz (gym_intercept.collect's)."
+        )
+
+
+def check_action_size(policy_cfg, env_cfg) -> None:
+    """The policy's action must be the env's: its 4 tool-centre-point targets and gripper command."""
+    from gym_intercept.lerobot_config import ACTION_NAMES
+
+    feature = (getattr(policy_cfg, "output_features", None) or {}).get("action")
+    if feature is not None and tuple(feature.shape) != (len(ACTION_NAMES),):
+        raise ActionSizeError(
+            f"This policy predicts actions of shape {tuple(feature.shape)} and the intercept env takes "
+            f"({len(ACTION_NAMES)},): {', '.join(ACTION_NAMES)}. It was trained on another robot's data: evaluate it "
+            "where its actions come from, or train on the env's demonstrations (python -m gym_intercept.collect)."
         )
 
 
@@ -149,24 +167,80 @@ def check_delay_fits_the_chunk(calls: PolicyCalls, env_cfg) -> None:
         )
 
 
+EPISODE_LOG = "episodes.jsonl"  # under lerobot-eval's --output_dir, where --env.held_log_path is not given
+_episode_log: list[str] = []  # the episode log of the lerobot-eval run in this process
+
+
+def keep_finished_episodes(env_cfg, output_dir) -> None:
+    """Each finished episode is appended to `--env.held_log_path` as the env ends it (its seed, its end:
+    `terminated` is a success, and its held steps); where none is given, to EPISODE_LOG under `--output_dir`, so
+    that an interrupted lerobot-eval keeps the outcomes of the episodes it finished."""
+    from pathlib import Path
+
+    if env_cfg.held_log_path is None and output_dir is not None:
+        env_cfg.held_log_path = str(Path(output_dir) / EPISODE_LOG)
+    if env_cfg.held_log_path is not None:
+        Path(env_cfg.held_log_path).parent.mkdir(parents=True, exist_ok=True)
+        _episode_log[:] = [env_cfg.held_log_path]
+
+
+def _end_an_interrupted_eval_in_one_line() -> None:
+    """lerobot-eval's `eval_main`, wrapped where it runs: Ctrl-C ends it with one line naming the file that holds
+    the finished episodes (LeRobot writes eval_info.json only after the last one), exit 130."""
+    import sys
+
+    module = sys.modules.get("lerobot.scripts.lerobot_eval")
+    original = getattr(module, "eval_main", None)
+    if original is None or getattr(original, HOOK_MARK, False):
+        return
+    if list(inspect.signature(original).parameters) != ["cfg"]:
+        _refuse("lerobot.scripts.lerobot_eval.eval_main(cfg)", f"eval_main{inspect.signature(original)}")
+
+    @functools.wraps(original)
+    def eval_main(*args, **kwargs):
+        try:
+            return original(*args, **kwargs)
+        except KeyboardInterrupt:
+            from pathlib import Path
+
+            log = Path(_episode_log[0]) if _episode_log else None
+            lines = log.read_text().splitlines() if log is not None and log.is_file() else []
+            done = sum('"end": "interrupted"' not in line for line in lines)  # the episode cut short is not one
+            where = f"recorded in {log} (one JSON line each: seed, end 'terminated' = success, held steps)" if log \
+                else "not recorded"
+            print(f"lerobot-eval interrupted: {done} finished episode(s) {where}; eval_info.json was not written.",
+                  file=sys.stderr)
+            raise SystemExit(130) from None
+
+    setattr(eval_main, HOOK_MARK, True)
+    module.eval_main = eval_main
+
+
+def _refuse(wrapped: str, found: str) -> None:
+    import lerobot
+
+    raise RuntimeError(
+        f"gym_intercept.eval_hooks is written for LeRobot {WRITTEN_FOR}, whose {wrapped} it wraps; LeRobot "
+        f"{lerobot.__version__} has {found}. Update lerobot_env_intercept, or install a LeRobot it supports."
+    )
+
+
 def install() -> None:
-    """Wrap `EvalPipelineConfig.__post_init__` to run `resolve_call_pattern` after LeRobot has read the policy.
-    A refusal is raised as draccus's DecodingError, which LeRobot's parser prints as `error: ...` (exit 1)."""
+    """Wrap `EvalPipelineConfig.__post_init__` to run `resolve_call_pattern` after LeRobot has read the policy, and
+    to keep each finished episode (`keep_finished_episodes`); and, in a running lerobot-eval, its `eval_main`
+    (`_end_an_interrupted_eval_in_one_line`). A refusal is raised as draccus's DecodingError, which LeRobot's
+    parser prints as `error: ...` (exit 1)."""
     from draccus.utils import DecodingError
     from lerobot.configs.eval import EvalPipelineConfig
+
+    _end_an_interrupted_eval_in_one_line()
 
     original = EvalPipelineConfig.__dict__.get("__post_init__")
     if original is not None and getattr(original, HOOK_MARK, False):
         return
     if original is None or list(inspect.signature(original).parameters) != ["self"]:
-        import lerobot
-
         found = "no __post_init__" if original is None else f"__post_init__{inspect.signature(original)}"
-        raise RuntimeError(
-            f"gym_intercept.eval_hooks is written for LeRobot {WRITTEN_FOR}, whose EvalPipelineConfig.__post_init__"
-            f"(self) reads --policy.path; LeRobot {lerobot.__version__} has {found}. The intercept env cannot fill "
-            "in --env.call_pattern from the policy: update lerobot_env_intercept, or install a LeRobot it supports."
-        )
+        _refuse("EvalPipelineConfig.__post_init__(self), which reads --policy.path,", found)
 
     @functools.wraps(original)
     def __post_init__(self) -> None:
@@ -175,6 +249,10 @@ def install() -> None:
             resolve_call_pattern(self.policy, self.env)
         except EvalSettingsError as e:
             raise DecodingError((), str(e)) from e
+        from gym_intercept.lerobot_config import InterceptEnvConfig
+
+        if isinstance(self.env, InterceptEnvConfig):
+            keep_finished_episodes(self.env, self.output_dir)
 
     setattr(__post_init__, HOOK_MARK, True)
     EvalPipelineConfig.__post_init__ = __post_init__
