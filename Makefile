@@ -11,6 +11,7 @@ demo: setup
 	$(PY) examples/demo.py
 
 test: setup
+	$(PY) -m ruff check .
 	$(PY) -m pytest -q -n auto --dist loadfile  # one worker a core; a module's tests share its worker and fixtures
 
 bench: setup

@@ -204,7 +204,6 @@ def seed_pipeline(side: str, checkouts: dict[str, Checkout], out: Path, data: Pa
 def compare_batches(out: Path, checkouts: dict[str, Checkout], data: dict[str, Path]) -> dict:
     """The same dataset indices through each checkout's training windows, collation and preprocessor
     (reproduction/port_batches.py, run by each checkout's venv): are the tensors TIDAL trains on equal?"""
-    import torch
     from safetensors import safe_open
 
     script = Path(__file__).with_name("port_batches.py")

@@ -7,7 +7,6 @@ from pathlib import Path
 import pytest
 import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
-from lerobot.policies.chunk import ExecutionMode
 from lerobot.policies.rtc.configuration_rtc import RTCConfig, validate_trained_rtc_horizon
 
 from lerobot_policy_tidal import TidalConfig, TidalPolicy

@@ -208,6 +208,12 @@ def _end_an_interrupted_eval_in_one_line() -> None:
             done = sum('"end": "interrupted"' not in line for line in lines)  # the episode cut short is not one
             where = f"recorded in {log} (one JSON line each: seed, end 'terminated' = success, held steps)" if log \
                 else "not recorded"
+            from tqdm import tqdm
+
+            bars = list(getattr(tqdm, "_instances", ()))
+            for bar in bars:  # the rollout's bars would print after the line; closed, they leave the cursor mid-line
+                bar.close()
+            print("\n" if bars else "", end="", file=sys.stderr)
             print(f"lerobot-eval interrupted: {done} finished episode(s) {where}; eval_info.json was not written.",
                   file=sys.stderr)
             raise SystemExit(130) from None
