@@ -14,8 +14,13 @@ from lerobot_policy_tidal.modeling_tidal import TidalPolicy
 from lerobot_policy_tidal.processor_tidal import make_tidal_pre_post_processors
 from lerobot_policy_tidal.inference_schedule import SCHEDULES
 
-for _schedule in SCHEDULES:
-    register_call_pattern(_schedule, TidalConfig(inference_schedule=_schedule, device="cpu").call_pattern)
+
+def _default_pattern(schedule: str):
+    return lambda: TidalConfig(inference_schedule=schedule, device="cpu").call_pattern
+
+
+for _schedule in SCHEDULES:  # built when a name is first read, not at import
+    register_call_pattern(_schedule, _default_pattern(_schedule))
 
 cli_hooks.install()  # the config's and checks' own messages reach lerobot-train/-eval users (cli_hooks.py)
 

@@ -96,7 +96,7 @@ def test_the_env_reads_a_lerobot_policys_calls_from_its_chunk_contract(act_check
     for field, value in overrides.items():
         setattr(config, field, value)
     calls = policy_calls(config)
-    assert (calls.call_pattern, calls.chunk_size) == (pattern, 16) and source in calls.source, calls
+    assert (str(calls.call_pattern), calls.chunk_size) == (pattern, 16) and source in calls.source, calls
     if "temporal_ensemble_coeff" not in overrides:  # the same as the loaded policy's own contract
         spec = get_policy_class("act").from_pretrained(act_checkpoint, config=config).chunk_inference_spec()
-        assert parse_call_pattern(calls.call_pattern) == ("full",) + ("queued",) * (spec.execution_steps - 1)
+        assert calls.call_pattern.period == ("full",) + ("queued",) * (spec.execution_steps - 1)

@@ -10,7 +10,7 @@ Strings are for command lines: a profile or a pattern is parsed once where it en
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from enum import Enum
 from typing import NamedTuple
@@ -144,8 +144,9 @@ def held_steps_for(latency_ms: float, clock: ControlClock = CONTROL) -> int:
 
 
 FIRST_CALLS = "|"  # "first|period": the calls an episode opens with, in place of the period's first ones
-# Named call patterns; policy packages register theirs (lerobot_policy_tidal: tidal, open_loop, replan).
-CALL_PATTERNS: dict[str, str] = {}
+# Named call patterns; policy packages register theirs (lerobot_policy_tidal: tidal, open_loop, replan), as text or
+# as a function that gives it, called when the name is first read.
+CALL_PATTERNS: dict[str, str | Callable[[], str]] = {}
 
 
 class CallPattern(NamedTuple):
@@ -163,6 +164,8 @@ class CallPattern(NamedTuple):
         if isinstance(pattern, CallPattern):
             return pattern
         text = CALL_PATTERNS.get(pattern, pattern)
+        if callable(text):
+            text = CALL_PATTERNS[pattern] = text()
         first, bar, period = text.rpartition(FIRST_CALLS)
         kinds = _parse_kinds(pattern, period, field)
         return cls(_parse_kinds(pattern, first, field) if bar else (), kinds)
@@ -185,8 +188,10 @@ class CallPattern(NamedTuple):
         return (format_call_pattern(self.first) + FIRST_CALLS if self.first else "") + format_call_pattern(self.period)
 
 
-def register_call_pattern(name: str, pattern: str) -> None:
-    CallPattern.parse(pattern)
+def register_call_pattern(name: str, pattern: str | Callable[[], str]) -> None:
+    """Name a call pattern; a function is called, and its pattern checked, when the name is first read."""
+    if not callable(pattern):
+        CallPattern.parse(pattern)
     CALL_PATTERNS[name] = pattern
 
 
