@@ -140,6 +140,16 @@ def check_dataset_rate(config, fps: float | None) -> None:
     )
 
 
+def check_rollout_rate(config, fps: float) -> None:
+    """`lerobot-rollout --fps` must be the rate the policy counts its control steps at."""
+    if not math.isclose(float(fps), config.deployment_fps):
+        raise RateMismatchError(
+            f"--fps={float(fps):g}, and this TIDAL policy counts its control steps at deployment_fps="
+            f"{config.deployment_fps:g} (the rate its training data was recorded at): its chunks would play "
+            f"{config.deployment_fps / float(fps):.2f} times as slowly as in the data. Pass --fps={config.deployment_fps:g}."
+        )
+
+
 # Every training batch is checked: the float tensors are summed on the device and the sums checked with
 # one host sync; only a non-finite sum triggers the element-wise search. Cost measured on 2 (shared) CPU
 # cores with the default model (4 observation offsets): 4 ms per batch at 64 px / batch 8 (0.13 % of a

@@ -48,6 +48,7 @@ def install() -> None:
     _check_the_server_checkpoint_path()
     _check_features_when_building_the_policy()
     _render_the_tidal_model_card()
+    _check_the_rollout_rate()
     _shorten_torchcodec_warning()
 
 
@@ -240,6 +241,31 @@ def _render_the_tidal_model_card() -> None:
         return original(model_cfg, cfg=cfg, dataset_meta=dataset_meta)
 
     train_utils.generate_model_card = generate_model_card
+
+
+def _check_the_rollout_rate() -> None:
+    """`lerobot-rollout` reads `--policy.path` in RolloutConfig.__post_init__ and runs its loop at `--fps` (30 by
+    default). A TIDAL policy counts its chunk, N and deployment latency in control steps at `deployment_fps`, the
+    rate of its training data: the wrapper refuses another `--fps` before anything connects (the parser hook prints
+    it as `error: ...`)."""
+    from lerobot.rollout.configs import RolloutConfig
+
+    original = _wrappable(RolloutConfig.__dict__.get("__post_init__"), "lerobot.rollout.configs.RolloutConfig.__post_init__",
+                          ("self",), "rollout-rate hook")
+    if original is None:
+        return
+
+    @_mark
+    @functools.wraps(original)
+    def __post_init__(self) -> None:
+        original(self)
+        from lerobot_policy_tidal.checks import check_rollout_rate
+        from lerobot_policy_tidal.configuration_tidal import TidalConfig
+
+        if isinstance(self.policy, TidalConfig):
+            check_rollout_rate(self.policy, self.fps)
+
+    RolloutConfig.__post_init__ = __post_init__
 
 
 class _TorchcodecNote(logging.Filter):

@@ -556,3 +556,16 @@ def test_a_first_frame_of_another_size_is_refused_where_no_features_were_compare
             call(wide)
     policy.reset()
     assert policy.select_action({**obs, "task": ["t"]}).shape == (1, 4)
+
+
+def test_lerobot_rollout_at_another_rate_than_the_policys_is_refused_before_anything_connects():
+    from conftest import BIN
+
+    checkpoint = Path(__file__).parent / "fixtures" / "replay" / "checkpoint"
+    proc = subprocess.run([str(BIN / "lerobot-rollout"), "--robot.type=intercept_sim", "--robot.image_size=32",
+                           f"--policy.path={checkpoint}", "--policy.device=cpu", "--inference.type=sync",
+                           "--duration=1"], capture_output=True, text=True, timeout=300)  # --fps: LeRobot's 30
+    assert proc.returncode == 1
+    assert last_line(proc.stdout + proc.stderr) == (
+        "error: --fps=30, and this TIDAL policy counts its control steps at deployment_fps=50 (the rate its training "
+        "data was recorded at): its chunks would play 1.67 times as slowly as in the data. Pass --fps=50.")

@@ -21,6 +21,7 @@ HOOKS = [
     ("_check_training_inputs_before_the_first_step", "lerobot.configs.train", "TrainPipelineConfig.validate",
      "training-input hook"),
     ("_render_the_tidal_model_card", "lerobot.common.train_utils", "generate_model_card", "model-card hook"),
+    ("_check_the_rollout_rate", "lerobot.rollout.configs", "RolloutConfig.__post_init__", "rollout-rate hook"),
 ]
 
 
