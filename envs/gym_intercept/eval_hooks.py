@@ -2,8 +2,8 @@
 computes in it, so the env's `call_pattern` comes from the policy, for any LeRobot policy.
 
 LeRobot reads `--policy.path` in `EvalPipelineConfig.__post_init__`, after the env config is parsed and before any
-env is built: `install()` wraps it (the one LeRobot function this package patches) to call `resolve_call_pattern`.
-The pattern of a policy is
+env is built: `install()` wraps it to call `resolve_call_pattern` (and, in a running lerobot-eval, wraps its
+`eval_main` so that Ctrl-C ends in one line: `keep_finished_episodes`). The pattern of a policy is
 - its config's own `call_pattern` where it states one (a TIDAL policy's follows its schedule and settings);
 - otherwise one full inference every `execution_steps` calls, from the policy's `chunk_inference_spec()` (LeRobot
   0.7's chunk contract; the policy is built on the meta device to ask it, no weights are loaded);
@@ -91,8 +91,8 @@ def _chunk_spec(policy_cfg):
 
 
 def resolve_call_pattern(policy_cfg, env_cfg) -> None:
-    """Fill in or check the intercept env's `call_pattern` from the evaluated policy, then check that its
-    `async_delay` delays fit the policy's chunk."""
+    """Check the evaluated policy's control rate and action size against the intercept env's, fill in or check the
+    env's `call_pattern` from the policy, then check that its `async_delay` delays fit the policy's chunk."""
     from gym_intercept.lerobot_config import InterceptEnvConfig
 
     if policy_cfg is None or not isinstance(env_cfg, InterceptEnvConfig):
