@@ -155,6 +155,8 @@ def check_rollout_rate(config, fps: float) -> None:
 # cores with the default model (4 observation offsets): 4 ms per batch at 64 px / batch 8 (0.13 % of a
 # 3.3 s training step), 22 ms at 32 px / batch 24 (0.3 % of 7.3 s).
 def check_batch(batch: Mapping, config, fps: float | None = None) -> None:
+    """Every float tensor of a training batch must be finite; the first non-finite value is named by feature,
+    episode and frame (fps turns timestamps into frames)."""
     order = [*config.input_features, *config.output_features]
     keys = sorted(batch, key=lambda k: order.index(k) if k in order else len(order))  # observations first
     tensors = [(k, batch[k]) for k in keys if isinstance(batch[k], Tensor) and batch[k].is_floating_point()
@@ -372,6 +374,7 @@ CHECKSUM_KEY = "tidal.sha256"  # safetensors metadata: {tensor name: sha256 of i
 
 
 def tensor_sha256(tensor: Tensor) -> str:
+    """The sha256 of a tensor's bytes, as stored."""
     return hashlib.sha256(tensor.detach().contiguous().cpu().reshape(-1).view(torch.uint8).numpy()).hexdigest()
 
 

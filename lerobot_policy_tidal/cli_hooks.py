@@ -42,6 +42,7 @@ VIDEO_BACKEND_NOTE = (
 
 
 def install() -> None:
+    """Install every wrapper of this module once (plugin import runs it); see the module docstring."""
     _surface_config_errors()
     _check_training_inputs_before_the_first_step()
     _check_checkpoints_before_loading()

@@ -20,6 +20,8 @@ from chunk_timing import CallKind, format_call_schedule
 
 
 class InferenceSchedule(str, Enum):
+    """When the backbone and the action head run, and how many actions of each chunk are executed."""
+
     TIDAL = "tidal"  # backbone every `intent_refresh_steps`, one-step chunk every N, execute N
     OPEN_LOOP = "open_loop"  # backbone + full integration every H, execute all H
     REPLAN = "replan"  # backbone + full integration every N, execute N
@@ -30,6 +32,8 @@ SCHEDULES = tuple(s.value for s in InferenceSchedule)
 
 @dataclass(frozen=True)
 class StepPlan:
+    """What one control call does: refresh the intent, sample a chunk, or pop a queued action."""
+
     refresh_intent: bool  # run the backbone and cache its intent
     resample: bool  # run the action head and replace the queue
     flow_steps: int  # head evaluations if `resample`

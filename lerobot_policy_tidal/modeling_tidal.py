@@ -50,6 +50,9 @@ logger = logging.getLogger(__name__)
 
 
 class TidalPolicy(PreTrainedPolicy):
+    """The TIDAL policy: a cached intent from the backbone (macro loop) and one-step flow chunks on the latest
+    fused state (micro loop), trained on misaligned samples with horizon-weighted, time-biased flow matching."""
+
     config_class = TidalConfig
     name = "tidal"
 
@@ -532,6 +535,8 @@ class FlowActionHead(nn.Module):
 
 
 class DiTBlock(nn.Module):
+    """One DiT block: adaLN-Zero self-attention over the action tokens, cross-attention to the intent, an MLP."""
+
     def __init__(self, dim: int, heads: int, ff: int, dropout: float):
         super().__init__()
         self.norm1 = nn.LayerNorm(dim, elementwise_affine=False)

@@ -89,6 +89,8 @@ class MicroCamBuffer:
 
 
 def load_motion_weights(module: MotionPredictor, path: str | Path) -> None:
+    """Load φ_motion's pretrained weights (`pretrain_motion`'s file) into `module`, naming the file and the
+    fix where they do not fit."""
     from safetensors.torch import load_file
 
     path = Path(path)

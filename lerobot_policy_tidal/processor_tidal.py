@@ -11,6 +11,7 @@ from lerobot_policy_tidal.configuration_tidal import TidalConfig
 
 
 def make_tidal_pre_post_processors(config: TidalConfig, dataset_stats=None):
+    """LeRobot's default policy processors for a TIDAL config: the contact flag stays unnormalised."""
     s = make_default_policy_processor_steps(config, dataset_stats)
     # `normalize_observation_keys` is saved with the pipeline and survives the overrides of fine-tuning.
     s.normalize.normalize_observation_keys = {k for k in config.input_features if k != config.contact_key}

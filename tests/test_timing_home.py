@@ -151,3 +151,14 @@ def test_the_env_derives_its_step_and_render_rate_from_the_clock():
     env = gym.make("gym_intercept/Easy-v0", pixels=False)
     assert env.unwrapped.metadata["render_fps"] == CONTROL.fps
     env.close()
+
+
+def test_every_public_module_level_class_and_function_of_the_three_distributions_has_a_docstring():
+    missing = []
+    for folder in (ROOT / "lerobot_policy_tidal", ROOT / "envs" / "gym_intercept", ROOT / "timing" / "chunk_timing"):
+        for path in sorted(folder.rglob("*.py")):
+            for node in ast.parse(path.read_text()).body:
+                if isinstance(node, (ast.FunctionDef, ast.ClassDef)) and not node.name.startswith("_") \
+                        and ast.get_docstring(node) is None:
+                    missing.append(f"{path.relative_to(ROOT)}:{node.lineno} {node.name}")
+    assert not missing, missing

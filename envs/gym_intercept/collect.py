@@ -43,6 +43,7 @@ READ_BACKEND = "pyav"
 
 
 def attempt_seed(base_seed: int, attempt: int) -> int:
+    """The env seed of collection attempt `attempt` from base seed `base_seed` (independent streams)."""
     return int(np.random.SeedSequence([base_seed, attempt]).generate_state(1)[0])
 
 
@@ -59,6 +60,7 @@ def episode_origins(root: str | Path) -> list[tuple[str, int]]:
 
 
 def dataset_features(image_size: int, video: bool) -> dict:
+    """The LeRobotDataset features the collector records."""
     return {
         CAMERA_KEY: {
             "dtype": "video" if video else "image",
@@ -152,6 +154,8 @@ def collect(
     max_attempts: int | None = None,
     wander_steps: int = 0,
 ) -> Path:
+    """Collect `episodes` successful oracle episodes of `task` into a LeRobotDataset at `root`, resuming a
+    stopped collection there."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     tiers = [get_tier(name) for name in task.split(",")]
@@ -249,6 +253,7 @@ def collect(
 
 
 def main(argv: list[str] | None = None) -> None:
+    """The command line of the collector."""
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--task", required=True, help="static | easy | hard, or a comma list for a mixed-tier dataset")
     parser.add_argument("--episodes", type=int, required=True, help="successful episodes the dataset should hold")

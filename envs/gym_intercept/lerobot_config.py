@@ -25,6 +25,7 @@ SEMANTICS = "intercept-position-v1"  # absolute tool-centre-point targets (LeRob
 
 
 def check_image_size(name: str, size: int | None) -> None:
+    """Refuse an image size that is not an int from 16 to 512, naming the field."""
     if size is not None and not (isinstance(size, int) and 16 <= size <= 512):
         raise ValueError(f"{name}={size!r} must be an int between 16 and 512 (pixels per side).")
 
@@ -32,6 +33,8 @@ def check_image_size(name: str, size: int | None) -> None:
 @EnvConfig.register_subclass("intercept")
 @dataclass
 class InterceptEnvConfig(EnvConfig):
+    """`--env.type=intercept`: the benchmark as a LeRobot env (its fields: docs/env.md)."""
+
     task: str | None = "easy"  # static | easy | hard
     fps: int = int(CONTROL.fps)  # the env's control rate, chunk_timing.CONTROL: not a free setting
     episode_length: int | None = None  # budget in simulated control steps; None = the tier's (300/400/400)

@@ -18,6 +18,8 @@ OPEN, CLOSE = -1.0, 1.0
 
 
 class Phase(str, Enum):
+    """The phase of the oracle's scripted interception."""
+
     APPROACH = "approach"  # hover above the point where the hand meets the cube
     DESCEND = "descend"  # go down to grasp height while tracking the cube
     CLOSE = "close"  # close the fingers, still tracking, until both pads hold the cube

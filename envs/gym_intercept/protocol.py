@@ -66,11 +66,15 @@ class LatencyModel:
 
 
 class Paused(LatencyModel):
+    """The paused protocol: no time passes while the policy computes."""
+
     def held_steps(self, call: int) -> int:
         return 0
 
 
 class DeclaredLatency(LatencyModel):
+    """Held steps from the policy's declared call pattern and a latency profile."""
+
     def __init__(self, profile: LatencyProfile, call_pattern: CallPattern):
         self.profile, self.pattern = profile, call_pattern
         self._held = call_pattern.held(profile)
@@ -86,6 +90,8 @@ class DeclaredLatency(LatencyModel):
 
 
 class MeasuredLatency(LatencyModel):
+    """Held steps from the wall-clock time between env steps, minus rendering, times a scale."""
+
     def __init__(self, scale: float = 1.0):
         if not (math.isfinite(scale) and scale >= 0):
             raise ValueError(f"latency_scale={scale} must be a finite number >= 0.")

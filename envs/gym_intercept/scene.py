@@ -26,6 +26,7 @@ DRIVE_CLEARANCE = 5e-4  # m the driven cube floats above the table, so it never 
 
 
 def panda_mesh_dir() -> Path:
+    """The Franka Panda meshes shipped in the installed gymnasium_robotics."""
     spec = importlib.util.find_spec("gymnasium_robotics")
     if spec is None or not spec.submodule_search_locations:
         raise ModuleNotFoundError(
@@ -39,6 +40,7 @@ def panda_mesh_dir() -> Path:
 
 
 def load_model() -> mujoco.MjModel:
+    """The compiled MuJoCo model of the scene, its timestep checked against the control clock."""
     spec = mujoco.MjSpec.from_file(str(ASSET))
     spec.meshdir = str(panda_mesh_dir())
     model = spec.compile()

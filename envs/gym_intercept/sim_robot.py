@@ -46,6 +46,8 @@ CONNECT_TIMEOUT_S = 120.0  # loading the model and the first EGL render on a bus
 @RobotConfig.register_subclass("intercept_sim")
 @dataclass
 class InterceptSimConfig(RobotConfig):
+    """`--robot.type=intercept_sim`: the benchmark as a wall-clock simulated robot."""
+
     task: str = "easy"  # tier: static | easy | hard
     image_size: int = 64  # side of the camera frame in px; must equal the policy's training images
     episode_steps: int | None = None  # time budget in 20 ms ticks; None = the tier's (300/400/400)

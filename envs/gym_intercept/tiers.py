@@ -14,6 +14,8 @@ PLUS_X, MINUS_X, PLUS_Y, MINUS_Y = (1.0, 0.0), (-1.0, 0.0), (0.0, 1.0), (0.0, -1
 
 @dataclass(frozen=True)
 class Tier:
+    """One difficulty tier: the cube's speed, headings and turns, the time budget and the instruction."""
+
     name: str  # what `--env.task` takes
     gym_name: str  # gym id `gym_intercept/<gym_name>-v0`
     speed_range: tuple[float, float]  # target speed, m/s, drawn uniformly per episode
@@ -63,6 +65,7 @@ TIERS: dict[str, Tier] = {
 
 
 def get_tier(name: str) -> Tier:
+    """The tier named `name`, or an error naming the known ones."""
     try:
         return TIERS[name]
     except KeyError:

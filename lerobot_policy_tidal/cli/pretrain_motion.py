@@ -203,6 +203,8 @@ def pretrain(args: argparse.Namespace) -> dict:
 
 
 def main(argv: list[str] | None = None) -> dict:
+    """The command line: pretrain φ_motion and write its weights and a JSON report beside them; returns the
+    report."""
     parser = argparse.ArgumentParser(description="Pretrain φ_motion on a collected interception dataset.")
     parser.add_argument("--dataset-root", required=True, help="LeRobotDataset root written by gym_intercept.collect")
     parser.add_argument("--extra-root", nargs="*", default=[],

@@ -169,6 +169,7 @@ def rollout_command(cfg: dict, *, task: str = "easy") -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> None:
+    """The command line: write the server YAML and print the server and rollout commands."""
     parser = argparse.ArgumentParser(prog="python -m lerobot_policy_tidal.cli.server_config",
                                      description=__doc__.split("\n\n")[0])
     parser.add_argument("--checkpoint", type=Path, required=True, help="a TIDAL pretrained_model directory")

@@ -70,6 +70,8 @@ def measure_macro_step_ms(
 
 
 def main(argv: list[str] | None = None) -> None:
+    """The command line: time a `transformers` backbone's macro step against the default one's and print the
+    table."""
     parser = argparse.ArgumentParser(description="Cost per macro step of a transformers intent backbone vs the default.")
     parser.add_argument("--backbone-path", required=True,
                         help="local dir or Hub repo id (e.g. a SigLIP or SmolVLM checkpoint; the cost depends on the "
