@@ -248,8 +248,12 @@ def _check_the_rollout_rate() -> None:
     """`lerobot-rollout` reads `--policy.path` in RolloutConfig.__post_init__ and runs its loop at `--fps` (30 by
     default). A TIDAL policy counts its chunk, N and deployment latency in control steps at `deployment_fps`, the
     rate of its training data: the wrapper refuses another `--fps` before anything connects (the parser hook prints
-    it as `error: ...`)."""
-    from lerobot.rollout.configs import RolloutConfig
+    it as `error: ...`). lerobot-rollout imports that module before it loads plugins; elsewhere it is left
+    unimported."""
+    configs = sys.modules.get("lerobot.rollout.configs")
+    if configs is None:
+        return
+    RolloutConfig = configs.RolloutConfig  # noqa: N806
 
     original = _wrappable(RolloutConfig.__dict__.get("__post_init__"), "lerobot.rollout.configs.RolloutConfig.__post_init__",
                           ("self",), "rollout-rate hook")

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from enum import Enum
 from typing import Any, Callable
 
-from chunk_timing import CallKind, format_call_schedule
+from chunk_timing import CallKind, CallPattern
 
 
 class InferenceSchedule(str, Enum):
@@ -109,7 +109,7 @@ def call_pattern(schedule: InferenceSchedule | str, **plan) -> str:
     call's kind where it differs ("macro|micro,queued*3" with `async_refresh`)."""
     period = call_kinds(schedule, **plan)
     first = first_plan(schedule, **plan).kind.value
-    return format_call_schedule((first,) if first != period[0] else (), period)
+    return str(CallPattern((first,) if first != period[0] else (), period))
 
 
 @dataclass

@@ -8,7 +8,7 @@ import pytest
 
 import lerobot_policy_tidal  # noqa: F401  (registers the call patterns tidal, open_loop, replan)
 from gym_intercept.env import InterceptEnv
-from chunk_timing import held_steps_for
+from chunk_timing import CONTROL
 from gym_intercept.oracle import InterceptOracle
 
 PARK = np.array([0.40, 0.0, 0.25, -1.0])
@@ -20,7 +20,7 @@ def constant(ms: float) -> str:
 
 @pytest.mark.parametrize("ms,held", [(0, 0), (9, 0), (10, 1), (19, 1), (30, 2), (50, 3), (93, 5), (170, 9), (200, 10)])
 def test_declared_latency_holds_round_half_up_of_ms_over_20_each_call(ms, held):
-    assert held_steps_for(ms) == held
+    assert CONTROL.steps_during(ms) == held
     env = InterceptEnv(task="easy", pixels=False, protocol="non_paused", latency_profile=constant(ms),
                        call_pattern="tidal")
     env.reset(seed=0)
@@ -184,7 +184,7 @@ def test_async_delay_logs_each_calls_delay_and_refuses_measured_latency(tmp_path
     while not any(env.step(PARK)[2:4]):
         pass
     record = json.loads(log.read_text())
-    expected = held_steps_for  # the orin profile's steps per call kind
+    expected = CONTROL.steps_during  # the orin profile's steps per call kind
     assert record["held"][:8] == [expected(63), 0, 0, 0, expected(19), 0, 0, 0]
     assert sum(record["held"][:1]) + len(record["held"]) == 20  # one step per call, plus the first call's hold
     with pytest.raises(ValueError, match="async_delay.*latency_source='declared'"):

@@ -133,16 +133,6 @@ LATENCY_PROFILES: dict[str, LatencyProfile] = {
 }
 
 
-def parse_latency_profile(profile: str | Mapping[str, float], field: str = "latency_profile") -> LatencyProfile:
-    """`LatencyProfile.parse`."""
-    return LatencyProfile.parse(profile, field)
-
-
-def held_steps_for(latency_ms: float, clock: ControlClock = CONTROL) -> int:
-    """`clock.steps_during(latency_ms)`."""
-    return clock.steps_during(latency_ms)
-
-
 FIRST_CALLS = "|"  # "first|period": the calls an episode opens with, in place of the period's first ones
 # Named call patterns; policy packages register theirs (lerobot_policy_tidal: tidal, open_loop, replan), as text or
 # as a function that gives it, called when the name is first read.
@@ -195,11 +185,6 @@ def register_call_pattern(name: str, pattern: str | Callable[[], str]) -> None:
     CALL_PATTERNS[name] = pattern
 
 
-def parse_call_schedule(pattern: str | CallPattern, field: str = "call_pattern") -> CallPattern:
-    """`CallPattern.parse`."""
-    return CallPattern.parse(pattern, field)
-
-
 def parse_call_pattern(pattern: str, field: str = "call_pattern") -> tuple[str, ...]:
     """One period of call kinds, without an episode's first calls: e.g. "full,queued*15"."""
     first, period = CallPattern.parse(pattern, field)
@@ -207,16 +192,6 @@ def parse_call_pattern(pattern: str, field: str = "call_pattern") -> tuple[str, 
         raise ValueError(f"Bad {field}={pattern!r}: this takes one period of call kinds, without "
                          f"'{FIRST_CALLS}' and an episode's first calls.")
     return period
-
-
-def kind_of_call(first: Sequence, period: Sequence, call: int):
-    """The entry of call `call` (0-based since reset) of the schedule (first, period)."""
-    return first[call] if call < len(first) else period[call % len(period)]
-
-
-def format_call_schedule(first: Sequence[str], period: Sequence[str]) -> str:
-    """The inverse of `parse_call_schedule`."""
-    return str(CallPattern(tuple(first), tuple(period)))
 
 
 def _parse_kinds(pattern: str, text: str, field: str) -> tuple[str, ...]:
