@@ -11,6 +11,7 @@ import torch
 from torch import Tensor, nn
 
 from lerobot_policy_tidal.backbone_base import IntentBackbone
+from lerobot_policy_tidal.configuration_tidal import Backbone
 from lerobot_policy_tidal.hf_backbone import TransformersBackbone
 
 
@@ -72,7 +73,7 @@ class ConvTransformerBackbone(IntentBackbone):
 def make_backbone(config, num_cameras: int) -> IntentBackbone:
     """The backbone `config.backbone` names. With `config.backbone_checkpoint` set (by `TidalPolicy.from_pretrained`)
     its weights come from that TIDAL checkpoint, which holds them, rather than from `backbone_path`."""
-    if config.backbone == "conv_transformer":
+    if config.backbone is Backbone.CONV_TRANSFORMER:
         return ConvTransformerBackbone(
             num_cameras=num_cameras,
             dim=config.backbone_dim,
@@ -80,6 +81,6 @@ def make_backbone(config, num_cameras: int) -> IntentBackbone:
             heads=config.backbone_heads,
             max_task_tokens=config.max_task_tokens,
         )
-    if config.backbone == "transformers":
+    if config.backbone is Backbone.TRANSFORMERS:
         return TransformersBackbone(config, num_cameras=num_cameras, checkpoint=config.backbone_checkpoint)
     raise ValueError(f"TidalConfig.backbone={config.backbone!r} is unknown; use 'conv_transformer' or 'transformers'.")

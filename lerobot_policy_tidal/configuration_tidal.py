@@ -5,7 +5,9 @@ Registered as `tidal`, so `lerobot-train --policy.type=tidal` and `--policy.<fie
 
 import math
 from dataclasses import dataclass, field
+from enum import StrEnum
 
+import draccus
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.configs.types import FeatureType
 from lerobot.optim import AdamWConfig
@@ -15,14 +17,76 @@ from lerobot.policies.rtc.configuration_rtc import RTCConfig
 from chunk_timing import CALL_KINDS, CONTROL, ControlClock, LatencyProfile
 
 from lerobot_policy_tidal.latency_sampler import deployment_offsets, observation_offsets
-from lerobot_policy_tidal.inference_schedule import SCHEDULES, InferenceSchedule, call_kinds, call_pattern, first_plan
+from lerobot_policy_tidal.inference_schedule import InferenceSchedule, call_kinds, call_pattern, first_plan
 
-ALIGNMENTS = ("misaligned", "aligned")
-FLOW_TIME_SAMPLINGS = ("beta", "uniform")
-BACKBONES = ("conv_transformer", "transformers")
-MOTION_SOURCES = ("none", "predicted", "privileged")
-MOTION_REPRESENTATIONS = ("embedding", "decoded")
-MOTION_INPUTS = ("difference", "difference_and_frame")
+
+class TrainingAlignment(StrEnum):
+    """Which training stage a sample's head targets (§III-B)."""
+
+    MISALIGNED = "misaligned"  # k ~ U{0..K-1}: the state and targets kN steps after the intent image
+    ALIGNED = "aligned"  # k = 0: the state of the intent image's frame
+
+
+class FlowTimeSampling(StrEnum):
+    """How a training sample's flow time tau is drawn."""
+
+    BETA = "beta"  # tau = 1 - u, u ~ Beta(flow_beta_alpha, flow_beta_beta): most samples near the noise end
+    UNIFORM = "uniform"  # tau ~ U(0, 1)
+
+
+class Backbone(StrEnum):
+    """The intent backbone (docs/backbones.md)."""
+
+    CONV_TRANSFORMER = "conv_transformer"  # trained from scratch
+    TRANSFORMERS = "transformers"  # a pretrained model loaded with `from_pretrained` from `backbone_path`
+
+
+class MotionSource(StrEnum):
+    """Where the motion cue m fused into the micro loop's state comes from (§III-C)."""
+
+    NONE = "none"
+    PREDICTED = "predicted"  # φ_motion on frame differences
+    PRIVILEGED = "privileged"  # the true target state, `observation.environment_state`
+
+
+class MotionRepresentation(StrEnum):
+    """What of φ_motion feeds m (`predicted` only)."""
+
+    EMBEDDING = "embedding"  # its embedding (the paper)
+    DECODED = "decoded"  # its pretraining head's estimate of the target's position and velocity
+
+
+class MotionInput(StrEnum):
+    """What φ_motion sees (`predicted` only); must match the pretrained weights."""
+
+    DIFFERENCE = "difference"  # ΔI (the paper)
+    DIFFERENCE_AND_FRAME = "difference_and_frame"  # ΔI and the current frame
+
+
+# The config's choice fields and their enums: a string (a command line, a config.json) becomes the member in
+# __post_init__, and an unknown one is refused there, naming the field and its choices.
+CHOICE_FIELDS = {
+    "inference_schedule": InferenceSchedule,
+    "training_alignment": TrainingAlignment,
+    "flow_time_sampling": FlowTimeSampling,
+    "backbone": Backbone,
+    "motion_source": MotionSource,
+    "motion_representation": MotionRepresentation,
+    "motion_input": MotionInput,
+}
+
+
+def _decode_choice(kind: type[StrEnum]):
+    # draccus's own enum decoder raises a bare KeyError for an unknown value; this one hands it on unchanged to
+    # TidalConfig.__post_init__, whose message names the field and the choices.
+    def decode(raw, path):
+        return kind(raw) if raw in kind._value2member_map_ else raw
+
+    return decode
+
+
+for _kind in CHOICE_FIELDS.values():
+    draccus.decode.register(_kind, _decode_choice(_kind))
 
 
 @PreTrainedConfig.register_subclass("tidal")
@@ -39,7 +103,7 @@ class TidalConfig(PreTrainedConfig):
     chunk_size: int = 16  # H: actions predicted per chunk
     n_action_steps: int = 4  # N: actions executed before the next micro update
     latency_stages: int = 4  # K: micro updates under one cached intent (training stages k = 0..K-1)
-    inference_schedule: str = "tidal"  # tidal | open_loop | replan: when the backbone and the head run
+    inference_schedule: InferenceSchedule = InferenceSchedule.TIDAL  # tidal | open_loop | replan: when the backbone and the head run
     intent_refresh_steps: int | None = None  # control steps per macro cycle; None means chunk_size
     num_flow_steps: int | None = None  # Euler steps per chunk; None: 1 for tidal, 4 for the baselines
     # tidal only: the backbone runs in a background thread from each macro boundary while micro steps use the
@@ -67,18 +131,18 @@ class TidalConfig(PreTrainedConfig):
     backbone_compute_repeats: int = 1
 
     # Training (§III-B).
-    training_alignment: str = "misaligned"  # misaligned (k ~ U{0..K-1}) | aligned (k = 0)
+    training_alignment: TrainingAlignment = TrainingAlignment.MISALIGNED  # misaligned (k ~ U{0..K-1}) | aligned (k = 0)
     # Stages drawn, without replacement, from each loaded window: the backbone encodes the window's image once
     # and the head trains on every drawn stage. 1 is the paper's one k per sample; up to latency_stages.
     stages_per_window: int = 1
-    flow_time_sampling: str = "beta"  # beta: tau = 1 - u, u ~ Beta(alpha, beta) | uniform
+    flow_time_sampling: FlowTimeSampling = FlowTimeSampling.BETA  # beta: tau = 1 - u, u ~ Beta(alpha, beta) | uniform
     flow_beta_alpha: float = 5.0
     flow_beta_beta: float = 1.0
     horizon_prefix_weight: float = 2.0  # loss weight w_i for i < N
     horizon_tail_weight: float = 1.0  # loss weight w_i for i >= N
 
     # Intent backbone (images + task text -> intent tokens).
-    backbone: str = "conv_transformer"  # conv_transformer (trains from scratch) | transformers (docs/backbones.md)
+    backbone: Backbone = Backbone.CONV_TRANSFORMER  # conv_transformer (trains from scratch) | transformers (docs/backbones.md)
     backbone_dim: int = 128
     backbone_layers: int = 3
     backbone_heads: int = 4
@@ -101,15 +165,15 @@ class TidalConfig(PreTrainedConfig):
     dropout: float = 0.0
 
     # Motion cue fused into the state (§III-C, Eq. 5): s~ = concat(s_prop, (1 - c) m).
-    motion_source: str = "none"  # none | predicted (φ_motion on frame differences) | privileged (true target)
+    motion_source: MotionSource = MotionSource.NONE  # none | predicted (φ_motion on frame differences) | privileged (true target)
     motion_dim: int = 64  # size of m for `predicted`
     # `predicted` only: embedding feeds m (the paper); decoded feeds φ_motion's estimate of the target's position
     # and velocity (its pretraining head), in the privileged cue's units and normalisation.
-    motion_representation: str = "embedding"
+    motion_representation: MotionRepresentation = MotionRepresentation.EMBEDDING
     motion_image_size: int = 64  # T(I): frames are resized to this before differencing
     # `predicted` only: φ_motion sees ΔI (difference, the paper) or ΔI and the current frame, which also places
     # a target that does not move (ΔI = 0 there). Must match the pretrained weights.
-    motion_input: str = "difference"
+    motion_input: MotionInput = MotionInput.DIFFERENCE
     motion_camera: str | None = None  # camera for the frame differences; None means the first one
     # Calls between the two frames of φ_motion's ΔI: the N the model was trained with, recorded when the policy is
     # built for training, so that executing another n_action_steps keeps the frame spacing it learned. None:
@@ -150,6 +214,11 @@ class TidalConfig(PreTrainedConfig):
 
     def __post_init__(self):
         super().__post_init__()
+        for name, kind in CHOICE_FIELDS.items():
+            value = getattr(self, name)
+            _require(value in kind._value2member_map_, name,
+                     f"must be one of {[member.value for member in kind]}, got {value!r}")
+            setattr(self, name, kind(value))
         # One validator per section of the fields above, each message naming its field and the fix.
         self._validate_chunking()
         self._validate_training()
@@ -170,7 +239,6 @@ class TidalConfig(PreTrainedConfig):
             "a micro step executes a prefix of the chunk",
         )
         _require(self.latency_stages >= 1, "latency_stages", f"must be >= 1, got {self.latency_stages}")
-        _require_choice(self.inference_schedule, "inference_schedule", SCHEDULES)
         refresh = self.resolved_refresh_steps
         _require(
             refresh >= self.n_action_steps and refresh % self.n_action_steps == 0,
@@ -188,14 +256,12 @@ class TidalConfig(PreTrainedConfig):
 
     def _validate_training(self) -> None:
         """Sample alignment, stages per window, flow time, loss weights, training-time RTC."""
-        _require_choice(self.training_alignment, "training_alignment", ALIGNMENTS)
         _require(
             1 <= self.stages_per_window <= self.sampled_stages,
             "stages_per_window",
             f"({self.stages_per_window}) must be between 1 and the stages a window holds ({self.sampled_stages}: "
             "latency_stages with training_alignment='misaligned', 1 with 'aligned')",
         )
-        _require_choice(self.flow_time_sampling, "flow_time_sampling", FLOW_TIME_SAMPLINGS)
         _require(
             0 <= self.rtc_training_max_delay < self.chunk_size,
             "rtc_training_max_delay",
@@ -214,9 +280,8 @@ class TidalConfig(PreTrainedConfig):
 
     def _validate_model(self) -> None:
         """The intent backbone and the action head's widths."""
-        _require_choice(self.backbone, "backbone", BACKBONES)
         _require(
-            self.backbone != "transformers" or bool(self.backbone_path),
+            self.backbone is not Backbone.TRANSFORMERS or bool(self.backbone_path),
             "backbone_path",
             "must name a local directory or Hub repo id when backbone='transformers'",
         )
@@ -230,9 +295,6 @@ class TidalConfig(PreTrainedConfig):
 
     def _validate_motion(self) -> None:
         """The motion cue: its source, representation, input, frame size and frame lag."""
-        _require_choice(self.motion_source, "motion_source", MOTION_SOURCES)
-        _require_choice(self.motion_representation, "motion_representation", MOTION_REPRESENTATIONS)
-        _require_choice(self.motion_input, "motion_input", MOTION_INPUTS)
         if self.motion_frame_lag is not None:
             _require(self.motion_frame_lag >= 1, "motion_frame_lag",
                      f"must be >= 1 (calls between φ_motion's two frames), got {self.motion_frame_lag}")
@@ -259,9 +321,9 @@ class TidalConfig(PreTrainedConfig):
                 "'full=..,macro=..,micro=..,queued=..'); without one no time passes while the policy computes",
             )
         _require(
-            not self.async_intent_refresh or InferenceSchedule(self.inference_schedule) is InferenceSchedule.TIDAL,
+            not self.async_intent_refresh or self.inference_schedule is InferenceSchedule.TIDAL,
             "async_intent_refresh",
-            f"is only meaningful for inference_schedule='tidal' (got inference_schedule={self.inference_schedule!r}: "
+            f"is only meaningful for inference_schedule='tidal' (got inference_schedule='{self.inference_schedule}': "
             "open_loop and replan use an intent on the call that computes it); set async_intent_refresh=false or "
             "inference_schedule='tidal'",
         )
@@ -271,7 +333,7 @@ class TidalConfig(PreTrainedConfig):
         _require(math.isfinite(self.chunk_blend_weight) and 0 < self.chunk_blend_weight <= 1, "chunk_blend_weight",
                  f"is the incoming chunk's weight and must be in (0, 1], got {self.chunk_blend_weight}")
         _require(
-            not self.chunk_blend_steps or InferenceSchedule(self.inference_schedule) is not InferenceSchedule.OPEN_LOOP,
+            not self.chunk_blend_steps or self.inference_schedule is not InferenceSchedule.OPEN_LOOP,
             "chunk_blend_steps",
             "blends a new chunk with the previous one where both predict the same control steps, and open_loop "
             "executes every chunk to its end (no overlap): use inference_schedule='replan' or 'tidal', or set "
@@ -342,7 +404,7 @@ class TidalConfig(PreTrainedConfig):
     @property
     def call_pattern_settings(self) -> str:
         """The settings `call_pattern` follows, for the intercept env's message when a hand-given pattern differs."""
-        return (f"inference_schedule={self.inference_schedule!r}, n_action_steps={self.n_action_steps}, "
+        return (f"inference_schedule='{self.inference_schedule}', n_action_steps={self.n_action_steps}, "
                 f"intent_refresh_steps={self.resolved_refresh_steps}, async_intent_refresh="
                 f"{self.async_intent_refresh}, skip_elapsed_actions={self.skip_elapsed_actions}")
 
@@ -367,7 +429,7 @@ class TidalConfig(PreTrainedConfig):
     @property
     def sampled_stages(self) -> int:
         """Stages the training sampler draws from: latency_stages if misaligned, else 1 (stage 0 only)."""
-        return self.latency_stages if self.training_alignment == "misaligned" else 1
+        return self.latency_stages if self.training_alignment is TrainingAlignment.MISALIGNED else 1
 
     @property
     def resolved_motion_frame_lag(self) -> int:
@@ -384,13 +446,13 @@ class TidalConfig(PreTrainedConfig):
         """num_flow_steps, or the schedule's default where it is None (tidal 1, the baselines 4)."""
         if self.num_flow_steps is not None:
             return self.num_flow_steps
-        return 1 if InferenceSchedule(self.inference_schedule) is InferenceSchedule.TIDAL else 4
+        return 1 if self.inference_schedule is InferenceSchedule.TIDAL else 4
 
     # lerobot's dataset windows: one list for every `observation.*` key, one for `action`.
     @property
     def observation_offsets(self) -> list[int]:
         """Every stage's state offset; with the predicted motion cue also its frame-difference partner."""
-        return observation_offsets(*self.stage_offsets, with_motion=self.motion_source == "predicted")
+        return observation_offsets(*self.stage_offsets, with_motion=self.motion_source is MotionSource.PREDICTED)
 
     @property
     def observation_delta_indices(self) -> list[int] | None:
@@ -436,7 +498,7 @@ class TidalConfig(PreTrainedConfig):
             )
         if self.action_feature is None:
             raise ValueError("TIDAL needs an `action` output feature.")
-        if self.motion_source == "privileged":
+        if self.motion_source is MotionSource.PRIVILEGED:
             if self.env_state_feature is None:
                 raise ValueError(
                     "motion_source='privileged' reads `observation.environment_state`, which the dataset/env "
@@ -449,12 +511,12 @@ class TidalConfig(PreTrainedConfig):
                     f"privileged_motion_indices {self.privileged_motion_indices} must be non-empty indices into "
                     f"observation.environment_state (size {size})."
                 )
-        if self.motion_source != "none" and self.contact_key and self.contact_key not in self.input_features:
+        if self.motion_source is not MotionSource.NONE and self.contact_key and self.contact_key not in self.input_features:
             raise ValueError(
                 f"contact_key={self.contact_key!r} is not among the input features {sorted(self.input_features)}; "
                 "record the gripper contact (gym_intercept does) or set --policy.contact_key=null to disable the gate."
             )
-        if self.motion_source == "predicted" and self.motion_camera not in (None, *self.image_features):
+        if self.motion_source is MotionSource.PREDICTED and self.motion_camera not in (None, *self.image_features):
             raise ValueError(f"motion_camera={self.motion_camera!r} is not one of {sorted(self.image_features)}.")
         shapes = {tuple(f.shape) for f in self.image_features.values()}
         if len(shapes) != 1:
@@ -465,9 +527,9 @@ class TidalConfig(PreTrainedConfig):
         """The non-image keys the policy reads, at a training stage's offset kN: the state, and the contact and
         environment state only where the motion cue uses them."""
         keys = ["observation.state"]
-        if self.motion_source != "none" and self.contact_key:
+        if self.motion_source is not MotionSource.NONE and self.contact_key:
             keys.append(self.contact_key)
-        if self.motion_source == "privileged":
+        if self.motion_source is MotionSource.PRIVILEGED:
             keys.append("observation.environment_state")
         return keys
 
@@ -494,16 +556,12 @@ class TidalConfig(PreTrainedConfig):
     @property
     def motion_slot_dim(self) -> int:
         """Size of the motion part of s~."""
-        if self.motion_source == "predicted" and self.motion_representation == "embedding":
+        if self.motion_source is MotionSource.PREDICTED and self.motion_representation is MotionRepresentation.EMBEDDING:
             return self.motion_dim
-        return {"none": 0, "predicted": len(self.privileged_motion_indices),
-                "privileged": len(self.privileged_motion_indices)}[self.motion_source]
+        return 0 if self.motion_source is MotionSource.NONE else len(self.privileged_motion_indices)
 
 
 def _require(ok: bool, name: str, message: str) -> None:
     if not ok:
         raise ValueError(f"TidalConfig.{name} {message}.")
 
-
-def _require_choice(value: str, name: str, choices: tuple[str, ...]) -> None:
-    _require(value in choices, name, f"must be one of {list(choices)}, got {value!r}")

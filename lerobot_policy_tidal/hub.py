@@ -11,6 +11,7 @@ from huggingface_hub import ModelCard, ModelCardData, constants
 from huggingface_hub.errors import HfHubHTTPError
 from huggingface_hub.utils import get_session, hf_raise_for_status
 
+from lerobot_policy_tidal.configuration_tidal import Backbone
 from lerobot_policy_tidal.repo_ids import is_hub_repo_id
 
 TIDAL_CARD_TEMPLATE = """\
@@ -89,7 +90,7 @@ The pre/post-processors (normalization statistics) are in `policy_preprocessor*.
 
 
 def _backbone_text(config) -> str:
-    if config.backbone == "transformers":
+    if config.backbone is Backbone.TRANSFORMERS:
         mode = "fine-tuned with the policy" if config.backbone_trainable else "frozen (only the projection trains)"
         where = (
             f"[`{config.backbone_path}`](https://huggingface.co/{config.backbone_path})"
@@ -145,7 +146,7 @@ def make_model_card(
     dataset_meta=None,
 ) -> ModelCard:
     """The TIDAL model card (not yet validated; see `validate_model_card`)."""
-    hf_backbone = config.backbone == "transformers"
+    hf_backbone = config.backbone is Backbone.TRANSFORMERS
     card_data = ModelCardData(
         license=license or "apache-2.0",
         library_name="lerobot",
@@ -170,7 +171,7 @@ def make_model_card(
         refresh=config.resolved_refresh_steps,
         flow_steps=config.resolved_flow_steps,
         alignment=config.training_alignment,
-        motion_source=getattr(config, "motion_source", "none"),
+        motion_source=config.motion_source,
         backbone_text=_backbone_text(config),
         hf_backbone=hf_backbone,
         dataset=_dataset_context(dataset_meta),

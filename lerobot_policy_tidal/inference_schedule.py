@@ -13,13 +13,13 @@ from collections import deque
 from collections.abc import Mapping
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
-from enum import Enum
+from enum import StrEnum
 from typing import Any, Callable
 
 from chunk_timing import CallKind, CallPattern
 
 
-class InferenceSchedule(str, Enum):
+class InferenceSchedule(StrEnum):
     """When the backbone and the action head run, and how many actions of each chunk are executed."""
 
     TIDAL = "tidal"  # backbone every `intent_refresh_steps`, one-step chunk every N, execute N

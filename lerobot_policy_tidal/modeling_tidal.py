@@ -29,7 +29,7 @@ from lerobot_policy_tidal.checks import (
     check_frame_shapes,
     write_checksums,
 )
-from lerobot_policy_tidal.configuration_tidal import TidalConfig
+from lerobot_policy_tidal.configuration_tidal import MotionInput, MotionRepresentation, MotionSource, TidalConfig
 from lerobot_policy_tidal.flow_matching import (
     clean_prefix,
     euler_integrate,
@@ -41,7 +41,7 @@ from lerobot_policy_tidal.flow_matching import (
 )
 from lerobot_policy_tidal.latency_sampler import pick_misaligned, sample_stages
 from lerobot_policy_tidal.motion import MicroCamBuffer, MotionPredictor, fuse_state, load_motion_weights
-from lerobot_policy_tidal.inference_schedule import CallCounts, InferenceLoop
+from lerobot_policy_tidal.inference_schedule import CallCounts, InferenceLoop, InferenceSchedule
 
 # Batch key of the micro-cam frame N steps back, paired with the current frame for ΔI.
 MOTION_PREV_FRAME = "motion.previous_frame"
@@ -109,10 +109,10 @@ class TidalPolicy(PreTrainedPolicy):
 
     @staticmethod
     def _make_motion_predictor(config: TidalConfig) -> MotionPredictor | None:
-        if config.motion_source != "predicted":
+        if config.motion_source is not MotionSource.PREDICTED:
             return None
         motion = MotionPredictor(config.motion_dim, config.motion_image_size, len(config.privileged_motion_indices),
-                                 with_frame=config.motion_input == "difference_and_frame")
+                                 with_frame=config.motion_input is MotionInput.DIFFERENCE_AND_FRAME)
         if config.motion_pretrained_path:
             load_motion_weights(motion, config.motion_pretrained_path)
         motion.requires_grad_(config.resolved_motion_trainable)
@@ -125,9 +125,9 @@ class TidalPolicy(PreTrainedPolicy):
 
     def fuse_state(self, obs: dict[str, Tensor]) -> Tensor:
         cfg = self.config
-        if cfg.motion_source == "none":
+        if cfg.motion_source is MotionSource.NONE:
             return obs[OBS_STATE]  # (B, D_s)
-        if cfg.motion_source == "privileged":
+        if cfg.motion_source is MotionSource.PRIVILEGED:
             if OBS_ENV_STATE not in obs:
                 raise KeyError(
                     "motion_source='privileged' reads `observation.environment_state`, which this env/batch does "
@@ -139,7 +139,7 @@ class TidalPolicy(PreTrainedPolicy):
         else:
             current = obs[cfg.motion_camera_key]
             motion = self.motion(obs.get(MOTION_PREV_FRAME, current), current)  # no buffered frame: ΔI = 0
-            if cfg.motion_representation == "decoded":
+            if cfg.motion_representation is MotionRepresentation.DECODED:
                 motion = self.motion.pretrain_head(motion)  # the target's normalised position and velocity
         contact = None
         if cfg.contact_key:
@@ -282,7 +282,7 @@ class TidalPolicy(PreTrainedPolicy):
         if timed and sched.intent is not None:
             sched.counts.steps += max(1, int(inference_delay))
         step = sched.counts.steps
-        if (sched.intent is None or cfg.inference_schedule != "tidal"
+        if (sched.intent is None or cfg.inference_schedule is not InferenceSchedule.TIDAL
                 or step - sched.intent_step >= cfg.resolved_refresh_steps):
             sched.intent, sched.intent_step = self.encode_intent(batch), step
             sched.counts.backbone_calls += 1
@@ -297,7 +297,7 @@ class TidalPolicy(PreTrainedPolicy):
     @property
     def execution_steps(self) -> int:
         """Actions a chunk request executes: the whole chunk for open_loop, N for tidal and replan."""
-        return self.config.chunk_size if self.config.inference_schedule == "open_loop" else self.config.n_action_steps
+        return self.config.chunk_size if self.config.inference_schedule is InferenceSchedule.OPEN_LOOP else self.config.n_action_steps
 
     # LeRobot 0.7's chunk contract (policy server, RTC runner): one current observation per request.
     def chunk_inference_spec(self) -> ChunkPolicySpec:

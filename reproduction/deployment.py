@@ -24,6 +24,7 @@ from chunk_timing import CONTROL
 from gym_intercept.lerobot_config import CAMERA_KEY
 from gym_intercept.tiers import TIERS
 from lerobot_policy_tidal import TidalConfig
+from lerobot_policy_tidal.inference_schedule import InferenceSchedule
 from lerobot_policy_tidal.cli.server_config import SCHEDULE_FLAGS, remote_inference_args, server_config
 from reproduction import stages
 from reproduction.cells import DEPLOYABLE_ROWS
@@ -206,7 +207,7 @@ def measure(run: Path, out: Path, seconds: float, env: dict) -> tuple[list[dict]
         ckpt = derived_checkpoint(run, method, out)
         config = TidalConfig.from_pretrained(ckpt)
         image_size = config.input_features[CAMERA_KEY].shape[-1]
-        executed = config.chunk_size if config.inference_schedule == "open_loop" else config.n_action_steps
+        executed = config.chunk_size if config.inference_schedule is InferenceSchedule.OPEN_LOOP else config.n_action_steps
         model = f"{method[1]}-{method[2]}"
         cfg = server_config(ckpt, deployment=model.replace("_", "-"), port=free_port(), device="cpu")
         server_yaml = out / f"{model}.yaml"

@@ -67,3 +67,31 @@ def test_validation_names_field_and_fix(kwargs, message):
     with pytest.raises(ValueError) as err:
         TidalConfig(device="cpu", **kwargs)
     assert message in str(err.value)
+
+
+def test_choice_fields_are_enums_that_write_their_values(tmp_path):
+    """A choice given as a string (Python, a command line, an older config.json) is its enum member inside, and
+    config.json holds the plain value, so checkpoints written before the enums existed load unchanged."""
+    import json
+    from pathlib import Path
+
+    import draccus
+    from lerobot.configs.policies import PreTrainedConfig
+
+    from lerobot_policy_tidal.configuration_tidal import CHOICE_FIELDS, MotionSource
+
+    cfg = TidalConfig(device="cpu", motion_source="privileged", inference_schedule="replan")
+    for name, kind in CHOICE_FIELDS.items():
+        assert type(getattr(cfg, name)) is kind, name
+    assert cfg.motion_source is MotionSource.PRIVILEGED and f"{cfg.inference_schedule}" == "replan"
+
+    with draccus.config_type("json"), (tmp_path / "config.json").open("w") as f:
+        draccus.dump(cfg, f)
+    written = json.loads((tmp_path / "config.json").read_text())
+    assert (written["motion_source"], written["inference_schedule"]) == ("privileged", "replan")
+
+    older = Path(__file__).parent / "fixtures" / "replay" / "checkpoint"  # saved when the fields were strings
+    loaded = PreTrainedConfig.from_pretrained(older)
+    assert json.loads((older / "config.json").read_text())["inference_schedule"] == "tidal"
+    for name, kind in CHOICE_FIELDS.items():
+        assert type(getattr(loaded, name)) is kind, name

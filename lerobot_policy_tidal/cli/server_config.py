@@ -20,6 +20,8 @@ from gym_intercept.lerobot_config import SEMANTICS
 from gym_intercept.sim_robot import ACTION_KEYS, STATE_KEYS
 from gym_intercept.tiers import TIERS
 
+from lerobot_policy_tidal.inference_schedule import InferenceSchedule
+
 ACTION_FPS = CONTROL.fps  # intercept_sim's physics and the collected data
 DEFAULT_PORT = 7447
 # The client requests when about one tick of the slice is left and appends the reply: each request then executes the
@@ -97,7 +99,7 @@ def check_n_action_steps(config, steps: int | None) -> None:
     """`execution.n_action_steps` replaces the checkpoint's N on the server (its config validation runs again)."""
     if steps is None:
         return
-    if config.inference_schedule == "open_loop" and steps != config.chunk_size:
+    if config.inference_schedule is InferenceSchedule.OPEN_LOOP and steps != config.chunk_size:
         raise ServerConfigError(
             f"--n-action-steps {steps}: an open_loop checkpoint executes its whole chunk (chunk_size "
             f"{config.chunk_size}) per request; leave --n-action-steps out."
