@@ -68,7 +68,7 @@ def test_lerobots_act_runs_on_the_benchmark_without_the_tidal_plugin(tmp_path, a
 
 def test_a_call_pattern_other_than_acts_own_is_refused_before_the_first_episode(tmp_path, act_checkpoint):
     """`tidal` is a registered pattern (TIDAL's plugin is importable here), but not what ACT computes per call."""
-    from conftest import run_cli
+    from helpers.cli import run_cli
 
     with pytest.raises(AssertionError) as err:
         run_cli("lerobot-eval", f"--policy.path={act_checkpoint}", "--policy.device=cpu", "--env.type=intercept",

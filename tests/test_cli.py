@@ -6,7 +6,7 @@ import pytest
 from chunk_timing import LATENCY_PROFILES, held_pattern, parse_call_pattern
 
 import lerobot_policy_tidal  # noqa: F401  (registers the call pattern names)
-from conftest import run_cli
+from helpers.cli import run_cli
 
 TRAIN_FLAGS = ["--steps=20", "--batch_size=4", "--save_freq=20", "--log_freq=10", "--policy.device=cpu",
                "--policy.push_to_hub=false", "--trackio.enable=false"]

@@ -8,7 +8,7 @@ import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
 from safetensors.torch import save_file
 
-from conftest import perturb_weights
+from helpers.weights import perturb_weights
 from lerobot_policy_tidal import TidalConfig, TidalPolicy
 from lerobot_policy_tidal.motion import MotionPredictor
 from reproduction.stages import cue_checkpoint

@@ -14,7 +14,7 @@ import pytest
 import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
 
-from conftest import run_cli
+from helpers.cli import run_cli
 from gym_intercept.env import InterceptEnv
 from gym_intercept.lerobot_config import InterceptEnvConfig
 from lerobot_policy_tidal import TidalConfig, TidalPolicy

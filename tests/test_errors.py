@@ -463,7 +463,7 @@ def test_a_dataset_recorded_at_another_rate_is_refused_and_its_rate_is_checked_a
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
     from lerobot.utils.feature_utils import dataset_to_policy_features
 
-    from conftest import write_synthetic_dataset
+    from helpers.data import write_synthetic_dataset
     from gym_intercept.eval_hooks import RateMismatchError as EnvRateMismatch
     from gym_intercept.eval_hooks import resolve_call_pattern
     from gym_intercept.lerobot_config import InterceptEnvConfig
@@ -515,7 +515,7 @@ def test_ctrl_c_during_lerobot_eval_keeps_the_finished_episodes_and_ends_in_one_
     import signal
     import time
 
-    from conftest import BIN
+    from helpers.cli import BIN
 
     checkpoint = Path(__file__).parent / "fixtures" / "replay" / "checkpoint"
     out = tmp_path / "eval"
@@ -559,7 +559,7 @@ def test_a_first_frame_of_another_size_is_refused_where_no_features_were_compare
 
 
 def test_lerobot_rollout_at_another_rate_than_the_policys_is_refused_before_anything_connects():
-    from conftest import BIN
+    from helpers.cli import BIN
 
     checkpoint = Path(__file__).parent / "fixtures" / "replay" / "checkpoint"
     proc = subprocess.run([str(BIN / "lerobot-rollout"), "--robot.type=intercept_sim", "--robot.image_size=32",

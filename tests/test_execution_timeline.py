@@ -179,7 +179,7 @@ def test_lerobot_eval_runs_a_tidal_checkpoint_under_async_delay_with_rtc(tmp_pat
 
     from chunk_timing import LATENCY_PROFILES, held_pattern, parse_call_pattern
 
-    from conftest import run_cli
+    from helpers.cli import run_cli
 
     checkpoint = Path(__file__).parent / "fixtures" / "replay" / "checkpoint"
     held_log = tmp_path / "held.jsonl"

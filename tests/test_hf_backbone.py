@@ -9,7 +9,7 @@ pytest.importorskip("transformers", reason="the `hf` extra (pip install '.[hf]')
 
 from lerobot.configs.types import FeatureType, PolicyFeature  # noqa: E402
 
-from conftest import assert_same_state_dict, perturb_weights  # noqa: E402
+from helpers.weights import assert_same_state_dict, perturb_weights  # noqa: E402
 from lerobot_policy_tidal import TidalConfig, TidalPolicy  # noqa: E402
 from helpers import save_tiny_model  # noqa: E402
 
@@ -175,7 +175,7 @@ def test_lerobot_train_one_step_push_and_load_from_the_hub_without_backbone_path
     import sys
     import textwrap
 
-    from conftest import BIN
+    from helpers.cli import BIN
     from helpers import MockHub
 
     backbone_dir = shutil.copytree(tiny["vlm"], tmp_path / "smolvlm_like")
@@ -209,7 +209,7 @@ def test_lerobot_train_one_step_push_and_load_from_the_hub_without_backbone_path
             from lerobot_policy_tidal import TidalPolicy
 
             sys.path.insert(0, "{os.path.dirname(os.path.abspath(__file__))}")
-            from conftest import perturb_weights
+            from helpers.weights import perturb_weights
 
             obs = {{"observation.image": torch.rand(1, 3, 32, 32), "observation.state": torch.zeros(1, 2),
                     "task": ["follow the point"]}}

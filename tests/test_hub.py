@@ -15,7 +15,7 @@ import urllib.request
 import pytest
 import torch
 
-from conftest import BIN
+from helpers.cli import BIN
 from helpers import MockHub
 
 REPO_ID = "alice/tidal-intercept"
@@ -183,7 +183,7 @@ def test_load_from_the_hub_gives_bit_identical_actions_to_the_local_checkpoint(h
         from lerobot_policy_tidal import TidalPolicy
 
         sys.path.insert(0, "{os.path.dirname(os.path.abspath(__file__))}")
-        from conftest import perturb_weights
+        from helpers.weights import perturb_weights
 
         torch.manual_seed(0)
         raw = [{{"observation.images.workspace": torch.rand(3, 32, 32), "observation.state": torch.randn(7),

@@ -112,3 +112,14 @@ def test_the_policy_package_ships_and_imports_no_test_helpers():
         if name.startswith("lerobot_policy_tidal") and found:
             offenders[name] = found
     assert offenders == {}
+
+
+def test_the_env_distributions_own_tests_import_nothing_from_the_policy_or_its_tests():
+    """envs/tests runs with LeRobot and the env installed, and without this repository's tests/."""
+    offenders = {}
+    for path in sorted((ROOT / "envs" / "tests").glob("*.py")):
+        found = sorted(n for n in _imported_names(path.stem, path)
+                       if n.split(".")[0] in ("lerobot_policy_tidal", "reproduction", "helpers", "tests"))
+        if found:
+            offenders[path.name] = found
+    assert list((ROOT / "envs" / "tests").glob("test_*.py")) and offenders == {}

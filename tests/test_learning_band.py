@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import run_cli
+from helpers.cli import run_cli
 from gym_intercept.collect import collect
 from reproduction.action_error import held_out_action_error
 from reproduction.presets import QUICK_MODEL

@@ -9,7 +9,7 @@ import socket
 import subprocess
 import warnings
 
-from conftest import BIN
+from helpers.cli import BIN
 from lerobot_policy_tidal import TidalPolicy
 
 ATTEMPT_TIMEOUT_S = 180  # a run takes 12-25 s here; see `launch` for what a timeout means

@@ -10,7 +10,7 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetad
 from lerobot.utils.feature_utils import dataset_to_policy_features
 from lerobot.configs.types import FeatureType, PolicyFeature
 
-from conftest import assert_same_state_dict, perturb_weights
+from helpers.weights import assert_same_state_dict, perturb_weights
 from lerobot_policy_tidal import TidalConfig, TidalPolicy, make_tidal_pre_post_processors
 
 

@@ -10,7 +10,7 @@ import json
 import os
 from pathlib import Path
 
-from conftest import run_cli
+from helpers.cli import run_cli
 
 FIXTURES = Path(__file__).parent / "fixtures" / "replay"
 CHECKPOINT = FIXTURES / "checkpoint"  # a 5-step tiny TIDAL (motion_source=none) from tests/helpers/cli.py

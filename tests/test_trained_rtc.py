@@ -178,7 +178,7 @@ def test_the_chunk_contract_offers_trained_rtc_for_a_checkpoint_trained_with_pre
 def test_lerobot_eval_runs_trained_rtc_under_async_delay_with_the_prefix_each_call_declares(tmp_path):
     from chunk_timing import LATENCY_PROFILES, held_pattern, parse_call_pattern
 
-    from conftest import run_cli
+    from helpers.cli import run_cli
 
     held_log = tmp_path / "held.jsonl"
     # The fixture was trained without prefixes: this checks the plumbing (flags, delays, clamping), not the skill.

@@ -44,3 +44,11 @@ def train_tiny_checkpoint(root: Path, *, collect_timeout: float, train_timeout: 
         "--steps=5", "--batch_size=4", "--num_workers=0", "--policy.push_to_hub=false", "--trackio.enable=false",
         "--policy.device=cpu", f"--output_dir={root / 'train'}", timeout=train_timeout)
     return root / "train" / "checkpoints" / "last" / "pretrained_model"
+
+
+def run_cli(name: str, *args: str, timeout: float = 600, cwd: Path | None = None) -> subprocess.CompletedProcess:
+    """Run a lerobot console script of this venv; fail with its output if it exits non-zero."""
+    proc = subprocess.run([str(BIN / name), *args], capture_output=True, text=True, timeout=timeout, cwd=cwd)
+    if proc.returncode != 0:
+        raise AssertionError(f"{name} exited {proc.returncode}\n--- stdout\n{proc.stdout[-4000:]}\n--- stderr\n{proc.stderr[-8000:]}")
+    return proc

@@ -6,9 +6,9 @@ import importlib.resources
 import subprocess
 import sys
 
-from helpers.cli import BLOCK_TIDAL
+from env_testing import BLOCK_POLICY
 
-WITHOUT_POLICY = BLOCK_TIDAL + """
+WITHOUT_POLICY = BLOCK_POLICY + """
 from lerobot.envs.configs import EnvConfig
 from lerobot.envs.factory import make_env
 from lerobot.utils.import_utils import register_third_party_plugins
@@ -29,8 +29,6 @@ print("env ok")
 def test_the_env_is_an_installed_distribution_with_its_scene():
     assert importlib.metadata.version("lerobot_env_intercept") == "0.2.0"
     assert (importlib.resources.files("gym_intercept") / "assets" / "intercept.xml").is_file()
-    requires = importlib.metadata.requires("lerobot_policy_tidal") or []
-    assert any(r.replace(" ", "").startswith("lerobot_env_intercept==") for r in requires), requires
 
 
 def test_the_env_registers_resets_and_steps_without_the_policy_package():

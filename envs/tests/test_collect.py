@@ -9,7 +9,7 @@ import time
 import numpy as np
 import torch
 
-from conftest import run_cli
+from env_testing import run_lerobot
 
 COLLECT = [sys.executable, "-m", "gym_intercept.collect", "--task", "easy", "--image-size", "32", "--seed", "0"]
 
@@ -78,14 +78,14 @@ def test_lerobot_eval_runs_a_trained_policy_on_the_env(tmp_path, intercept_datas
     """A built-in policy (tiny ACT, 2 training steps) through lerobot's own CLIs; the env is found via
     --env.discover_packages_path, under measured non-paused latency in an AsyncVectorEnv."""
     train = tmp_path / "train"
-    run_cli("lerobot-train", "--policy.type=act", "--policy.dim_model=32", "--policy.n_heads=2",
+    run_lerobot("lerobot-train", "--policy.type=act", "--policy.dim_model=32", "--policy.n_heads=2",
             "--policy.dim_feedforward=64", "--policy.n_encoder_layers=1", "--policy.n_decoder_layers=1",
             "--policy.use_vae=false", "--policy.chunk_size=8", "--policy.n_action_steps=8",
             "--policy.pretrained_backbone_weights=null", "--dataset.repo_id=local/intercept_easy",
             f"--dataset.root={intercept_dataset}", "--steps=2", "--batch_size=2", "--num_workers=0", "--save_freq=2",
             "--policy.push_to_hub=false", "--policy.device=cpu", "--trackio.enable=false", f"--output_dir={train}")
     out, log = tmp_path / "eval", tmp_path / "held.jsonl"
-    run_cli("lerobot-eval", f"--policy.path={train / 'checkpoints' / 'last' / 'pretrained_model'}",
+    run_lerobot("lerobot-eval", f"--policy.path={train / 'checkpoints' / 'last' / 'pretrained_model'}",
             "--policy.device=cpu", "--env.discover_packages_path=gym_intercept", "--env.type=intercept",
             "--env.task=easy", "--env.image_size=32", "--env.episode_length=80", "--env.protocol=non_paused",
             "--env.latency_source=measured", f"--env.held_log_path={log}", "--eval.n_episodes=2",
