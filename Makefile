@@ -12,6 +12,7 @@ demo: setup
 
 test: setup
 	$(PY) -m ruff check .
+	$(PY) -m ruff format --check .
 	$(PY) -m pytest -q -n auto --dist loadfile  # one worker a core; a module's tests share its worker and fixtures
 
 bench: setup

@@ -19,8 +19,8 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import torch  # noqa: E402
 from lerobot.datasets.factory import resolve_delta_timestamps  # noqa: E402
-from lerobot.utils.feature_utils import dataset_to_policy_features  # noqa: E402
 from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata  # noqa: E402
+from lerobot.utils.feature_utils import dataset_to_policy_features  # noqa: E402
 
 from lerobot_policy_tidal import TidalConfig  # noqa: E402
 
@@ -48,18 +48,24 @@ def main() -> None:
     features = dataset_to_policy_features(meta.features)
     rows = []
     for label, config in (
-        ("one frame, one chunk (an aligned, motion-free policy)",
-         TidalConfig(device="cpu", training_alignment="aligned", motion_source="none")),
+        (
+            "one frame, one chunk (an aligned, motion-free policy)",
+            TidalConfig(device="cpu", training_alignment="aligned", motion_source="none"),
+        ),
         ("TIDAL's defaults (misaligned stages, motion frame pair)", TidalConfig(device="cpu")),
     ):
         config.input_features = {k: f for k, f in features.items() if k != "action"}
         config.output_features = {"action": features["action"]}
         windows = resolve_delta_timestamps(config, meta)
         dataset = LeRobotDataset(args.repo_id, root=args.root, delta_timestamps=windows, video_backend="pyav")
-        rows_read = 1 + sum(len(v) for v in (windows or {}).values())  # the sample's own row, then each window
+        rows_read = 1 + sum(
+            len(v) for v in (windows or {}).values()
+        )  # the sample's own row, then each window
         rows.append((label, len(windows or {}), rows_read, per_sample_ms(dataset, indices, args.repeats)))
-    print(f"{meta.total_frames} frames, {args.samples} random samples, median of {args.repeats} passes, "
-          "1 torch thread\n")
+    print(
+        f"{meta.total_frames} frames, {args.samples} random samples, median of {args.repeats} passes, "
+        "1 torch thread\n"
+    )
     print("| windows | windowed keys | rows read per sample | ms per sample | samples/s per loader worker |")
     print("|---|---|---|---|---|")
     for label, keys, frames, ms in rows:

@@ -12,11 +12,11 @@ import time
 
 import gymnasium as gym
 import mujoco
-
-import lerobot_policy_tidal  # noqa: F401  (registers the gym ids and the call patterns tidal/open_loop/replan)
 from gym_intercept.oracle import InterceptOracle
 from gym_intercept.scene import N_SUBSTEPS, Scene
 from gym_intercept.tiers import TIERS, get_tier
+
+import lerobot_policy_tidal  # noqa: F401  (registers the gym ids and the call patterns tidal/open_loop/replan)
 
 
 def time_env_steps(task: str, steps: int, **kwargs) -> tuple[float, float]:
@@ -70,26 +70,58 @@ def time_oracle_episodes(task: str, episodes: int, **kwargs) -> tuple[float, flo
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--steps", type=int, default=2000)
     parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument("--task", default="hard", choices=sorted(TIERS))
     args = parser.parse_args()
-    print(f"cpus={os.cpu_count()} load={os.getloadavg()[0]:.2f} MUJOCO_GL={os.environ.get('MUJOCO_GL')} task={args.task}")
+    print(
+        f"cpus={os.cpu_count()} load={os.getloadavg()[0]:.2f} MUJOCO_GL={os.environ.get('MUJOCO_GL')} "
+        f"task={args.task}"
+    )
 
-    rows = [(f"physics: {N_SUBSTEPS} x mj_step (one control step)", f"{time_physics(args.steps):,.0f} steps/s", "")]
+    rows = [
+        (
+            f"physics: {N_SUBSTEPS} x mj_step (one control step)",
+            f"{time_physics(args.steps):,.0f} steps/s",
+            "",
+        )
+    ]
     calls, _ = time_env_steps(args.task, args.steps, pixels=False)
     rows.append(("env.step, no pixels", f"{calls:,.0f} steps/s", "target >= 2,000"))
     for size in (64, 96):
         calls, _ = time_env_steps(args.task, args.steps, image_size=size)
-        rows.append((f"env.step, pixels {size}x{size}", f"{calls:,.0f} steps/s", "target >= 150" if size == 64 else ""))
-    calls, sim = time_env_steps(args.task, args.steps, protocol="non_paused", latency_profile="orin",
-                               call_pattern="tidal")
-    rows.append(("env.step, non_paused orin/tidal, pixels 64", f"{calls:,.0f} calls/s", f"{sim:,.0f} sim steps/s"))
+        rows.append(
+            (
+                f"env.step, pixels {size}x{size}",
+                f"{calls:,.0f} steps/s",
+                "target >= 150" if size == 64 else "",
+            )
+        )
+    calls, sim = time_env_steps(
+        args.task, args.steps, protocol="non_paused", latency_profile="orin", call_pattern="tidal"
+    )
+    rows.append(
+        ("env.step, non_paused orin/tidal, pixels 64", f"{calls:,.0f} calls/s", f"{sim:,.0f} sim steps/s")
+    )
     per_min, success = time_oracle_episodes(args.task, args.episodes)
-    rows.append((f"oracle episodes, pixels 64 ({args.episodes})", f"{per_min:,.0f} episodes/min", f"success {success:.2f}"))
+    rows.append(
+        (
+            f"oracle episodes, pixels 64 ({args.episodes})",
+            f"{per_min:,.0f} episodes/min",
+            f"success {success:.2f}",
+        )
+    )
     per_min, success = time_oracle_episodes(args.task, args.episodes, pixels=False)
-    rows.append((f"oracle episodes, no pixels ({args.episodes})", f"{per_min:,.0f} episodes/min", f"success {success:.2f}"))
+    rows.append(
+        (
+            f"oracle episodes, no pixels ({args.episodes})",
+            f"{per_min:,.0f} episodes/min",
+            f"success {success:.2f}",
+        )
+    )
 
     width = max(len(r[0]) for r in rows)
     print(f"| {'what':<{width}} | {'speed':>20} | note")

@@ -2,8 +2,8 @@
 
 Median latency of: backbone forward, one micro step (one head evaluation from fresh noise), one full
 open-loop inference (backbone + the baselines' Euler steps), and `select_action` over `STEPS` control steps
-per schedule, all in one process. Prints the micro/full ratio, the share of `select_action` time spent outside the
-network forwards, and the update rate each schedule gives at the env's control period.
+per schedule, all in one process. Prints the micro/full ratio, the share of `select_action` time spent outside
+the network forwards, and the update rate each schedule gives at the env's control period.
 
     python examples/bench_latency.py [--image-size 64] [--repeats 200] [--threads 1]
 """
@@ -67,12 +67,16 @@ def timed_select_action(policy: TidalPolicy, obs: dict, steps: int) -> tuple[flo
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--image-size", type=int, default=64)
     parser.add_argument("--state-dim", type=int, default=4)
     parser.add_argument("--action-dim", type=int, default=4)
     parser.add_argument("--repeats", type=int, default=200)
-    parser.add_argument("--episodes", type=int, default=20, help=f"{STEPS}-step select_action runs per schedule")
+    parser.add_argument(
+        "--episodes", type=int, default=20, help=f"{STEPS}-step select_action runs per schedule"
+    )
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -88,11 +92,15 @@ def main() -> None:
         backbone = median_ms(lambda: policy.encode_intent(obs), args.repeats)
         micro = median_ms(lambda: policy.generate_chunk(intent, obs, 1), args.repeats)
         full_steps = TidalConfig(device="cpu", inference_schedule="open_loop").resolved_flow_steps
-        full = median_ms(lambda: policy.generate_chunk(policy.encode_intent(obs), obs, full_steps), args.repeats)
+        full = median_ms(
+            lambda: policy.generate_chunk(policy.encode_intent(obs), obs, full_steps), args.repeats
+        )
 
     n_params = sum(p.numel() for p in policy.parameters())
-    print(f"TIDAL default model: {n_params / 1e6:.2f} M parameters, image {args.image_size}px, "
-          f"torch threads {args.threads}, {args.repeats} repeats (medians)\n")
+    print(
+        f"TIDAL default model: {n_params / 1e6:.2f} M parameters, image {args.image_size}px, "
+        f"torch threads {args.threads}, {args.repeats} repeats (medians)\n"
+    )
     print("| component | median latency (ms) |")
     print("|---|---|")
     print(f"| backbone forward | {backbone:.2f} |")
@@ -100,8 +108,11 @@ def main() -> None:
     print(f"| full inference (backbone + {full_steps} Euler steps) | {full:.2f} |")
     print(f"| ratio micro / full | {micro / full:.3f} |\n")
 
-    print(f"| schedule | backbone calls / {STEPS} steps | head evals / {STEPS} steps | select_action median (ms/step) "
-          f"| outside forwards | mean T_inf per update (ms) | update rate at {CONTROL.fps:g} Hz |")
+    print(
+        f"| schedule | backbone calls / {STEPS} steps | head evals / {STEPS} steps | select_action median "
+        "(ms/step) "
+        f"| outside forwards | mean T_inf per update (ms) | update rate at {CONTROL.fps:g} Hz |"
+    )
     print("|---|---|---|---|---|---|---|")
     for schedule in ("open_loop", "replan", "tidal"):
         pol = make_policy(schedule, args.image_size, args.state_dim, args.action_dim)
@@ -113,8 +124,10 @@ def main() -> None:
         execute = plan_step(schedule, 0, **pol.config.plan_kwargs).execute  # actions run per chunk update
         t_inf = total / counts.chunks  # compute time per chunk update
         rate = 1e3 / (t_inf + execute * CONTROL.period_ms)
-        print(f"| {schedule} | {counts.backbone_calls} | {counts.head_evals} | {total / STEPS:.3f} | "
-              f"{outside * 100:.2f} % | {t_inf:.2f} | {rate:.1f} Hz |")
+        print(
+            f"| {schedule} | {counts.backbone_calls} | {counts.head_evals} | {total / STEPS:.3f} | "
+            f"{outside * 100:.2f} % | {t_inf:.2f} | {rate:.1f} Hz |"
+        )
 
 
 if __name__ == "__main__":

@@ -1,18 +1,18 @@
 """TIDAL (Temporally Interleaved Diffusion and Action Loop) as a LeRobot policy plugin.
 
-Importing the package registers the `tidal` policy type and the call patterns `tidal`, `open_loop` and `replan`
-(each schedule at TidalConfig's defaults, in chunk_timing); lerobot's plugin discovery imports it because the
-distribution is named `lerobot_policy_tidal`. It does not need the interception benchmark (the `sim` extra,
-lerobot_env_intercept), which registers `--env.type=intercept` through its own plugin.
+Importing the package registers the `tidal` policy type and the call patterns `tidal`, `open_loop` and
+`replan` (each schedule at TidalConfig's defaults, in chunk_timing); lerobot's plugin discovery imports it
+because the distribution is named `lerobot_policy_tidal`. It does not need the interception benchmark (the
+`sim` extra, lerobot_env_intercept), which registers `--env.type=intercept` through its own plugin.
 """
 
 from chunk_timing import register_call_pattern
 
 from lerobot_policy_tidal import cli_hooks
 from lerobot_policy_tidal.configuration_tidal import TidalConfig
+from lerobot_policy_tidal.inference_schedule import SCHEDULES
 from lerobot_policy_tidal.modeling_tidal import TidalPolicy
 from lerobot_policy_tidal.processor_tidal import make_tidal_pre_post_processors
-from lerobot_policy_tidal.inference_schedule import SCHEDULES
 
 
 def _default_pattern(schedule: str):

@@ -30,7 +30,8 @@ def byte_tokenize(tasks: list[str], max_tokens: int, device) -> tuple[Tensor, Te
 
 
 class ConvTransformerBackbone(IntentBackbone):
-    """Conv stem per camera (shared weights, 8x8 token grid) + byte-level task tokens -> transformer encoder."""
+    """Conv stem per camera (shared weights, 8x8 token grid) + byte-level task tokens -> transformer
+    encoder."""
 
     grid = 8
 
@@ -50,7 +51,13 @@ class ConvTransformerBackbone(IntentBackbone):
         self.text_embed = nn.Embedding(257, dim, padding_idx=0)
         self.text_pos = nn.Parameter(torch.zeros(1, max_task_tokens, dim))
         layer = nn.TransformerEncoderLayer(
-            dim, heads, dim_feedforward=4 * dim, dropout=0.0, activation="gelu", batch_first=True, norm_first=True
+            dim,
+            heads,
+            dim_feedforward=4 * dim,
+            dropout=0.0,
+            activation="gelu",
+            batch_first=True,
+            norm_first=True,
         )
         self.encoder = nn.TransformerEncoder(layer, layers, enable_nested_tensor=False)
         self.norm = nn.LayerNorm(dim)
@@ -62,7 +69,9 @@ class ConvTransformerBackbone(IntentBackbone):
         for cam, img in enumerate(images):
             feat = self.stem(img * 2.0 - 1.0)  # (B, D, 8, 8)
             tokens.append(feat.flatten(2).transpose(1, 2) + self.patch_pos + self.camera_embed[cam])
-            masks.append(torch.zeros(img.shape[0], self.grid * self.grid, dtype=torch.bool, device=img.device))
+            masks.append(
+                torch.zeros(img.shape[0], self.grid * self.grid, dtype=torch.bool, device=img.device)
+            )
         ids, pad = byte_tokenize(tasks, self.max_task_tokens, images[0].device)
         tokens.append(self.text_embed(ids) + self.text_pos)
         masks.append(pad)
@@ -71,8 +80,9 @@ class ConvTransformerBackbone(IntentBackbone):
 
 
 def make_backbone(config, num_cameras: int) -> IntentBackbone:
-    """The backbone `config.backbone` names. With `config.backbone_checkpoint` set (by `TidalPolicy.from_pretrained`)
-    its weights come from that TIDAL checkpoint, which holds them, rather than from `backbone_path`."""
+    """The backbone `config.backbone` names. With `config.backbone_checkpoint` set (by
+    `TidalPolicy.from_pretrained`) its weights come from that TIDAL checkpoint, which holds them, rather than
+    from `backbone_path`."""
     if config.backbone is Backbone.CONV_TRANSFORMER:
         return ConvTransformerBackbone(
             num_cameras=num_cameras,
@@ -83,4 +93,6 @@ def make_backbone(config, num_cameras: int) -> IntentBackbone:
         )
     if config.backbone is Backbone.TRANSFORMERS:
         return TransformersBackbone(config, num_cameras=num_cameras, checkpoint=config.backbone_checkpoint)
-    raise ValueError(f"TidalConfig.backbone={config.backbone!r} is unknown; use 'conv_transformer' or 'transformers'.")
+    raise ValueError(
+        f"TidalConfig.backbone='{config.backbone}' is unknown; use 'conv_transformer' or 'transformers'."
+    )

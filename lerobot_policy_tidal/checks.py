@@ -93,7 +93,8 @@ def check_dataset_stats(stats: Mapping | None, config, dataset_meta=None) -> Non
         if bad:
             where = _locate_in_data_files(dataset_meta, key)
             raise NonFiniteDataError(
-                f"Dataset statistics of {key} are not finite (NaN or inf in {', '.join(bad)}): the dataset holds "
+                f"Dataset statistics of {key} are not finite (NaN or inf in {', '.join(bad)}): the dataset "
+                "holds "
                 f"NaN or inf in {key}{where}. Repair or drop those frames, then recompute meta/stats.json."
             )
 
@@ -113,9 +114,12 @@ def check_episode_lengths(config, dataset_meta) -> None:
     if not lengths or lengths[len(lengths) // 2] >= config.window_size:
         return
     raise ShortEpisodesError(
-        f"The dataset's episodes are {lengths[0]}-{lengths[-1]} frames long (median {lengths[len(lengths) // 2]}), "
-        f"shorter than TIDAL's training window of {config.window_size} frames (chunk_size={config.chunk_size} "
-        f"actions from the last of latency_stages={config.latency_stages} stages, N={config.n_action_steps} apart): "
+        f"The dataset's episodes are {lengths[0]}-{lengths[-1]} frames long (median "
+        f"{lengths[len(lengths) // 2]}), "
+        f"shorter than TIDAL's training window of {config.window_size} frames "
+        f"(chunk_size={config.chunk_size} "
+        f"actions from the last of latency_stages={config.latency_stages} stages, N={config.n_action_steps} "
+        "apart): "
         "most samples would carry no target. Record longer episodes, or lower --policy.chunk_size / "
         "--policy.latency_stages."
     )
@@ -126,13 +130,14 @@ class RateMismatchError(ValueError):
 
 
 def check_dataset_rate(config, fps: float | None) -> None:
-    """TIDAL counts chunks, N, the refresh period and the deployment latency's held steps in dataset frames: they
-    are control steps only at the rate the data was recorded at, which the checkpoint then records as
+    """TIDAL counts chunks, N, the refresh period and the deployment latency's held steps in dataset frames:
+    they are control steps only at the rate the data was recorded at, which the checkpoint then records as
     `deployment_fps` (checked against the env or robot it runs on)."""
     if fps is None or math.isclose(float(fps), config.deployment_fps):
         return
     raise RateMismatchError(
-        f"The dataset is recorded at {float(fps):g} fps and --policy.deployment_fps={config.deployment_fps:g}: "
+        f"The dataset is recorded at {float(fps):g} fps and "
+        f"--policy.deployment_fps={config.deployment_fps:g}: "
         "TIDAL counts its chunk, N and the deployment latency in the dataset's frames, so each would last "
         f"{float(fps) / config.deployment_fps:.2f} times as long as it does in the data. Pass "
         f"--policy.deployment_fps={float(fps):g} (the rate the robot or env must run at), or record at "
@@ -146,7 +151,8 @@ def check_rollout_rate(config, fps: float) -> None:
         raise RateMismatchError(
             f"--fps={float(fps):g}, and this TIDAL policy counts its control steps at deployment_fps="
             f"{config.deployment_fps:g} (the rate its training data was recorded at): its chunks would play "
-            f"{config.deployment_fps / float(fps):.2f} times as slowly as in the data. Pass --fps={config.deployment_fps:g}."
+            f"{config.deployment_fps / float(fps):.2f} times as slowly as in the data. Pass "
+            f"--fps={config.deployment_fps:g}."
         )
 
 
@@ -159,8 +165,11 @@ def check_batch(batch: Mapping, config, fps: float | None = None) -> None:
     episode and frame (fps turns timestamps into frames)."""
     order = [*config.input_features, *config.output_features]
     keys = sorted(batch, key=lambda k: order.index(k) if k in order else len(order))  # observations first
-    tensors = [(k, batch[k]) for k in keys if isinstance(batch[k], Tensor) and batch[k].is_floating_point()
-               and batch[k].numel()]
+    tensors = [
+        (k, batch[k])
+        for k in keys
+        if isinstance(batch[k], Tensor) and batch[k].is_floating_point() and batch[k].numel()
+    ]
     if not tensors:
         return
     sums = torch.stack([v.sum(dtype=torch.float32) for _, v in tensors])
@@ -171,8 +180,10 @@ def check_batch(batch: Mapping, config, fps: float | None = None) -> None:
         if bool(finite.all()):
             continue  # the sum overflowed; the values are finite
         raise NonFiniteDataError(
-            f"Training batch: {key} holds NaN or inf at {_locate_in_batch(batch, key, ~finite, config, fps)}. "
-            "Repair or drop those frames of the dataset, or leave that episode out (--dataset.episodes=[...])."
+            f"Training batch: {key} holds NaN or inf at "
+            f"{_locate_in_batch(batch, key, ~finite, config, fps)}. "
+            "Repair or drop those frames of the dataset, or leave that episode out "
+            "(--dataset.episodes=[...])."
         )
 
 
@@ -216,11 +227,15 @@ def check_input_features(config, provided: Mapping) -> None:
         hint = "Evaluate on the observations it was trained on, or retrain on these."
         camera = _benchmark_camera()
         if key == OBS_IMAGE and camera in provided:
-            # Checkpoints trained on interception data collected before the env named its camera read `observation.image`.
-            hint = ("It was trained on data collected before the camera was named: pass "
-                    f"--rename_map='{json.dumps({camera: OBS_IMAGE})}'.")
+            # Checkpoints trained on interception data collected before the env named its camera read
+            # `observation.image`.
+            hint = (
+                "It was trained on data collected before the camera was named: pass "
+                f"--rename_map='{json.dumps({camera: OBS_IMAGE})}'."
+            )
         raise ObservationMismatchError(
-            f"The policy was trained with {key} (shape {tuple(trained[key].shape)}), which the env or dataset "
+            f"The policy was trained with {key} (shape {tuple(trained[key].shape)}), which the env or "
+            "dataset "
             f"does not provide (it provides {sorted(k for k in provided if k != ACTION)}). {hint}"
         )
     for key, feature in trained.items():
@@ -232,7 +247,8 @@ def check_input_features(config, provided: Mapping) -> None:
             if feature.type is FeatureType.VISUAL and len(want) == 3 and want[1] == want[2]:
                 hint = f" (for gym_intercept: --env.image_size={want[1]})"
             raise ObservationMismatchError(
-                f"The policy was trained on {key} of shape {want} (input_features in its config.json), but the "
+                f"The policy was trained on {key} of shape {want} (input_features in its config.json), but "
+                "the "
                 f"env or dataset provides {got}. Evaluate with the observations it was trained on{hint}, or "
                 "retrain on these."
             )
@@ -240,8 +256,8 @@ def check_input_features(config, provided: Mapping) -> None:
 
 def check_frame_shapes(config, batch: Mapping) -> None:
     """The first observation of a run against the trained camera shapes: where no env or dataset features were
-    compared before the policy was built (lerobot-rollout on a robot, a policy server), a camera of another size
-    would otherwise run with every action changed."""
+    compared before the policy was built (lerobot-rollout on a robot, a policy server), a camera of another
+    size would otherwise run with every action changed."""
     for key in config.visual_keys:
         frame = batch.get(key)
         if frame is None or not hasattr(frame, "shape"):
@@ -249,9 +265,12 @@ def check_frame_shapes(config, batch: Mapping) -> None:
         want, got = tuple(config.input_features[key].shape), tuple(frame.shape[-3:])
         if want != got:
             raise ObservationMismatchError(
-                f"The policy was trained on {key} of shape {want} (channels, height, width; input_features in its "
+                f"The policy was trained on {key} of shape {want} (channels, height, width; input_features "
+                "in "
+                "its "
                 f"config.json), but this run's first observation has {got}. Give it frames of that size (for "
-                f"intercept_sim: --robot.image_size={want[1]}; for gym_intercept: --env.image_size={want[1]}), or "
+                f"intercept_sim: --robot.image_size={want[1]}; for gym_intercept: "
+                f"--env.image_size={want[1]}), or "
                 "retrain on these."
             )
 
@@ -262,29 +281,36 @@ MIN_FREE_BYTES = 200 * 2**20  # a TIDAL checkpoint with its training state, seve
 
 
 def check_training_paths(output_dir, dataset_root) -> None:
-    """Before the first step: the run's checkpoints can be written, and a local dataset is complete (finalised,
-    every parquet file ending in its footer)."""
+    """Before the first step: the run's checkpoints can be written, and a local dataset is complete
+    (finalised, every parquet file ending in its footer)."""
     out = Path(output_dir).absolute()
     ancestor = out if out.exists() else next(p for p in out.parents if p.exists())
     if not ancestor.is_dir():
-        raise NotADirectoryError(f"--output_dir={output_dir} lies under {ancestor}, which is a file: the checkpoints "
-                                 "could not be saved. Pass a directory path.")
+        raise NotADirectoryError(
+            f"--output_dir={output_dir} lies under {ancestor}, which is a file: the checkpoints "
+            "could not be saved. Pass a directory path."
+        )
     try:
         with tempfile.TemporaryFile(dir=ancestor):
             pass
     except OSError as e:
-        raise PermissionError(f"--output_dir={output_dir} cannot be written ({ancestor}: {e.strerror}): lerobot-train "
-                              "would train and then fail at its first checkpoint. Pass a writable --output_dir.") from None
+        raise PermissionError(
+            f"--output_dir={output_dir} cannot be written ({ancestor}: {e.strerror}): lerobot-train "
+            "would train and then fail at its first checkpoint. Pass a writable --output_dir."
+        ) from None
     free = shutil.disk_usage(ancestor).free
     if free < MIN_FREE_BYTES:
-        raise OSError(f"--output_dir={output_dir} has {free / 2**20:.0f} MB free on its disk, less than the "
-                      f"{MIN_FREE_BYTES / 2**20:.0f} MB the checkpoints need: free space or pass another --output_dir.")
+        raise OSError(
+            f"--output_dir={output_dir} has {free / 2**20:.0f} MB free on its disk, less than the "
+            f"{MIN_FREE_BYTES / 2**20:.0f} MB the checkpoints need: free space or pass another --output_dir."
+        )
     if dataset_root is None:
         return
     meta = Path(dataset_root) / "meta"
     if (meta / "info.json").is_file() and not (meta / "episodes").is_dir():
         raise FileNotFoundError(
-            f"--dataset.root={dataset_root} is unfinished: it has meta/info.json but no meta/episodes/ (a collector "
+            f"--dataset.root={dataset_root} is unfinished: it has meta/info.json but no meta/episodes/ (a "
+            "collector "
             "stopped before it finalised the dataset). Rerun the collector with the same --root to finish it "
             "(python -m gym_intercept.collect resumes), then train."
         )
@@ -292,8 +318,10 @@ def check_training_paths(output_dir, dataset_root) -> None:
     for path in sorted((*root.glob("data/**/*.parquet"), *(meta / "episodes").glob("**/*.parquet"))):
         if not _parquet_complete(path):
             raise FileNotFoundError(
-                f"--dataset.root={dataset_root} is unfinished: {path.relative_to(root)} ends before its parquet footer "
-                "(a collector stopped while writing it). Rerun the collector with the same --root to finish it "
+                f"--dataset.root={dataset_root} is unfinished: {path.relative_to(root)} ends before its "
+                "parquet footer "
+                "(a collector stopped while writing it). Rerun the collector with the same --root to finish "
+                "it "
                 "(python -m gym_intercept.collect resumes from its last checkpoint), then train."
             )
 
@@ -336,15 +364,22 @@ def check_checkpoint_path(path: str | os.PathLike) -> bool:
         )
     config_file = local / CONFIG_NAME
     if not config_file.is_file():
-        inner = next((c for c in (local / "pretrained_model", local / "checkpoints/last/pretrained_model")
-                      if (c / CONFIG_NAME).is_file()), None)
+        inner = next(
+            (
+                c
+                for c in (local / "pretrained_model", local / "checkpoints/last/pretrained_model")
+                if (c / CONFIG_NAME).is_file()
+            ),
+            None,
+        )
         hint = f"did you mean {inner}?" if inner else "pass the pretrained_model directory of a checkpoint"
         raise CheckpointError(f"Checkpoint directory {text} has no {CONFIG_NAME}: {hint}.")
     try:
         json.loads(config_file.read_text())
     except (UnicodeDecodeError, json.JSONDecodeError) as e:
         raise CheckpointError(
-            f"Checkpoint file {config_file} is corrupt (not valid JSON: {e}): restore it or use another checkpoint."
+            f"Checkpoint file {config_file} is corrupt (not valid JSON: {e}): restore it or use another "
+            "checkpoint."
         ) from None
     for weights in sorted(local.glob("*.safetensors")):
         problem = safetensors_problem(weights)
@@ -355,7 +390,8 @@ def check_checkpoint_path(path: str | os.PathLike) -> bool:
             )
     if not (local / WEIGHTS_NAME).is_file() and not any(local.glob("adapter_*")):
         raise CheckpointError(
-            f"Checkpoint directory {text} has no {WEIGHTS_NAME}: the checkpoint is incomplete; use another one."
+            f"Checkpoint directory {text} has no {WEIGHTS_NAME}: the checkpoint is incomplete; use another "
+            "one."
         )
     return True
 
@@ -364,18 +400,24 @@ def hub_checkpoint_error(text: str, error: Exception) -> CheckpointError:
     """For a checkpoint string that is no local path and whose Hub download failed."""
     cause = (str(error).strip().splitlines() or [type(error).__name__])[0]
     return CheckpointError(
-        f"Checkpoint {text} is neither a local directory (there is none at {Path(text).absolute()}) nor loadable "
-        f"from the Hub ({type(error).__name__}: {cause}): pass the pretrained_model directory of a training run, "
+        f"Checkpoint {text} is neither a local directory (there is none at {Path(text).absolute()}) nor "
+        "loadable "
+        f"from the Hub ({type(error).__name__}: {cause}): pass the pretrained_model directory of a training "
+        "run, "
         "e.g. --policy.path=OUTPUT_DIR/checkpoints/last/pretrained_model, or a Hub repo id that exists."
     )
 
 
-CHECKSUM_KEY = "tidal.sha256"  # safetensors metadata: {tensor name: sha256 of its bytes}, written when a policy saves
+CHECKSUM_KEY = (
+    "tidal.sha256"  # safetensors metadata: {tensor name: sha256 of its bytes}, written when a policy saves
+)
 
 
 def tensor_sha256(tensor: Tensor) -> str:
     """The sha256 of a tensor's bytes, as stored."""
-    return hashlib.sha256(tensor.detach().contiguous().cpu().reshape(-1).view(torch.uint8).numpy()).hexdigest()
+    return hashlib.sha256(
+        tensor.detach().contiguous().cpu().reshape(-1).view(torch.uint8).numpy()
+    ).hexdigest()
 
 
 def write_checksums(directory: Path) -> None:
@@ -396,8 +438,8 @@ def write_checksums(directory: Path) -> None:
 
 def check_checksums(path: str | os.PathLike, state: Mapping[str, Tensor]) -> None:
     """Every tensor of a weight file must still have the sha256 recorded when it was saved: a flipped bit that
-    decodes as a finite number changes actions with no other sign. A file without checksums (written by another
-    tool) is warned about."""
+    decodes as a finite number changes actions with no other sign. A file without checksums (written by
+    another tool) is warned about."""
     from safetensors import safe_open
 
     with safe_open(str(path), "pt") as f:
@@ -405,14 +447,19 @@ def check_checksums(path: str | os.PathLike, state: Mapping[str, Tensor]) -> Non
     if recorded is None:
         logging.getLogger(__name__).warning(
             "%s records no tensor checksums (written by another tool than TidalPolicy.save_pretrained): its "
-            "weights cannot be checked for corruption that decodes as finite numbers.", path)
+            "weights cannot be checked for corruption that decodes as finite numbers.",
+            path,
+        )
         return
     recorded = json.loads(recorded)
     changed = sorted(name for name, tensor in state.items() if recorded.get(name) != tensor_sha256(tensor))
     if changed:
         raise CheckpointError(
-            f"Checkpoint file {path}: {len(changed)} tensor(s) differ from the checksums recorded when it was saved "
-            f"({', '.join(changed[:3])}{' ...' if len(changed) > 3 else ''}): its bytes are corrupt. Restore it or "
+            f"Checkpoint file {path}: {len(changed)} tensor(s) differ from the checksums recorded when it "
+            "was "
+            "saved "
+            f"({', '.join(changed[:3])}{' ...' if len(changed) > 3 else ''}): its bytes are corrupt. Restore "
+            "it or "
             "use another checkpoint (e.g. an earlier step under checkpoints/)."
         )
 
@@ -426,9 +473,12 @@ def safetensors_problem(path: Path) -> str | None:
             return f"{size} bytes, shorter than the 8-byte header length"
         (header_len,) = struct.unpack("<Q", head)
         if header_len > size - 8:
-            return (f"corrupt header: its length field says {header_len} bytes, more than the file's {size}"
-                    if header_len > 100_000_000 else  # the safetensors format caps a header at 100 MB
-                    f"truncated: the header alone needs {header_len} bytes, the file has {size}")
+            return (
+                f"corrupt header: its length field says {header_len} bytes, more than the file's {size}"
+                if header_len > 100_000_000
+                # the safetensors format caps a header at 100 MB
+                else f"truncated: the header alone needs {header_len} bytes, the file has {size}"
+            )
         try:
             header = json.loads(f.read(header_len))
         except (UnicodeDecodeError, json.JSONDecodeError):
@@ -501,7 +551,10 @@ def _locate_in_data_files(dataset_meta, key: str, limit: int = 3) -> str:
             rows = values.reshape(len(table), -1)
             bad = np.flatnonzero(~np.isfinite(rows).all(axis=1))
             total += bad.size
-            episodes, frames = table.column("episode_index").to_numpy(), table.column("frame_index").to_numpy()
+            episodes, frames = (
+                table.column("episode_index").to_numpy(),
+                table.column("frame_index").to_numpy(),
+            )
             hits += [f"episode {episodes[i]}, frame {frames[i]}" for i in bad[: limit - len(hits)]]
     except Exception:  # noqa: BLE001 - the location is a courtesy; the statistics error stands without it
         return ""

@@ -35,8 +35,11 @@ OWN_PACKAGES = ("lerobot_policy_tidal", "gym_intercept")
 SURFACED_LEROBOT_CONFIGS = ("lerobot.rollout.configs.RolloutConfig",)
 
 VIDEO_BACKEND_NOTE = (
-    "Video decoding uses pyav: torchcodec is installed but cannot load FFmpeg 4-8 shared libraries (on Debian 12: "
-    "apt-get install libavutil57 libavcodec59 libavformat59 libavdevice59 libavfilter8 libswscale6 libswresample4). "
+    "Video decoding uses pyav: torchcodec is installed but cannot load FFmpeg 4-8 shared libraries (on "
+    "Debian "
+    "12: "
+    "apt-get install libavutil57 libavcodec59 libavformat59 libavdevice59 libavfilter8 libswscale6 "
+    "libswresample4). "
     "Pass --dataset.video_backend=pyav to choose pyav explicitly."
 )
 
@@ -68,13 +71,15 @@ def _wrappable(original, where: str, parameters: tuple[str, ...], hook: str):
     if getattr(original, "_tidal_hook", False):
         return None
     found = None if original is None else tuple(inspect.signature(original).parameters)
-    if found is None or found[:len(parameters)] != parameters:
+    if found is None or found[: len(parameters)] != parameters:
         import lerobot
 
         has = "no such function" if found is None else f"({', '.join(found)})"
         raise HookSignatureError(
-            f"lerobot_policy_tidal's {hook} wraps {where}({', '.join(parameters)}) as in LeRobot {WRITTEN_FOR}; the "
-            f"installed LeRobot {getattr(lerobot, '__version__', '?')} has {has}. Install a LeRobot {WRITTEN_FOR} or a "
+            f"lerobot_policy_tidal's {hook} wraps {where}({', '.join(parameters)}) as in LeRobot "
+            f"{WRITTEN_FOR}; the "
+            f"installed LeRobot {getattr(lerobot, '__version__', '?')} has {has}. Install a LeRobot "
+            f"{WRITTEN_FOR} or a "
             "lerobot_policy_tidal written for this one (docs/reliability.md lists every wrapper)."
         )
     return original
@@ -83,16 +88,20 @@ def _wrappable(original, where: str, parameters: tuple[str, ...], hook: str):
 def _surface_config_errors() -> None:
     """draccus turns a ValueError raised by a config's __post_init__ into "Couldn't instantiate class X using
     the given arguments." and drops the message (draccus.parsers.decoding.decode_dataclass). For the plugin's
-    own configs (TidalConfig, InterceptEnvConfig), lerobot-rollout's RolloutConfig and the plugin's call-pattern
-    check the wrapper re-raises it as a DecodingError carrying the config's message, which lerobot's parser prints
-    as `error: ...` before exiting with status 1."""
+    own configs (TidalConfig, InterceptEnvConfig), lerobot-rollout's RolloutConfig and the plugin's
+    call-pattern check the wrapper re-raises it as a DecodingError carrying the config's message, which
+    lerobot's parser prints as `error: ...` before exiting with status 1."""
     try:
         from draccus.parsers import decoding
         from draccus.utils import DecodingError, ParsingError
     except ImportError:
         return
-    original = _wrappable(getattr(decoding, "decode_dataclass", None), "draccus.parsers.decoding.decode_dataclass",
-                          ("cls", "d", "path"), "parser hook")
+    original = _wrappable(
+        getattr(decoding, "decode_dataclass", None),
+        "draccus.parsers.decoding.decode_dataclass",
+        ("cls", "d", "path"),
+        "parser hook",
+    )
     if original is None:
         return
 
@@ -107,8 +116,11 @@ def _surface_config_errors() -> None:
             cause = e.__cause__
             origin = typing.get_origin(cls) or cls
             module = getattr(origin, "__module__", "")
-            own = module.split(".")[0] in OWN_PACKAGES or f"{module}.{origin.__name__}" in SURFACED_LEROBOT_CONFIGS
-            if (own and isinstance(cause, (ValueError, TypeError))):
+            own = (
+                module.split(".")[0] in OWN_PACKAGES
+                or f"{module}.{origin.__name__}" in SURFACED_LEROBOT_CONFIGS
+            )
+            if own and isinstance(cause, (ValueError, TypeError)):
                 raise DecodingError(tuple(path), str(cause)) from cause
             raise
 
@@ -123,8 +135,12 @@ def _check_checkpoints_before_loading() -> None:
     from lerobot.configs.policies import PreTrainedConfig
 
     bound = PreTrainedConfig.__dict__.get("from_pretrained")
-    original = _wrappable(getattr(bound, "__func__", None), "lerobot.configs.policies.PreTrainedConfig.from_pretrained",
-                          ("cls", "pretrained_name_or_path"), "checkpoint hook")
+    original = _wrappable(
+        getattr(bound, "__func__", None),
+        "lerobot.configs.policies.PreTrainedConfig.from_pretrained",
+        ("cls", "pretrained_name_or_path"),
+        "checkpoint hook",
+    )
     if original is None:
         return
 
@@ -142,16 +158,20 @@ def _check_checkpoints_before_loading() -> None:
 
 
 def _check_the_server_checkpoint_path() -> None:
-    """`lerobot-policy-server` resolves its YAML's `model.repo_or_path` with `resolve_artifact`, which takes any
-    path that is not a local directory for a Hub repo id: a checkpoint path copied from another machine ends in
-    an HFValidationError about repo id syntax. The wrapper names the path and the fix first. The server imports
-    that module before it loads plugins; elsewhere it is left unimported (it pulls in Zenoh)."""
+    """`lerobot-policy-server` resolves its YAML's `model.repo_or_path` with `resolve_artifact`, which takes
+    any path that is not a local directory for a Hub repo id: a checkpoint path copied from another machine
+    ends in an HFValidationError about repo id syntax. The wrapper names the path and the fix first. The
+    server imports that module before it loads plugins; elsewhere it is left unimported (it pulls in
+    Zenoh)."""
     deployment = sys.modules.get("lerobot.remote_inference.deployment")
     if deployment is None:
         return
-    original = _wrappable(getattr(deployment, "resolve_artifact", None),
-                          "lerobot.remote_inference.deployment.resolve_artifact", ("repo_or_path", "revision"),
-                          "server checkpoint hook")
+    original = _wrappable(
+        getattr(deployment, "resolve_artifact", None),
+        "lerobot.remote_inference.deployment.resolve_artifact",
+        ("repo_or_path", "revision"),
+        "server checkpoint hook",
+    )
     if original is None:
         return
 
@@ -161,8 +181,12 @@ def _check_the_server_checkpoint_path() -> None:
         text = str(repo_or_path)
         if not Path(text).expanduser().exists() and not is_hub_repo_id(text):
             raise CheckpointError(
-                f"model.repo_or_path={text} in the server config does not exist on this machine (and is not a Hub "
-                "repo id): copy the checkpoint's pretrained_model directory here and point model.repo_or_path at "
+                f"model.repo_or_path={text} in the server config does not exist on this machine (and is not "
+                "a "
+                "Hub "
+                "repo id): copy the checkpoint's pretrained_model directory here and point "
+                "model.repo_or_path "
+                "at "
                 "it, or name a Hub repo id."
             )
         return original(repo_or_path, revision)
@@ -177,9 +201,12 @@ def _check_features_when_building_the_policy() -> None:
     `--rename_map` is given."""
     from lerobot.policies import factory
 
-    original = _wrappable(getattr(factory, "validate_visual_features_consistency", None),
-                          "lerobot.policies.factory.validate_visual_features_consistency", ("cfg", "features"),
-                          "feature hook")
+    original = _wrappable(
+        getattr(factory, "validate_visual_features_consistency", None),
+        "lerobot.policies.factory.validate_visual_features_consistency",
+        ("cfg", "features"),
+        "feature hook",
+    )
     if original is None:
         return
 
@@ -196,14 +223,18 @@ def _check_features_when_building_the_policy() -> None:
 
 
 def _check_training_inputs_before_the_first_step() -> None:
-    """lerobot-train validates its config (TrainPipelineConfig.validate) before it loads the dataset or builds the
-    policy. For a TIDAL run the wrapper then also refuses an output_dir that cannot be written (lerobot would
-    train and die at the first checkpoint) and a dataset a stopped collector left unfinished (lerobot would end
-    in a Hub-offline error naming no cause), each naming the fix (checks.check_training_paths)."""
+    """lerobot-train validates its config (TrainPipelineConfig.validate) before it loads the dataset or builds
+    the policy. For a TIDAL run the wrapper then also refuses an output_dir that cannot be written (lerobot
+    would train and die at the first checkpoint) and a dataset a stopped collector left unfinished (lerobot
+    would end in a Hub-offline error naming no cause), each naming the fix (checks.check_training_paths)."""
     from lerobot.configs.train import TrainPipelineConfig
 
-    original = _wrappable(TrainPipelineConfig.__dict__.get("validate"), "lerobot.configs.train.TrainPipelineConfig.validate",
-                          ("self",), "training-input hook")
+    original = _wrappable(
+        TrainPipelineConfig.__dict__.get("validate"),
+        "lerobot.configs.train.TrainPipelineConfig.validate",
+        ("self",),
+        "training-input hook",
+    )
     if original is None:
         return
 
@@ -220,14 +251,17 @@ def _check_training_inputs_before_the_first_step() -> None:
 
 
 def _render_the_tidal_model_card() -> None:
-    """`publish_trained_model` (lerobot-train --policy.push_to_hub=true) renders every policy's card with one free
-    function and validates it against a fixed huggingface.co; for a TIDAL config the wrapper returns TIDAL's card,
-    validated against HF_ENDPOINT (hub.generate_model_card)."""
+    """`publish_trained_model` (lerobot-train --policy.push_to_hub=true) renders every policy's card with one
+    free function and validates it against a fixed huggingface.co; for a TIDAL config the wrapper returns
+    TIDAL's card, validated against HF_ENDPOINT (hub.generate_model_card)."""
     from lerobot.common import train_utils
 
-    original = _wrappable(getattr(train_utils, "generate_model_card", None),
-                          "lerobot.common.train_utils.generate_model_card", ("model_cfg", "cfg", "dataset_meta"),
-                          "model-card hook")
+    original = _wrappable(
+        getattr(train_utils, "generate_model_card", None),
+        "lerobot.common.train_utils.generate_model_card",
+        ("model_cfg", "cfg", "dataset_meta"),
+        "model-card hook",
+    )
     if original is None:
         return
 
@@ -245,18 +279,22 @@ def _render_the_tidal_model_card() -> None:
 
 
 def _check_the_rollout_rate() -> None:
-    """`lerobot-rollout` reads `--policy.path` in RolloutConfig.__post_init__ and runs its loop at `--fps` (30 by
-    default). A TIDAL policy counts its chunk, N and deployment latency in control steps at `deployment_fps`, the
-    rate of its training data: the wrapper refuses another `--fps` before anything connects (the parser hook prints
-    it as `error: ...`). lerobot-rollout imports that module before it loads plugins; elsewhere it is left
-    unimported."""
+    """`lerobot-rollout` reads `--policy.path` in RolloutConfig.__post_init__ and runs its loop at `--fps` (30
+    by default). A TIDAL policy counts its chunk, N and deployment latency in control steps at
+    `deployment_fps`, the rate of its training data: the wrapper refuses another `--fps` before anything
+    connects (the parser hook prints it as `error: ...`). lerobot-rollout imports that module before it loads
+    plugins; elsewhere it is left unimported."""
     configs = sys.modules.get("lerobot.rollout.configs")
     if configs is None:
         return
     RolloutConfig = configs.RolloutConfig  # noqa: N806
 
-    original = _wrappable(RolloutConfig.__dict__.get("__post_init__"), "lerobot.rollout.configs.RolloutConfig.__post_init__",
-                          ("self",), "rollout-rate hook")
+    original = _wrappable(
+        RolloutConfig.__dict__.get("__post_init__"),
+        "lerobot.rollout.configs.RolloutConfig.__post_init__",
+        ("self",),
+        "rollout-rate hook",
+    )
     if original is None:
         return
 

@@ -8,16 +8,15 @@ from dataclasses import dataclass, field
 from enum import StrEnum
 
 import draccus
+from chunk_timing import CALL_KINDS, CONTROL, ControlClock, LatencyProfile
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.configs.types import FeatureType
 from lerobot.optim import AdamWConfig
 from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 from lerobot.policies.rtc.configuration_rtc import RTCConfig
 
-from chunk_timing import CALL_KINDS, CONTROL, ControlClock, LatencyProfile
-
-from lerobot_policy_tidal.latency_sampler import deployment_offsets, observation_offsets
 from lerobot_policy_tidal.inference_schedule import InferenceSchedule, call_kinds, call_pattern, first_plan
+from lerobot_policy_tidal.latency_sampler import deployment_offsets, observation_offsets
 
 
 class TrainingAlignment(StrEnum):
@@ -77,8 +76,8 @@ CHOICE_FIELDS = {
 
 
 def _decode_choice(kind: type[StrEnum]):
-    # draccus's own enum decoder raises a bare KeyError for an unknown value; this one hands it on unchanged to
-    # TidalConfig.__post_init__, whose message names the field and the choices.
+    # draccus's own enum decoder raises a bare KeyError for an unknown value; this one hands it on unchanged
+    # to TidalConfig.__post_init__, whose message names the field and the choices.
     def decode(raw, path):
         return kind(raw) if raw in kind._value2member_map_ else raw
 
@@ -103,52 +102,68 @@ class TidalConfig(PreTrainedConfig):
     chunk_size: int = 16  # H: actions predicted per chunk
     n_action_steps: int = 4  # N: actions executed before the next micro update
     latency_stages: int = 4  # K: micro updates under one cached intent (training stages k = 0..K-1)
-    inference_schedule: InferenceSchedule = InferenceSchedule.TIDAL  # tidal | open_loop | replan: when the backbone and the head run
+    inference_schedule: InferenceSchedule = (
+        InferenceSchedule.TIDAL
+    )  # tidal | open_loop | replan: when the backbone and the head run
     intent_refresh_steps: int | None = None  # control steps per macro cycle; None means chunk_size
     num_flow_steps: int | None = None  # Euler steps per chunk; None: 1 for tidal, 4 for the baselines
     # tidal only: the backbone runs in a background thread from each macro boundary while micro steps use the
-    # previous intent; the new one is used from the first micro step after it is ready (the first of an episode
-    # is computed synchronously).
+    # previous intent; the new one is used from the first micro step after it is ready (the first of an
+    # episode is computed synchronously).
     async_intent_refresh: bool = False
     # With async_intent_refresh: None swaps as soon as ready; a number swaps exactly that many calls after the
-    # launch, waiting for the backbone there (deterministic; a multiple of n_action_steps < intent_refresh_steps).
+    # launch, waiting for the backbone there (deterministic; a multiple of n_action_steps <
+    # intent_refresh_steps).
     async_intent_swap_calls: int | None = None
 
     # Deployment latency: the time that passes while a call computes, in the env's declared-latency format.
-    deployment_latency: str | None = None  # None: paused (none passes) | orin | heavy | "full=93,macro=63,micro=19,queued=0"
-    # Control rate the latency, N and the chunk are counted in (held steps = round(ms * fps / 1000)): the training
-    # data's frame rate, which training checks.
+    deployment_latency: str | None = (
+        None  # None: paused (none passes) | orin | heavy | "full=93,macro=63,micro=19,queued=0"
+    )
+    # Control rate the latency, N and the chunk are counted in (held steps = round(ms * fps / 1000)): the
+    # training data's frame rate, which training checks.
     deployment_fps: float = CONTROL.fps
-    latency_matched_training: bool = False  # stage k's state/targets/motion pair at the deployment timeline's offsets, not kN
+    latency_matched_training: bool = (
+        False  # stage k's state/targets/motion pair at the deployment timeline's offsets, not kN
+    )
     skip_elapsed_actions: bool = False  # execute a chunk from action d, d = control steps its call took
     # Asynchronous chunking's blending, as LeRobot 0.7's remote client merges an aligned chunk: the first
-    # chunk_blend_steps executed actions of a new chunk that the previous chunk also predicted for the same control
-    # step become (1 - chunk_blend_weight) * previous + chunk_blend_weight * new. 0: the new chunk replaces.
+    # chunk_blend_steps executed actions of a new chunk that the previous chunk also predicted for the same
+    # control step become (1 - chunk_blend_weight) * previous + chunk_blend_weight * new. 0: the new chunk
+    # replaces.
     chunk_blend_steps: int = 0
     chunk_blend_weight: float = 0.5  # the incoming chunk's weight (LeRobot's --inference.blend_weight)
-    # Benchmarking a heavy backbone with a small one: outside training, every backbone call runs it this many times
-    # (the last result is used), so a call costs real compute of a backbone this many times as heavy. 1 on a robot.
+    # Benchmarking a heavy backbone with a small one: outside training, every backbone call runs it this many
+    # times (the last result is used), so a call costs real compute of a backbone this many times as heavy. 1
+    # on a robot.
     backbone_compute_repeats: int = 1
 
     # Training (§III-B).
-    training_alignment: TrainingAlignment = TrainingAlignment.MISALIGNED  # misaligned (k ~ U{0..K-1}) | aligned (k = 0)
+    training_alignment: TrainingAlignment = (
+        TrainingAlignment.MISALIGNED
+    )  # misaligned (k ~ U{0..K-1}) | aligned (k = 0)
     # Stages drawn, without replacement, from each loaded window: the backbone encodes the window's image once
     # and the head trains on every drawn stage. 1 is the paper's one k per sample; up to latency_stages.
     stages_per_window: int = 1
-    flow_time_sampling: FlowTimeSampling = FlowTimeSampling.BETA  # beta: tau = 1 - u, u ~ Beta(alpha, beta) | uniform
+    flow_time_sampling: FlowTimeSampling = (
+        FlowTimeSampling.BETA
+    )  # beta: tau = 1 - u, u ~ Beta(alpha, beta) | uniform
     flow_beta_alpha: float = 5.0
     flow_beta_beta: float = 1.0
     horizon_prefix_weight: float = 2.0  # loss weight w_i for i < N
     horizon_tail_weight: float = 1.0  # loss weight w_i for i >= N
 
     # Intent backbone (images + task text -> intent tokens).
-    backbone: Backbone = Backbone.CONV_TRANSFORMER  # conv_transformer (trains from scratch) | transformers (docs/backbones.md)
+    backbone: Backbone = (
+        Backbone.CONV_TRANSFORMER
+    )  # conv_transformer (trains from scratch) | transformers (docs/backbones.md)
     backbone_dim: int = 128
     backbone_layers: int = 3
     backbone_heads: int = 4
     max_task_tokens: int = 48  # task strings are byte-tokenized and truncated to this length
-    # The training data's prompts, recorded when the policy is built for training (from the dataset's tasks, up to
-    # MAX_RECORDED_TASKS); outside training, a prompt not among them is warned about once. None: not recorded.
+    # The training data's prompts, recorded when the policy is built for training (from the dataset's tasks,
+    # up to MAX_RECORDED_TASKS); outside training, a prompt not among them is warned about once. None: not
+    # recorded.
     training_tasks: list[str] | None = None
     # `transformers` backbone only: a local dir or Hub repo id loadable with `from_pretrained`.
     backbone_path: str | None = None
@@ -165,33 +180,41 @@ class TidalConfig(PreTrainedConfig):
     dropout: float = 0.0
 
     # Motion cue fused into the state (§III-C, Eq. 5): s~ = concat(s_prop, (1 - c) m).
-    motion_source: MotionSource = MotionSource.NONE  # none | predicted (φ_motion on frame differences) | privileged (true target)
+    motion_source: MotionSource = (
+        MotionSource.NONE
+    )  # none | predicted (φ_motion on frame differences) | privileged (true target)
     motion_dim: int = 64  # size of m for `predicted`
-    # `predicted` only: embedding feeds m (the paper); decoded feeds φ_motion's estimate of the target's position
-    # and velocity (its pretraining head), in the privileged cue's units and normalisation.
+    # `predicted` only: embedding feeds m (the paper); decoded feeds φ_motion's estimate of the target's
+    # position and velocity (its pretraining head), in the privileged cue's units and normalisation.
     motion_representation: MotionRepresentation = MotionRepresentation.EMBEDDING
     motion_image_size: int = 64  # T(I): frames are resized to this before differencing
-    # `predicted` only: φ_motion sees ΔI (difference, the paper) or ΔI and the current frame, which also places
-    # a target that does not move (ΔI = 0 there). Must match the pretrained weights.
+    # `predicted` only: φ_motion sees ΔI (difference, the paper) or ΔI and the current frame, which also
+    # places a target that does not move (ΔI = 0 there). Must match the pretrained weights.
     motion_input: MotionInput = MotionInput.DIFFERENCE
     motion_camera: str | None = None  # camera for the frame differences; None means the first one
-    # Calls between the two frames of φ_motion's ΔI: the N the model was trained with, recorded when the policy is
-    # built for training, so that executing another n_action_steps keeps the frame spacing it learned. None:
-    # n_action_steps.
+    # Calls between the two frames of φ_motion's ΔI: the N the model was trained with, recorded when the
+    # policy is built for training, so that executing another n_action_steps keeps the frame spacing it
+    # learned. None: n_action_steps.
     motion_frame_lag: int | None = None
-    motion_pretrained_path: str | None = None  # φ_motion weights from `python -m lerobot_policy_tidal.cli.pretrain_motion`
-    motion_trainable: bool | None = None  # train φ_motion through the flow loss; None: only without pretrained weights
-    privileged_motion_indices: list[int] = field(default_factory=lambda: [0, 1, 2, 3, 4, 5])  # env-state entries
+    motion_pretrained_path: str | None = (
+        None  # φ_motion weights from `python -m lerobot_policy_tidal.cli.pretrain_motion`
+    )
+    motion_trainable: bool | None = (
+        None  # train φ_motion through the flow loss; None: only without pretrained weights
+    )
+    privileged_motion_indices: list[int] = field(
+        default_factory=lambda: [0, 1, 2, 3, 4, 5]
+    )  # env-state entries
     contact_key: str | None = "observation.contact"  # binary gripper contact c; None disables the gate
 
     # Real-time chunking (LeRobot's RTC guidance on the chunk's frozen prefix); set by
-    # `lerobot-rollout --inference.type=rtc --inference.rtc.*`, None otherwise. docs/deployment.md says what it
-    # means for the one-step micro loop.
+    # `lerobot-rollout --inference.type=rtc --inference.rtc.*`, None otherwise. docs/deployment.md says what
+    # it means for the one-step micro loop.
     rtc_config: RTCConfig | None = None
-    # Training-time RTC (LeRobot's `mode="trained"`, pi05's field of the same name): each training chunk starts with
-    # a clean prefix of d ~ U{0..rtc_training_max_delay} ground-truth actions, at flow time 1 and out of the loss, so
-    # that the model continues a prefix it is given (`--policy.rtc_config.mode=trained` clamps the previous chunk's
-    # actions there). 0: off.
+    # Training-time RTC (LeRobot's `mode="trained"`, pi05's field of the same name): each training chunk
+    # starts with a clean prefix of d ~ U{0..rtc_training_max_delay} ground-truth actions, at flow time 1 and
+    # out of the loss, so that the model continues a prefix it is given (`--policy.rtc_config.mode=trained`
+    # clamps the previous chunk's actions there). 0: off.
     rtc_training_max_delay: int = 0
 
     normalization_mapping: dict[str, NormalizationMode] = field(
@@ -216,8 +239,11 @@ class TidalConfig(PreTrainedConfig):
         super().__post_init__()
         for name, kind in CHOICE_FIELDS.items():
             value = getattr(self, name)
-            _require(value in kind._value2member_map_, name,
-                     f"must be one of {[member.value for member in kind]}, got {value!r}")
+            _require(
+                value in kind._value2member_map_,
+                name,
+                f"must be one of {[member.value for member in kind]}, got {value!r}",
+            )
             setattr(self, name, kind(value))
         # One validator per section of the fields above, each message naming its field and the fix.
         self._validate_chunking()
@@ -229,9 +255,7 @@ class TidalConfig(PreTrainedConfig):
     def _validate_chunking(self) -> None:
         """H, N, K, the schedule, the refresh period and the flow steps."""
         _require(self.chunk_size >= 1, "chunk_size", f"must be >= 1, got {self.chunk_size}")
-        _require(
-            self.n_action_steps >= 1, "n_action_steps", f"must be >= 1, got {self.n_action_steps}"
-        )
+        _require(self.n_action_steps >= 1, "n_action_steps", f"must be >= 1, got {self.n_action_steps}")
         _require(
             self.n_action_steps <= self.chunk_size,
             "n_action_steps",
@@ -259,13 +283,15 @@ class TidalConfig(PreTrainedConfig):
         _require(
             1 <= self.stages_per_window <= self.sampled_stages,
             "stages_per_window",
-            f"({self.stages_per_window}) must be between 1 and the stages a window holds ({self.sampled_stages}: "
+            f"({self.stages_per_window}) must be between 1 and the stages a window holds "
+            f"({self.sampled_stages}: "
             "latency_stages with training_alignment='misaligned', 1 with 'aligned')",
         )
         _require(
             0 <= self.rtc_training_max_delay < self.chunk_size,
             "rtc_training_max_delay",
-            f"is the longest clean action prefix a training chunk starts with and must be in [0, chunk_size) = "
+            "is the longest clean action prefix a training chunk starts with and must be in [0, chunk_size) "
+            "= "
             f"[0, {self.chunk_size}), got {self.rtc_training_max_delay} (0: off)",
         )
         _require(
@@ -275,8 +301,12 @@ class TidalConfig(PreTrainedConfig):
         )
         for name in ("horizon_prefix_weight", "horizon_tail_weight"):
             weight = getattr(self, name)
-            _require(math.isfinite(weight) and weight >= 0, name,
-                     f"is a loss weight and must be a finite number >= 0, got {weight!r} (the paper's: prefix 2, tail 1)")
+            _require(
+                math.isfinite(weight) and weight >= 0,
+                name,
+                f"is a loss weight and must be a finite number >= 0, got {weight!r} (the paper's: prefix 2, "
+                "tail 1)",
+            )
 
     def _validate_model(self) -> None:
         """The intent backbone and the action head's widths."""
@@ -296,8 +326,11 @@ class TidalConfig(PreTrainedConfig):
     def _validate_motion(self) -> None:
         """The motion cue: its source, representation, input, frame size and frame lag."""
         if self.motion_frame_lag is not None:
-            _require(self.motion_frame_lag >= 1, "motion_frame_lag",
-                     f"must be >= 1 (calls between φ_motion's two frames), got {self.motion_frame_lag}")
+            _require(
+                self.motion_frame_lag >= 1,
+                "motion_frame_lag",
+                f"must be >= 1 (calls between φ_motion's two frames), got {self.motion_frame_lag}",
+            )
         _require(
             self.motion_image_size % 16 == 0 and self.motion_image_size >= 16,
             "motion_image_size",
@@ -318,25 +351,41 @@ class TidalConfig(PreTrainedConfig):
                 not getattr(self, name) or self.deployment_latency is not None,
                 name,
                 "needs deployment_latency (a profile such as orin, or the measured ms of each call kind "
-                "'full=..,macro=..,micro=..,queued=..'); without one no time passes while the policy computes",
+                "'full=..,macro=..,micro=..,queued=..'); without one no time passes while the policy "
+                "computes",
             )
         _require(
             not self.async_intent_refresh or self.inference_schedule is InferenceSchedule.TIDAL,
             "async_intent_refresh",
-            f"is only meaningful for inference_schedule='tidal' (got inference_schedule='{self.inference_schedule}': "
-            "open_loop and replan use an intent on the call that computes it); set async_intent_refresh=false or "
+            "is only meaningful for inference_schedule='tidal' (got "
+            f"inference_schedule='{self.inference_schedule}': "
+            "open_loop and replan use an intent on the call that computes it); set "
+            "async_intent_refresh=false "
+            "or "
             "inference_schedule='tidal'",
         )
-        _require(self.backbone_compute_repeats >= 1, "backbone_compute_repeats",
-                 f"must be >= 1 (1: the backbone as it is), got {self.backbone_compute_repeats}")
-        _require(self.chunk_blend_steps >= 0, "chunk_blend_steps", f"must be >= 0 (0: off), got {self.chunk_blend_steps}")
-        _require(math.isfinite(self.chunk_blend_weight) and 0 < self.chunk_blend_weight <= 1, "chunk_blend_weight",
-                 f"is the incoming chunk's weight and must be in (0, 1], got {self.chunk_blend_weight}")
+        _require(
+            self.backbone_compute_repeats >= 1,
+            "backbone_compute_repeats",
+            f"must be >= 1 (1: the backbone as it is), got {self.backbone_compute_repeats}",
+        )
+        _require(
+            self.chunk_blend_steps >= 0,
+            "chunk_blend_steps",
+            f"must be >= 0 (0: off), got {self.chunk_blend_steps}",
+        )
+        _require(
+            math.isfinite(self.chunk_blend_weight) and 0 < self.chunk_blend_weight <= 1,
+            "chunk_blend_weight",
+            f"is the incoming chunk's weight and must be in (0, 1], got {self.chunk_blend_weight}",
+        )
         _require(
             not self.chunk_blend_steps or self.inference_schedule is not InferenceSchedule.OPEN_LOOP,
             "chunk_blend_steps",
-            "blends a new chunk with the previous one where both predict the same control steps, and open_loop "
-            "executes every chunk to its end (no overlap): use inference_schedule='replan' or 'tidal', or set "
+            "blends a new chunk with the previous one where both predict the same control steps, and "
+            "open_loop "
+            "executes every chunk to its end (no overlap): use inference_schedule='replan' or 'tidal', or "
+            "set "
             "chunk_blend_steps=0",
         )
         swap = self.async_intent_swap_calls
@@ -344,18 +393,23 @@ class TidalConfig(PreTrainedConfig):
             _require(
                 self.async_intent_refresh,
                 "async_intent_swap_calls",
-                "needs async_intent_refresh=true; set async_intent_swap_calls=null or turn async_intent_refresh on",
+                "needs async_intent_refresh=true; set async_intent_swap_calls=null or turn "
+                "async_intent_refresh on",
             )
             _require(
                 0 < swap < refresh and swap % self.n_action_steps == 0,
                 "async_intent_swap_calls",
                 f"({swap}) must be a positive multiple of n_action_steps ({self.n_action_steps}) below "
-                f"intent_refresh_steps ({refresh}), so that the swap falls on a micro step before the next refresh; "
+                f"intent_refresh_steps ({refresh}), so that the swap falls on a micro step before the next "
+                "refresh; "
                 "or null to swap as soon as the intent is ready",
             )
         if self.skip_elapsed_actions:
             plan = self._plan_kwargs(elapsed=None)
-            kinds = {*call_kinds(self.inference_schedule, **plan), first_plan(self.inference_schedule, **plan).kind.value}
+            kinds = {
+                *call_kinds(self.inference_schedule, **plan),
+                first_plan(self.inference_schedule, **plan).kind.value,
+            }
             for kind in sorted(kinds - {"queued"}):
                 d = self.elapsed_steps[kind]
                 _require(
@@ -363,7 +417,8 @@ class TidalConfig(PreTrainedConfig):
                     "skip_elapsed_actions",
                     f"skips d={d} actions of a chunk from a '{kind}' call (deployment_latency="
                     f"{self.deployment_latency!r} at {self.deployment_fps:g} Hz), and d + n_action_steps "
-                    f"({d} + {self.n_action_steps}) must not exceed chunk_size ({self.chunk_size}): raise chunk_size, "
+                    f"({d} + {self.n_action_steps}) must not exceed chunk_size ({self.chunk_size}): raise "
+                    "chunk_size, "
                     "lower n_action_steps or turn skip_elapsed_actions off",
                 )
 
@@ -382,14 +437,20 @@ class TidalConfig(PreTrainedConfig):
 
     @property
     def elapsed_steps(self) -> dict[str, int]:
-        """Control steps that pass while a call of each kind computes under `deployment_latency` (0 if None)."""
+        """Control steps that pass while a call of each kind computes under `deployment_latency` (0 if
+        None)."""
         profile = self.deployment_profile
         return profile.held_steps(self.control_clock) if profile is not None else dict.fromkeys(CALL_KINDS, 0)
 
     def _plan_kwargs(self, elapsed) -> dict:
-        return dict(chunk_size=self.chunk_size, n_action_steps=self.n_action_steps,
-                    intent_refresh_steps=self.resolved_refresh_steps, flow_steps=self.resolved_flow_steps, elapsed=elapsed,
-                    async_refresh=self.async_intent_refresh)
+        return dict(
+            chunk_size=self.chunk_size,
+            n_action_steps=self.n_action_steps,
+            intent_refresh_steps=self.resolved_refresh_steps,
+            flow_steps=self.resolved_flow_steps,
+            elapsed=elapsed,
+            async_refresh=self.async_intent_refresh,
+        )
 
     @property
     def plan_kwargs(self) -> dict:
@@ -403,10 +464,13 @@ class TidalConfig(PreTrainedConfig):
 
     @property
     def call_pattern_settings(self) -> str:
-        """The settings `call_pattern` follows, for the intercept env's message when a hand-given pattern differs."""
-        return (f"inference_schedule='{self.inference_schedule}', n_action_steps={self.n_action_steps}, "
-                f"intent_refresh_steps={self.resolved_refresh_steps}, async_intent_refresh="
-                f"{self.async_intent_refresh}, skip_elapsed_actions={self.skip_elapsed_actions}")
+        """The settings `call_pattern` follows, for the intercept env's message when a hand-given pattern
+        differs."""
+        return (
+            f"inference_schedule='{self.inference_schedule}', n_action_steps={self.n_action_steps}, "
+            f"intent_refresh_steps={self.resolved_refresh_steps}, async_intent_refresh="
+            f"{self.async_intent_refresh}, skip_elapsed_actions={self.skip_elapsed_actions}"
+        )
 
     @property
     def stage_offsets(self) -> tuple[list[int], list[int]]:
@@ -423,7 +487,8 @@ class TidalConfig(PreTrainedConfig):
 
     @property
     def window_size(self) -> int:
-        """L = H + max_k offset_k (paused: H + (K - 1) N): the action window that gives every stage an H-step target."""
+        """L = H + max_k offset_k (paused: H + (K - 1) N): the action window that gives every stage an H-step
+        target."""
         return self.chunk_size + max(self.stage_offsets[0])
 
     @property
@@ -452,7 +517,9 @@ class TidalConfig(PreTrainedConfig):
     @property
     def observation_offsets(self) -> list[int]:
         """Every stage's state offset; with the predicted motion cue also its frame-difference partner."""
-        return observation_offsets(*self.stage_offsets, with_motion=self.motion_source is MotionSource.PREDICTED)
+        return observation_offsets(
+            *self.stage_offsets, with_motion=self.motion_source is MotionSource.PREDICTED
+        )
 
     @property
     def observation_delta_indices(self) -> list[int] | None:
@@ -508,24 +575,36 @@ class TidalConfig(PreTrainedConfig):
             bad = [i for i in self.privileged_motion_indices if not 0 <= i < size]
             if bad or not self.privileged_motion_indices:
                 raise ValueError(
-                    f"privileged_motion_indices {self.privileged_motion_indices} must be non-empty indices into "
+                    f"privileged_motion_indices {self.privileged_motion_indices} must be non-empty indices "
+                    "into "
                     f"observation.environment_state (size {size})."
                 )
-        if self.motion_source is not MotionSource.NONE and self.contact_key and self.contact_key not in self.input_features:
+        if (
+            self.motion_source is not MotionSource.NONE
+            and self.contact_key
+            and self.contact_key not in self.input_features
+        ):
             raise ValueError(
-                f"contact_key={self.contact_key!r} is not among the input features {sorted(self.input_features)}; "
-                "record the gripper contact (gym_intercept does) or set --policy.contact_key=null to disable the gate."
+                f"contact_key={self.contact_key!r} is not among the input features "
+                f"{sorted(self.input_features)}; "
+                "record the gripper contact (gym_intercept does) or set --policy.contact_key=null to disable "
+                "the gate."
             )
-        if self.motion_source is MotionSource.PREDICTED and self.motion_camera not in (None, *self.image_features):
-            raise ValueError(f"motion_camera={self.motion_camera!r} is not one of {sorted(self.image_features)}.")
+        if self.motion_source is MotionSource.PREDICTED and self.motion_camera not in (
+            None,
+            *self.image_features,
+        ):
+            raise ValueError(
+                f"motion_camera={self.motion_camera!r} is not one of {sorted(self.image_features)}."
+            )
         shapes = {tuple(f.shape) for f in self.image_features.values()}
         if len(shapes) != 1:
             raise ValueError(f"All cameras must share one shape, got {sorted(shapes)}.")
 
     @property
     def state_keys(self) -> list[str]:
-        """The non-image keys the policy reads, at a training stage's offset kN: the state, and the contact and
-        environment state only where the motion cue uses them."""
+        """The non-image keys the policy reads, at a training stage's offset kN: the state, and the contact
+        and environment state only where the motion cue uses them."""
         keys = ["observation.state"]
         if self.motion_source is not MotionSource.NONE and self.contact_key:
             keys.append(self.contact_key)
@@ -535,7 +614,8 @@ class TidalConfig(PreTrainedConfig):
 
     @property
     def read_keys(self) -> list[str]:
-        """Every observation key the policy reads (what a server or robot must supply): cameras and `state_keys`."""
+        """Every observation key the policy reads (what a server or robot must supply): cameras and
+        `state_keys`."""
         return [*self.visual_keys, *self.state_keys]
 
     @property
@@ -556,7 +636,10 @@ class TidalConfig(PreTrainedConfig):
     @property
     def motion_slot_dim(self) -> int:
         """Size of the motion part of s~."""
-        if self.motion_source is MotionSource.PREDICTED and self.motion_representation is MotionRepresentation.EMBEDDING:
+        if (
+            self.motion_source is MotionSource.PREDICTED
+            and self.motion_representation is MotionRepresentation.EMBEDDING
+        ):
             return self.motion_dim
         return 0 if self.motion_source is MotionSource.NONE else len(self.privileged_motion_indices)
 
@@ -564,4 +647,3 @@ class TidalConfig(PreTrainedConfig):
 def _require(ok: bool, name: str, message: str) -> None:
     if not ok:
         raise ValueError(f"TidalConfig.{name} {message}.")
-

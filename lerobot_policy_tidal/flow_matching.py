@@ -14,7 +14,9 @@ from lerobot.policies.common.flow_matching import FlowConvention
 from lerobot.policies.common.flow_matching import euler_integrate as lerobot_euler_integrate
 from torch import Tensor
 
-VelocityField = Callable[[Tensor, Tensor], Tensor]  # (x_tau (B, H, A), tau (B,) or per action (B, H)) -> v (B, H, A)
+VelocityField = Callable[
+    [Tensor, Tensor], Tensor
+]  # (x_tau (B, H, A), tau (B,) or per action (B, H)) -> v (B, H, A)
 
 
 def sample_flow_time(
@@ -50,7 +52,9 @@ def horizon_weights(
     return w
 
 
-def flow_matching_loss(v_pred: Tensor, x0: Tensor, x1: Tensor, weights: Tensor, per_sample: bool = False) -> Tensor:
+def flow_matching_loss(
+    v_pred: Tensor, x0: Tensor, x1: Tensor, weights: Tensor, per_sample: bool = False
+) -> Tensor:
     """Weighted mean of ||v - (x1 - x0)||^2 over action dims; `weights` (B, H) already holds the pad mask.
 
     Normalised by the total weight so that padded steps neither count nor dilute the loss. With
@@ -63,7 +67,8 @@ def flow_matching_loss(v_pred: Tensor, x0: Tensor, x1: Tensor, weights: Tensor, 
 
 
 def sample_prefix_mask(batch_size: int, chunk_size: int, max_delay: int, device=None) -> Tensor:
-    """Training-time RTC's clean prefix: d ~ U{0..max_delay} per sample, True on the actions i < d. (B, H) bool
+    """Training-time RTC's clean prefix: d ~ U{0..max_delay} per sample, True on the actions i < d. (B, H)
+    bool
 
     LeRobot's rule for pi05 (whose sampler is private to its module); `make_flow_matching_inputs` then gives
     those actions flow time 1 (clean) and the loss leaves them out.
@@ -75,19 +80,24 @@ def sample_prefix_mask(batch_size: int, chunk_size: int, max_delay: int, device=
 def clean_prefix(previous: Tensor | None, delay: int | None, max_delay: int, like: Tensor) -> dict:
     """Training-time RTC at inference: `euler_integrate`'s hard_prefix and hard_prefix_mask, which clamp the
     chunk's first `delay` actions (those that play while it computes) to `previous`, the previous chunk's
-    actions from this chunk's observation on. {} without a previous chunk or a delay. `like`: the noise (B, H, A).
+    actions from this chunk's observation on. {} without a previous chunk or a delay. `like`: the noise (B, H,
+    A).
     """
     if previous is None or not delay:
         return {}
     if delay > max_delay:
         raise ValueError(
-            f"Trained RTC: this chunk's inference delay is {delay} control steps, and the checkpoint was trained "
+            f"Trained RTC: this chunk's inference delay is {delay} control steps, and the checkpoint was "
+            "trained "
             f"with clean prefixes of at most rtc_training_max_delay={max_delay}. Retrain with "
-            f"--policy.rtc_training_max_delay>={delay}, shorten the delay, or use --policy.rtc_config.mode=guided."
+            f"--policy.rtc_training_max_delay>={delay}, shorten the delay, or use "
+            "--policy.rtc_config.mode=guided."
         )
     if previous.shape[1] < delay:
-        raise ValueError(f"Trained RTC: the previous chunk has {previous.shape[1]} actions left, fewer than the "
-                         f"delay ({delay}) it must cover.")
+        raise ValueError(
+            f"Trained RTC: the previous chunk has {previous.shape[1]} actions left, fewer than the "
+            f"delay ({delay}) it must cover."
+        )
     mask = torch.zeros(like.shape, dtype=torch.bool, device=like.device)
     mask[:, :delay] = True
     prefix = torch.zeros_like(like)
@@ -96,7 +106,8 @@ def clean_prefix(previous: Tensor | None, delay: int | None, max_delay: int, lik
 
 
 def euler_integrate(velocity: VelocityField, x0: Tensor, num_steps: int, **rtc) -> Tensor:
-    """Integrate dx/dtau = v(x, tau) from tau = 0 to 1 in `num_steps` equal Euler steps (LeRobot's integrator).
+    """Integrate dx/dtau = v(x, tau) from tau = 0 to 1 in `num_steps` equal Euler steps (LeRobot's
+    integrator).
 
     With one step this is exactly x0 + v(x0, 0), the micro loop's one-step flow map (Alg. 1 line 14).
     `rtc` are LeRobot's real-time-chunking arguments (`rtc_processor`, `rtc_enabled`, `inference_delay`,

@@ -1,8 +1,8 @@
 """Intent backbone on a Hugging Face `transformers` model (`--policy.backbone=transformers`, extra `hf`).
 
 Loads a vision encoder (SigLIP/ViT/DINOv2), a dual encoder (SigLIP/CLIP) or a vision-language model (SmolVLM/
-Idefics3, LLaVA, PaliGemma; all tested as tiny random models) from `backbone_path`; intent tokens = last hidden
-states, which TidalPolicy's `intent_proj` projects to `dim_model`.
+Idefics3, LLaVA, PaliGemma; all tested as tiny random models) from `backbone_path`; intent tokens = last
+hidden states, which TidalPolicy's `intent_proj` projects to `dim_model`.
 """
 
 from __future__ import annotations
@@ -26,7 +26,8 @@ DEFAULT_IMAGE_STD = (0.5, 0.5, 0.5)
 
 
 def _checkpoint_assets(checkpoint: BackboneCheckpoint) -> str | None:
-    """The `backbone/` folder of the checkpoint being loaded (downloaded for a repo id), or None without one."""
+    """The `backbone/` folder of the checkpoint being loaded (downloaded for a repo id), or None without
+    one."""
     if os.path.isdir(checkpoint.source):
         folder = os.path.join(checkpoint.source, ASSETS_DIR)
         return folder if os.path.isfile(os.path.join(folder, "config.json")) else None
@@ -34,7 +35,9 @@ def _checkpoint_assets(checkpoint: BackboneCheckpoint) -> str | None:
     from huggingface_hub.errors import HfHubHTTPError, LocalEntryNotFoundError
 
     try:
-        root = snapshot_download(checkpoint.source, revision=checkpoint.revision, allow_patterns=[f"{ASSETS_DIR}/*"])
+        root = snapshot_download(
+            checkpoint.source, revision=checkpoint.revision, allow_patterns=[f"{ASSETS_DIR}/*"]
+        )
     except (HfHubHTTPError, LocalEntryNotFoundError, OSError, ValueError) as err:
         logger.warning("could not fetch %s/%s/ (%s); using backbone_path", checkpoint.source, ASSETS_DIR, err)
         return None
@@ -122,7 +125,8 @@ class TransformersBackbone(IntentBackbone):
         self.source = assets or self.path
         if assets is None and not os.path.isdir(self.path) and not is_hub_repo_id(self.path):
             raise ValueError(
-                f"TidalConfig.backbone_path={self.path!r} is not an existing directory. Save the model there with "
+                f"TidalConfig.backbone_path={self.path!r} is not an existing directory. Save the model there "
+                "with "
                 "`save_pretrained` (config.json + weights), or pass a Hub repo id such as 'org/name'."
             )
 
@@ -150,8 +154,12 @@ class TransformersBackbone(IntentBackbone):
         vision_config = getattr(hf_config, "vision_config", None) or hf_config
         self.image_size = _image_size(vision_config)
         mean, std = self._image_normalization()
-        self.register_buffer("image_mean", torch.tensor(mean, dtype=torch.float32).view(1, -1, 1, 1), persistent=False)
-        self.register_buffer("image_std", torch.tensor(std, dtype=torch.float32).view(1, -1, 1, 1), persistent=False)
+        self.register_buffer(
+            "image_mean", torch.tensor(mean, dtype=torch.float32).view(1, -1, 1, 1), persistent=False
+        )
+        self.register_buffer(
+            "image_std", torch.tensor(std, dtype=torch.float32).view(1, -1, 1, 1), persistent=False
+        )
 
         self.tokenizer = self._load_tokenizer() if self.kind in ("dual", "vlm") else None
         text_config = getattr(hf_config, "text_config", None)
@@ -181,17 +189,27 @@ class TransformersBackbone(IntentBackbone):
     # Model families --------------------------------------------------------------------------------------
     def _detect_kind(self, model) -> str:
         cfg = model.config
-        if hasattr(model, "get_image_features") and getattr(cfg, "text_config", None) is not None and (
-            getattr(cfg, "image_token_id", None) is not None or getattr(cfg, "image_token_index", None) is not None
+        if (
+            hasattr(model, "get_image_features")
+            and getattr(cfg, "text_config", None) is not None
+            and (
+                getattr(cfg, "image_token_id", None) is not None
+                or getattr(cfg, "image_token_index", None) is not None
+            )
         ):
             return "vlm"
-        if hasattr(model, "vision_model") and hasattr(model, "text_model") and hasattr(model, "get_text_features"):
+        if (
+            hasattr(model, "vision_model")
+            and hasattr(model, "text_model")
+            and hasattr(model, "get_text_features")
+        ):
             return "dual"
         if "pixel_values" in inspect.signature(model.forward).parameters:
             return "vision"
         raise ValueError(
             f"TidalConfig.backbone_path={self.path!r}: model_type {getattr(cfg, 'model_type', '?')!r} "
-            f"({type(model).__name__}) takes no images (`pixel_values`); use a vision or vision-language model."
+            f"({type(model).__name__}) takes no images (`pixel_values`); use a vision or vision-language "
+            "model."
         )
 
     def _image_normalization(self) -> tuple[tuple, tuple]:
@@ -208,7 +226,9 @@ class TransformersBackbone(IntentBackbone):
                     return mean, std
         logger.warning(
             "backbone_path=%r has no image processor config; normalizing images with mean=%s std=%s",
-            self.path, DEFAULT_IMAGE_MEAN, DEFAULT_IMAGE_STD,
+            self.path,
+            DEFAULT_IMAGE_MEAN,
+            DEFAULT_IMAGE_STD,
         )
         return DEFAULT_IMAGE_MEAN, DEFAULT_IMAGE_STD
 
@@ -224,7 +244,8 @@ class TransformersBackbone(IntentBackbone):
         if tok.pad_token is None:
             if tok.eos_token is None:
                 raise ValueError(
-                    f"TidalConfig.backbone_path={self.path!r}: its tokenizer has neither a pad nor an eos token."
+                    f"TidalConfig.backbone_path={self.path!r}: its tokenizer has neither a pad nor an eos "
+                    "token."
                 )
             tok.pad_token = tok.eos_token
         return tok
@@ -261,8 +282,12 @@ class TransformersBackbone(IntentBackbone):
             for p in self.parameters():
                 p.grad = None
             if unused:
-                logger.info("backbone %r: %d parameter tensors do not reach the intent tokens and stay frozen: %s",
-                            self.path, len(unused), ", ".join(unused[:8]) + (" ..." if len(unused) > 8 else ""))
+                logger.info(
+                    "backbone %r: %d parameter tensors do not reach the intent tokens and stay frozen: %s",
+                    self.path,
+                    len(unused),
+                    ", ".join(unused[:8]) + (" ..." if len(unused) > 8 else ""),
+                )
         self.unused_parameters = unused if self.trainable else []
 
     def save_assets(self, directory: str | os.PathLike) -> None:
@@ -282,7 +307,8 @@ class TransformersBackbone(IntentBackbone):
         return self
 
     def forward(self, images: list[Tensor], tasks: list[str]) -> Tensor:
-        # Frozen: the HF model runs without autograd (no activations kept); the parts added after it still train.
+        # Frozen: the HF model runs without autograd (no activations kept); the parts added after it still
+        # train.
         with torch.set_grad_enabled(self.trainable and torch.is_grad_enabled()):
             hidden, lengths, dual_text = self._run_model(images, tasks)
         hidden = hidden.float()
@@ -299,7 +325,9 @@ class TransformersBackbone(IntentBackbone):
         img = img.float()
         if self.image_size is not None and tuple(img.shape[-2:]) != self.image_size:
             downsampling = img.shape[-2] > self.image_size[0] or img.shape[-1] > self.image_size[1]
-            img = F.interpolate(img, size=self.image_size, mode="bilinear", align_corners=False, antialias=downsampling)
+            img = F.interpolate(
+                img, size=self.image_size, mode="bilinear", align_corners=False, antialias=downsampling
+            )
         return (img - self.image_mean) / self.image_std
 
     def _text(self, tasks: list[str], device) -> tuple[Tensor, Tensor] | None:
@@ -331,7 +359,8 @@ class TransformersBackbone(IntentBackbone):
         return _as_tokens(feats)
 
     def _run_model(self, images: list[Tensor], tasks: list[str]) -> tuple[Tensor, list[int], Tensor | None]:
-        """The HF model's part: (hidden states (B, S, D), tokens per camera, dual-encoder text states or None)."""
+        """The HF model's part: (hidden states (B, S, D), tokens per camera, dual-encoder text states or
+        None)."""
         device = images[0].device
         per_camera = [self._image_tokens(self._pixels(img)) for img in images]
         lengths = [t.shape[1] for t in per_camera]

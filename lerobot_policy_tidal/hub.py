@@ -1,8 +1,9 @@
 """Hub side of TIDAL checkpoints: the model card pushed by `lerobot-train --policy.push_to_hub=true`.
 
-LeRobot's `publish_trained_model` renders the card with `lerobot.common.train_utils.generate_model_card`, which
-the plugin routes here for a TIDAL config (cli_hooks): the card names the policy, the schedule, H/N/K, the
-intent backbone and the dataset. It is validated against the configured Hub (`HF_ENDPOINT`), not a fixed host.
+LeRobot's `publish_trained_model` renders the card with `lerobot.common.train_utils.generate_model_card`,
+which the plugin routes here for a TIDAL config (cli_hooks): the card names the policy, the schedule, H/N/K,
+the intent backbone and the dataset. It is validated against the configured Hub (`HF_ENDPOINT`), not a fixed
+host.
 """
 
 from __future__ import annotations
@@ -24,7 +25,8 @@ TIDAL_CARD_TEMPLATE = """\
 **TIDAL** (Temporally Interleaved Diffusion and Action Loop) trained with [LeRobot](https://github.com/huggingface/lerobot)
 through the `lerobot_policy_tidal` plugin. A low-frequency macro loop caches the intent tokens of a
 vision(-language) backbone; a high-frequency micro loop regenerates the action chunk from the latest state
-with {{ flow_steps }} flow-matching Euler step(s) under that cached intent, and executes only its first N = {{ N }} actions.
+with {{ flow_steps }} flow-matching Euler step(s) under that cached intent, and executes only its first
+N = {{ N }} actions.
 
 ## Schedule
 
@@ -69,8 +71,9 @@ with {{ flow_steps }} flow-matching Euler step(s) under that cached intent, and 
 {% endif %}
 ## Use
 
-`tidal` is a plugin policy type: install the `lerobot_policy_tidal` package{% if hf_backbone %} with its `hf` extra (for the
-`transformers` backbone){% endif %} so that lerobot finds it, then
+`tidal` is a plugin policy type: install the `lerobot_policy_tidal`
+package{% if hf_backbone %} with its `hf` extra (for the `transformers` backbone){% endif %}
+so that lerobot finds it, then
 
 ```bash
 lerobot-eval --policy.path={{ repo_id or "<hf_user>/<repo>" }} --env.type=intercept --env.task=static \\
@@ -91,7 +94,11 @@ The pre/post-processors (normalization statistics) are in `policy_preprocessor*.
 
 def _backbone_text(config) -> str:
     if config.backbone is Backbone.TRANSFORMERS:
-        mode = "fine-tuned with the policy" if config.backbone_trainable else "frozen (only the projection trains)"
+        mode = (
+            "fine-tuned with the policy"
+            if config.backbone_trainable
+            else "frozen (only the projection trains)"
+        )
         where = (
             f"[`{config.backbone_path}`](https://huggingface.co/{config.backbone_path})"
             if is_hub_repo_id(config.backbone_path)
@@ -99,7 +106,8 @@ def _backbone_text(config) -> str:
         )
         return (
             f"Hugging Face `transformers` model {where}, {mode}; intent tokens are its last hidden states, "
-            f"projected to `dim_model={config.dim_model}`. Its weights are part of this repo's `model.safetensors`, "
+            f"projected to `dim_model={config.dim_model}`. Its weights are part of this repo's "
+            "`model.safetensors`, "
             "its config, tokenizer and image processor files are in `backbone/`: loading needs nothing else."
         )
     return (
@@ -185,7 +193,8 @@ def validate_model_card(card: ModelCard, repo_type: str = "model") -> None:
     """`ModelCard.validate()`, but against `HF_ENDPOINT`.
 
     huggingface_hub 1.33 posts to a hard-coded https://huggingface.co/api/validate-yaml even when HF_ENDPOINT
-    names another Hub (a mirror, an enterprise Hub, a local stand-in); with the default endpoint the two agree.
+    names another Hub (a mirror, an enterprise Hub, a local stand-in); with the default endpoint the two
+    agree.
     """
     url = f"{constants.ENDPOINT}/api/validate-yaml"
     response = get_session().post(
@@ -195,15 +204,18 @@ def validate_model_card(card: ModelCard, repo_type: str = "model") -> None:
         hf_raise_for_status(response)
     except HfHubHTTPError as err:
         if response.status_code == 400:
-            raise ValueError(f"the Hub at {constants.ENDPOINT} rejected the model card: {response.text}") from err
+            raise ValueError(
+                f"the Hub at {constants.ENDPOINT} rejected the model card: {response.text}"
+            ) from err
         raise
 
 
 def generate_model_card(model_cfg, cfg=None, dataset_meta=None) -> ModelCard:
-    """The validated card of a TIDAL config, with the signature of LeRobot's `generate_model_card`: the dataset
-    from the training config, the license and tags from the policy config."""
+    """The validated card of a TIDAL config, with the signature of LeRobot's `generate_model_card`: the
+    dataset from the training config, the license and tags from the policy config."""
     dataset_repo_id = cfg.dataset.repo_id if cfg is not None and cfg.dataset is not None else None
-    card = make_model_card(model_cfg, dataset_repo_id, model_cfg.license, model_cfg.tags, cfg=cfg,
-                           dataset_meta=dataset_meta)
+    card = make_model_card(
+        model_cfg, dataset_repo_id, model_cfg.license, model_cfg.tags, cfg=cfg, dataset_meta=dataset_meta
+    )
     validate_model_card(card)
     return card

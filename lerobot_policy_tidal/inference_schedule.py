@@ -39,7 +39,9 @@ class StepPlan:
     flow_steps: int  # head evaluations if `resample`
     execute: int  # how many actions of the new chunk are queued
     start: int = 0  # index of the first queued action: actions whose time passed while computing are skipped
-    background: bool = False  # the backbone of `refresh_intent` runs off the call (asynchronous intent refresh)
+    background: bool = (
+        False  # the backbone of `refresh_intent` runs off the call (asynchronous intent refresh)
+    )
 
     @property
     def kind(self) -> CallKind:
@@ -79,12 +81,26 @@ def plan_step(
     refresh = resample if schedule is InferenceSchedule.REPLAN else step % intent_refresh_steps == 0
     background = async_refresh and refresh
     plan = StepPlan(refresh, resample, flow_steps, n_action_steps, background=background)
-    return StepPlan(refresh, resample, flow_steps, n_action_steps, elapsed.get(plan.kind.value, 0) if resample else 0,
-                    background)
+    return StepPlan(
+        refresh,
+        resample,
+        flow_steps,
+        n_action_steps,
+        elapsed.get(plan.kind.value, 0) if resample else 0,
+        background,
+    )
 
 
-def call_period(schedule: InferenceSchedule | str, *, chunk_size: int, n_action_steps: int, intent_refresh_steps: int,
-                elapsed: Mapping[str, int] | None = None, flow_steps: int = 1, async_refresh: bool = False) -> int:
+def call_period(
+    schedule: InferenceSchedule | str,
+    *,
+    chunk_size: int,
+    n_action_steps: int,
+    intent_refresh_steps: int,
+    elapsed: Mapping[str, int] | None = None,
+    flow_steps: int = 1,
+    async_refresh: bool = False,
+) -> int:
     """Calls after which the plans repeat."""
     if InferenceSchedule(schedule) is InferenceSchedule.OPEN_LOOP:
         skip = (elapsed or {}).get(CallKind.FULL.value if flow_steps > 1 else CallKind.MACRO.value, 0)
@@ -96,17 +112,20 @@ def call_period(schedule: InferenceSchedule | str, *, chunk_size: int, n_action_
 
 def call_kinds(schedule: InferenceSchedule | str, **plan) -> tuple[str, ...]:
     """One period of call kinds: what a declared-latency env charges (see chunk_timing)."""
-    return tuple(plan_step(schedule, step, **plan).kind.value for step in range(call_period(schedule, **plan)))
+    return tuple(
+        plan_step(schedule, step, **plan).kind.value for step in range(call_period(schedule, **plan))
+    )
 
 
 def first_plan(schedule: InferenceSchedule | str, **plan) -> StepPlan:
-    """The plan of an episode's first call: it computes the first intent itself, whatever `async_refresh` says."""
+    """The plan of an episode's first call: it computes the first intent itself, whatever `async_refresh`
+    says."""
     return plan_step(schedule, 0, **{**plan, "async_refresh": False})
 
 
 def call_pattern(schedule: InferenceSchedule | str, **plan) -> str:
-    """The env's `call_pattern` string: `call_kinds`, e.g. "macro,queued*3,micro,queued*3,...", after the first
-    call's kind where it differs ("macro|micro,queued*3" with `async_refresh`)."""
+    """The env's `call_pattern` string: `call_kinds`, e.g. "macro,queued*3,micro,queued*3,...", after the
+    first call's kind where it differs ("macro|micro,queued*3" with `async_refresh`)."""
     period = call_kinds(schedule, **plan)
     first = first_plan(schedule, **plan).kind.value
     return str(CallPattern((first,) if first != period[0] else (), period))
@@ -138,18 +157,18 @@ class InferenceLoop:
     observation mapping is copied at launch, but its tensors are shared: the caller must not modify them in
     place afterwards.
 
-    `guided` (real-time chunking, guided or trained, set by the policy when RTC is enabled): each chunk after the
-    first is generated with `inference_delay` = its plan's `start` (d, the steps that pass while it computes) and
-    `prev_chunk_left_over` = the previous chunk from the action that falls at the new chunk's observation onwards,
-    which under asynchronous execution (gym_intercept's `async_delay`) are the actions played while it computes
-    (the first d, frozen or clamped) and the rest guided RTC guides towards.
+    `guided` (real-time chunking, guided or trained, set by the policy when RTC is enabled): each chunk after
+    the first is generated with `inference_delay` = its plan's `start` (d, the steps that pass while it
+    computes) and `prev_chunk_left_over` = the previous chunk from the action that falls at the new chunk's
+    observation onwards, which under asynchronous execution (gym_intercept's `async_delay`) are the actions
+    played while it computes (the first d, frozen or clamped) and the rest guided RTC guides towards.
 
-    `blend_steps` (asynchronous chunking's blending): the first `blend_steps` executed actions of each chunk after
-    the first that the previous chunk also predicted for the same control step become
-    `(1 - blend_weight) * previous + blend_weight * new` (`blend_weight` weighs the incoming chunk), as LeRobot
-    0.7's remote client merges an aligned chunk (`--inference.blend_steps`, `--inference.blend_weight`). That
-    merge lives in LeRobot's wall-clock chunk runtime, so the same rule is restated here for `select_action`'s
-    queue, where a chunk's control steps are known exactly.
+    `blend_steps` (asynchronous chunking's blending): the first `blend_steps` executed actions of each chunk
+    after the first that the previous chunk also predicted for the same control step become
+    `(1 - blend_weight) * previous + blend_weight * new` (`blend_weight` weighs the incoming chunk), as
+    LeRobot 0.7's remote client merges an aligned chunk (`--inference.blend_steps`,
+    `--inference.blend_weight`). That merge lives in LeRobot's wall-clock chunk runtime, so the same rule is
+    restated here for `select_action`'s queue, where a chunk's control steps are known exactly.
     """
 
     def __init__(
@@ -172,23 +191,39 @@ class InferenceLoop:
         self.generate = generate
         self.schedule = InferenceSchedule(schedule)
         if async_refresh and self.schedule is not InferenceSchedule.TIDAL:
-            raise ValueError(f"async_refresh needs schedule='tidal', got {self.schedule.value!r}: open_loop and "
-                             "replan use a new intent on the call that computes it")
+            raise ValueError(
+                f"async_refresh needs schedule='tidal', got {self.schedule.value!r}: open_loop and "
+                "replan use a new intent on the call that computes it"
+            )
         if async_swap_calls is not None and not (
-            async_refresh and 0 < async_swap_calls < intent_refresh_steps and async_swap_calls % n_action_steps == 0
+            async_refresh
+            and 0 < async_swap_calls < intent_refresh_steps
+            and async_swap_calls % n_action_steps == 0
         ):
-            raise ValueError(f"async_swap_calls={async_swap_calls} needs async_refresh and must be a positive "
-                             f"multiple of n_action_steps ({n_action_steps}) below intent_refresh_steps "
-                             f"({intent_refresh_steps})")
+            raise ValueError(
+                f"async_swap_calls={async_swap_calls} needs async_refresh and must be a positive "
+                f"multiple of n_action_steps ({n_action_steps}) below intent_refresh_steps "
+                f"({intent_refresh_steps})"
+            )
         if blend_steps < 0 or not 0 < blend_weight <= 1:
-            raise ValueError(f"blend_steps={blend_steps} must be >= 0 and blend_weight={blend_weight} in (0, 1]")
+            raise ValueError(
+                f"blend_steps={blend_steps} must be >= 0 and blend_weight={blend_weight} in (0, 1]"
+            )
         self.blend_steps, self.blend_weight = blend_steps, blend_weight
         self.async_refresh = async_refresh
         self.async_swap_calls = async_swap_calls
-        plan = dict(chunk_size=chunk_size, n_action_steps=n_action_steps, intent_refresh_steps=intent_refresh_steps,
-                    flow_steps=flow_steps, elapsed=elapsed, async_refresh=async_refresh)
+        plan = dict(
+            chunk_size=chunk_size,
+            n_action_steps=n_action_steps,
+            intent_refresh_steps=intent_refresh_steps,
+            flow_steps=flow_steps,
+            elapsed=elapsed,
+            async_refresh=async_refresh,
+        )
         # Plans repeat with this period; precomputing them keeps queued steps nearly free.
-        self._plans = [plan_step(self.schedule, step, **plan) for step in range(call_period(self.schedule, **plan))]
+        self._plans = [
+            plan_step(self.schedule, step, **plan) for step in range(call_period(self.schedule, **plan))
+        ]
         self._first = first_plan(self.schedule, **plan)
         self._executor: ThreadPoolExecutor | None = None
         self._pending: Future | None = None
@@ -234,27 +269,30 @@ class InferenceLoop:
             self._previous = (chunk, plan)  # as executed: blended where it was
             self.counts.head_evals += plan.flow_steps
             self.counts.chunks += 1
-            # Execute the chunk's prefix (from its first action still in the future), discard the tail (Alg. 1 line 15).
+            # Execute the chunk's prefix (from its first action still in the future), discard the tail (Alg. 1
+            # line 15).
             self.queue = deque(chunk[:, i] for i in range(plan.start, plan.start + plan.execute))
         self.counts.steps += 1
         return self.queue.popleft()
 
     def _blend(self, chunk: Any, plan: StepPlan, previous: Any, done: StepPlan) -> Any:
-        """`chunk` with its first `blend_steps` executed actions merged with `previous`'s actions for the same control
-        steps (action i of this chunk is action i + offset of the previous one, see `_guidance`)."""
+        """`chunk` with its first `blend_steps` executed actions merged with `previous`'s actions for the same
+        control steps (action i of this chunk is action i + offset of the previous one, see `_guidance`)."""
         offset = done.execute + done.start - plan.start
         end = min(plan.start + self.blend_steps, chunk.shape[1] - offset, plan.start + plan.execute)
         if end <= plan.start:
             return chunk
         chunk = chunk.clone()
-        chunk[:, plan.start:end] = ((1 - self.blend_weight) * previous[:, plan.start + offset:end + offset]
-                                    + self.blend_weight * chunk[:, plan.start:end])
+        chunk[:, plan.start : end] = (1 - self.blend_weight) * previous[
+            :, plan.start + offset : end + offset
+        ] + self.blend_weight * chunk[:, plan.start : end]
         return chunk
 
     def _guidance(self, plan: StepPlan) -> dict:
-        """RTC's arguments for the chunk of `plan`: its delay, and the previous chunk from the action that falls at
-        this chunk's observation. Previous chunk P (observed at its step minus P.start) executed P.execute actions
-        from P.start, so this chunk's action 0 is P's action P.execute + P.start - plan.start."""
+        """RTC's arguments for the chunk of `plan`: its delay, and the previous chunk from the action that
+        falls at this chunk's observation. Previous chunk P (observed at its step minus P.start) executed
+        P.execute actions from P.start, so this chunk's action 0 is P's action P.execute + P.start -
+        plan.start."""
         if not self.guided or self._previous is None:
             return {}
         previous, done = self._previous
@@ -283,7 +321,8 @@ class InferenceLoop:
     def _drop_pending(self) -> None:
         pending, self._pending = self._pending, None
         if pending is not None and not pending.cancel():
-            # Started: it runs to its end (a forward cannot be interrupted); its result and errors are discarded.
+            # Started: it runs to its end (a forward cannot be interrupted); its result and errors are
+            # discarded.
             try:
                 pending.result()
             except Exception:  # noqa: BLE001

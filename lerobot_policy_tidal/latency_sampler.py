@@ -18,8 +18,9 @@ from chunk_timing import observation_steps
 from torch import Tensor
 
 
-def deployment_offsets(held: Sequence[int], n_action_steps: int, stages: int,
-                       refresh_steps: int) -> tuple[list[int], list[int]]:
+def deployment_offsets(
+    held: Sequence[int], n_action_steps: int, stages: int, refresh_steps: int
+) -> tuple[list[int], list[int]]:
     """(o_k, p_k) for k < stages: the frames stage k's micro step and its micro-cam partner observe, counted
     from the macro call's frame, when call i holds held[i % len(held)] steps (all 0: o_k = kN, p_k = kN - N).
 
@@ -33,7 +34,9 @@ def deployment_offsets(held: Sequence[int], n_action_steps: int, stages: int,
     return state, partner
 
 
-def observation_offsets(state_offsets: Sequence[int], partner_offsets: Sequence[int], with_motion: bool) -> list[int]:
+def observation_offsets(
+    state_offsets: Sequence[int], partner_offsets: Sequence[int], with_motion: bool
+) -> list[int]:
     """Frame offsets of the observation window: every stage's state, plus the motion partners."""
     offsets = set(state_offsets)
     if with_motion:
@@ -55,9 +58,14 @@ class MisalignedSample:
 
 
 def sample_stages(
-    batch_size: int, num_stages: int, device=None, generator: torch.Generator | None = None, per_window: int = 1
+    batch_size: int,
+    num_stages: int,
+    device=None,
+    generator: torch.Generator | None = None,
+    per_window: int = 1,
 ) -> Tensor:
-    """(batch_size * per_window,) stages: per_window distinct k ~ U{0..num_stages-1} per window, window-major."""
+    """(batch_size * per_window,) stages: per_window distinct k ~ U{0..num_stages-1} per window,
+    window-major."""
     if per_window == 1:
         return torch.randint(0, num_stages, (batch_size,), device=device, generator=generator)
     scores = torch.rand(batch_size, num_stages, device=device, generator=generator)

@@ -29,7 +29,12 @@ from lerobot_policy_tidal.checks import (
     check_frame_shapes,
     write_checksums,
 )
-from lerobot_policy_tidal.configuration_tidal import MotionInput, MotionRepresentation, MotionSource, TidalConfig
+from lerobot_policy_tidal.configuration_tidal import (
+    MotionInput,
+    MotionRepresentation,
+    MotionSource,
+    TidalConfig,
+)
 from lerobot_policy_tidal.flow_matching import (
     clean_prefix,
     euler_integrate,
@@ -39,9 +44,9 @@ from lerobot_policy_tidal.flow_matching import (
     sample_flow_time,
     sample_prefix_mask,
 )
+from lerobot_policy_tidal.inference_schedule import CallCounts, InferenceLoop, InferenceSchedule
 from lerobot_policy_tidal.latency_sampler import pick_misaligned, sample_stages
 from lerobot_policy_tidal.motion import MicroCamBuffer, MotionPredictor, fuse_state, load_motion_weights
-from lerobot_policy_tidal.inference_schedule import CallCounts, InferenceLoop, InferenceSchedule
 
 # Batch key of the micro-cam frame N steps back, paired with the current frame for ΔI.
 MOTION_PREV_FRAME = "motion.previous_frame"
@@ -51,7 +56,8 @@ logger = logging.getLogger(__name__)
 
 class TidalPolicy(PreTrainedPolicy):
     """The TIDAL policy: a cached intent from the backbone (macro loop) and one-step flow chunks on the latest
-    fused state (micro loop), trained on misaligned samples with horizon-weighted, time-biased flow matching."""
+    fused state (micro loop), trained on misaligned samples with horizon-weighted, time-biased flow
+    matching."""
 
     config_class = TidalConfig
     name = "tidal"
@@ -60,17 +66,24 @@ class TidalPolicy(PreTrainedPolicy):
         if not isinstance(config, TidalConfig):
             kind = getattr(config, "type", "?")
             raise TypeError(
-                f"TidalPolicy needs a TidalConfig, got {type(config).__name__}: this is a checkpoint of policy type "
+                f"TidalPolicy needs a TidalConfig, got {type(config).__name__}: this is a checkpoint of "
+                "policy type "
                 f"{kind!r}, not a TIDAL one. Load it with its own policy class "
-                f"(lerobot.policies.get_policy_class({kind!r})) or lerobot's make_policy, which picks it from config.json."
+                f"(lerobot.policies.get_policy_class({kind!r})) or lerobot's make_policy, which picks it "
+                "from "
+                "config.json."
             )
         super().__init__(config)
         config.validate_features()
         self._checks = DataChecks(config, dataset_stats, dataset_meta)  # NaN/inf in the dataset stops here
         tasks = getattr(dataset_meta, "tasks", None)
         if tasks is not None:  # building for training: the prompts the backbone learns to read
-            config.training_tasks = sorted(map(str, tasks.index)) if len(tasks) <= MAX_RECORDED_TASKS else None
-            config.motion_frame_lag = config.n_action_steps  # the frame pairs of the training windows span N calls
+            config.training_tasks = (
+                sorted(map(str, tasks.index)) if len(tasks) <= MAX_RECORDED_TASKS else None
+            )
+            config.motion_frame_lag = (
+                config.n_action_steps
+            )  # the frame pairs of the training windows span N calls
         self._unseen_prompts: set[str] = set()
         self.config = config
         self.image_keys = config.visual_keys
@@ -79,10 +92,14 @@ class TidalPolicy(PreTrainedPolicy):
         self.backbone = make_backbone(config, num_cameras=len(self.image_keys))
         self.intent_proj = nn.Linear(self.backbone.out_dim, config.dim_model)
         self.motion = self._make_motion_predictor(config)
-        self._micro_cam = MicroCamBuffer(config.resolved_motion_frame_lag)  # select_action: one call per control step
+        self._micro_cam = MicroCamBuffer(
+            config.resolved_motion_frame_lag
+        )  # select_action: one call per control step
         self._request_cam = MicroCamBuffer(1)  # predict_action_chunk: one chunk request per executed prefix
         self.register_buffer(
-            "privileged_index", torch.tensor(config.privileged_motion_indices, dtype=torch.long), persistent=False
+            "privileged_index",
+            torch.tensor(config.privileged_motion_indices, dtype=torch.long),
+            persistent=False,
         )
         self.head = FlowActionHead(config, action_dim=action_dim, state_dim=self.fused_state_dim)
         self.register_buffer(
@@ -111,8 +128,12 @@ class TidalPolicy(PreTrainedPolicy):
     def _make_motion_predictor(config: TidalConfig) -> MotionPredictor | None:
         if config.motion_source is not MotionSource.PREDICTED:
             return None
-        motion = MotionPredictor(config.motion_dim, config.motion_image_size, len(config.privileged_motion_indices),
-                                 with_frame=config.motion_input is MotionInput.DIFFERENCE_AND_FRAME)
+        motion = MotionPredictor(
+            config.motion_dim,
+            config.motion_image_size,
+            len(config.privileged_motion_indices),
+            with_frame=config.motion_input is MotionInput.DIFFERENCE_AND_FRAME,
+        )
         if config.motion_pretrained_path:
             load_motion_weights(motion, config.motion_pretrained_path)
         motion.requires_grad_(config.resolved_motion_trainable)
@@ -130,9 +151,12 @@ class TidalPolicy(PreTrainedPolicy):
         if cfg.motion_source is MotionSource.PRIVILEGED:
             if OBS_ENV_STATE not in obs:
                 raise KeyError(
-                    "motion_source='privileged' reads `observation.environment_state`, which this env/batch does "
-                    f"not provide (keys: {sorted(k for k in obs if isinstance(k, str))}); evaluate on an env that "
-                    "exposes `environment_state` (gym_intercept does) or use a model trained with motion_source="
+                    "motion_source='privileged' reads `observation.environment_state`, which this env/batch "
+                    "does "
+                    f"not provide (keys: {sorted(k for k in obs if isinstance(k, str))}); evaluate on an env "
+                    "that "
+                    "exposes `environment_state` (gym_intercept does) or use a model trained with "
+                    "motion_source="
                     "'predicted' or 'none'."
                 )
             motion = obs[OBS_ENV_STATE][:, self.privileged_index]
@@ -143,7 +167,8 @@ class TidalPolicy(PreTrainedPolicy):
                 motion = self.motion.pretrain_head(motion)  # the target's normalised position and velocity
         contact = None
         if cfg.contact_key:
-            # lerobot loads a (1,)-shaped feature as a scalar per frame: (B,) in training, (B, 1) from the env.
+            # lerobot loads a (1,)-shaped feature as a scalar per frame: (B,) in training, (B, 1) from the
+            # env.
             contact = (obs[cfg.contact_key] > 0.5).to(motion.dtype).reshape(-1, 1)
         return fuse_state(obs[OBS_STATE], motion, contact)  # (B, D_s + D_m)
 
@@ -153,7 +178,9 @@ class TidalPolicy(PreTrainedPolicy):
         tasks = _task_strings(obs.get("task"), images[0].shape[0])
         if not self.training:
             self._warn_on_unseen_prompts(tasks)
-            for _ in range(self.config.backbone_compute_repeats - 1):  # a heavier backbone's cost, result unused
+            for _ in range(
+                self.config.backbone_compute_repeats - 1
+            ):  # a heavier backbone's cost, result unused
                 self.backbone(images, tasks)
         return self.intent_proj(self.backbone(images, tasks))  # (B, S, D)
 
@@ -166,35 +193,60 @@ class TidalPolicy(PreTrainedPolicy):
             self._unseen_prompts.add(prompt)
             shown = trained if len(trained) <= 3 else [*trained[:3], f"... ({len(trained)} in all)"]
             logger.warning(
-                "This TIDAL policy is prompted with %r, which is not among the prompts it was trained on (%s): its "
-                "backbone reads the prompt, so its actions change. Give it a training prompt (lerobot-eval on "
-                "gym_intercept: --env.instruction; lerobot-rollout: --task), unless the new prompt is intended.",
-                prompt, shown)
+                "This TIDAL policy is prompted with %r, which is not among the prompts it was trained on "
+                "(%s): its "
+                "backbone reads the prompt, so its actions change. Give it a training prompt (lerobot-eval "
+                "on "
+                "gym_intercept: --env.instruction; lerobot-rollout: --task), unless the new prompt is "
+                "intended.",
+                prompt,
+                shown,
+            )
 
     @torch.no_grad()
     def _infer_intent(self, obs: dict) -> Tensor:
         return self.encode_intent(obs)
 
-    def _infer_chunk(self, intent: Tensor, obs: dict, flow_steps: int, inference_delay: int | None = None,
-                     prev_chunk_left_over: Tensor | None = None) -> Tensor:
+    def _infer_chunk(
+        self,
+        intent: Tensor,
+        obs: dict,
+        flow_steps: int,
+        inference_delay: int | None = None,
+        prev_chunk_left_over: Tensor | None = None,
+    ) -> Tensor:
         with torch.no_grad():  # RTC's guidance enables grad inside for itself
-            return self.generate_chunk(intent, obs, flow_steps,
-                                       **self._rtc_kwargs(inference_delay, prev_chunk_left_over, None))
+            return self.generate_chunk(
+                intent, obs, flow_steps, **self._rtc_kwargs(inference_delay, prev_chunk_left_over, None)
+            )
 
-    # Micro loop: fresh noise, `flow_steps` head evaluations on the latest state; the full chunk. With guided RTC,
-    # each velocity is guided towards the previous chunk's actions still to come (LeRobot's RTCProcessor); with
-    # trained RTC, the actions that play while the chunk computes are clamped to the previous chunk's.
-    def generate_chunk(self, intent: Tensor, obs: dict, flow_steps: int, noise: Tensor | None = None,
-                       **rtc) -> Tensor:
+    # Micro loop: fresh noise, `flow_steps` head evaluations on the latest state; the full chunk. With guided
+    # RTC, each velocity is guided towards the previous chunk's actions still to come (LeRobot's
+    # RTCProcessor); with trained RTC, the actions that play while the chunk computes are clamped to the
+    # previous chunk's.
+    def generate_chunk(
+        self, intent: Tensor, obs: dict, flow_steps: int, noise: Tensor | None = None, **rtc
+    ) -> Tensor:
         state = self.fuse_state(obs)
-        x0 = noise if noise is not None else torch.randn(
-            state.shape[0], self.config.chunk_size, self.head.action_dim, device=state.device, dtype=state.dtype
+        x0 = (
+            noise
+            if noise is not None
+            else torch.randn(
+                state.shape[0],
+                self.config.chunk_size,
+                self.head.action_dim,
+                device=state.device,
+                dtype=state.dtype,
+            )
         )
         if rtc and self.config.rtc_config.mode == "trained":
-            prefix = clean_prefix(rtc["prev_chunk_left_over"], rtc["inference_delay"],
-                                  self.config.rtc_training_max_delay, x0)
+            prefix = clean_prefix(
+                rtc["prev_chunk_left_over"], rtc["inference_delay"], self.config.rtc_training_max_delay, x0
+            )
             return euler_integrate(lambda x, tau: self.head(x, tau, state, intent), x0, flow_steps, **prefix)
-        if rtc:  # RTC runs autograd on its clean-sample estimate: not on inference tensors (lerobot-eval's), so copies
+        if rtc:
+            # RTC runs autograd on its clean-sample estimate, which inference tensors (lerobot-eval's) refuse:
+            # it works on copies
             with torch.inference_mode(False):
                 state, intent, x0 = state.clone(), intent.clone(), x0.clone()
                 return euler_integrate(lambda x, tau: self.head(x, tau, state, intent), x0, flow_steps, **rtc)
@@ -204,8 +256,9 @@ class TidalPolicy(PreTrainedPolicy):
         self._checks.batch(batch)  # NaN/inf in the batch: an error naming feature, episode and frame
         cfg = self.config
         actions = batch[ACTION]  # (B, L, A)
-        stage = sample_stages(actions.shape[0], cfg.sampled_stages, device=actions.device,
-                              per_window=cfg.stages_per_window)
+        stage = sample_stages(
+            actions.shape[0], cfg.sampled_stages, device=actions.device, per_window=cfg.stages_per_window
+        )
         sample = pick_misaligned(
             batch,
             stage=stage,
@@ -227,14 +280,20 @@ class TidalPolicy(PreTrainedPolicy):
         x1 = sample.actions  # (M, H, A), M = windows x stages_per_window
         x0 = torch.randn_like(x1)
         tau = sample_flow_time(
-            x1.shape[0], mode=cfg.flow_time_sampling, alpha=cfg.flow_beta_alpha, beta=cfg.flow_beta_beta,
+            x1.shape[0],
+            mode=cfg.flow_time_sampling,
+            alpha=cfg.flow_beta_alpha,
+            beta=cfg.flow_beta_beta,
             device=x1.device,
         )
         weights = self.loss_weights[None] * sample.valid  # (M, H): horizon weights, zero on padding
         if cfg.rtc_training_max_delay:  # training-time RTC: a clean prefix at flow time 1, out of the loss
-            prefix = sample_prefix_mask(x1.shape[0], cfg.chunk_size, cfg.rtc_training_max_delay, device=x1.device)
-            x_tau, _, token_tau = make_flow_matching_inputs(x1, x0, tau, convention=FlowConvention.NOISE_AT_ZERO,
-                                                            prefix_mask=prefix)
+            prefix = sample_prefix_mask(
+                x1.shape[0], cfg.chunk_size, cfg.rtc_training_max_delay, device=x1.device
+            )
+            x_tau, _, token_tau = make_flow_matching_inputs(
+                x1, x0, tau, convention=FlowConvention.NOISE_AT_ZERO, prefix_mask=prefix
+            )
             v = self.head(x_tau, token_tau, state, intent)
             weights = weights * ~prefix
         else:
@@ -249,19 +308,26 @@ class TidalPolicy(PreTrainedPolicy):
         return loss, info
 
     @torch.no_grad()
-    def predict_action_chunk(self, batch: dict[str, Tensor], *, continue_schedule: bool = True,
-                             noise: Tensor | None = None, inference_delay: int | None = None,
-                             prev_chunk_left_over: Tensor | None = None, execution_horizon: int | None = None,
-                             **kwargs) -> Tensor:
+    def predict_action_chunk(
+        self,
+        batch: dict[str, Tensor],
+        *,
+        continue_schedule: bool = True,
+        noise: Tensor | None = None,
+        inference_delay: int | None = None,
+        prev_chunk_left_over: Tensor | None = None,
+        execution_horizon: int | None = None,
+        **kwargs,
+    ) -> Tensor:
         """The chunk for single-step observations, one request per executed prefix. (B, H, A)
 
         By default the request continues the schedule, for callers that ask for one chunk per observation
         (LeRobot's policy server and RTC runner, which call `reset()` at a session's or episode's start): it
-        counts as the `chunk_inference_spec().execution_steps` control steps it executes, or, from the RTC runner
-        (`inference_delay` given), the request follows the previous one by that delay. The backbone runs only when
-        no intent is cached or intent_refresh_steps have passed since it was encoded (`tidal`; `replan` and
-        `open_loop`: every request); then `flow_steps` head evaluations on this observation and the cached
-        intent. φ_motion pairs the frame with the previous request's. `call_counts`
+        counts as the `chunk_inference_spec().execution_steps` control steps it executes, or, from the RTC
+        runner (`inference_delay` given), the request follows the previous one by that delay. The backbone
+        runs only when no intent is cached or intent_refresh_steps have passed since it was encoded (`tidal`;
+        `replan` and `open_loop`: every request); then `flow_steps` head evaluations on this observation and
+        the cached intent. φ_motion pairs the frame with the previous request's. `call_counts`
         counts these calls, and the next `select_action` samples a new chunk.
         `continue_schedule=False`: one full inference (backbone + `flow_steps`), no state read or kept.
         `inference_delay` and `prev_chunk_left_over` (LeRobot's RTC, with `config.rtc_config` enabled): the
@@ -272,18 +338,23 @@ class TidalPolicy(PreTrainedPolicy):
             check_frame_shapes(cfg, batch)
         rtc = self._rtc_kwargs(inference_delay, prev_chunk_left_over, execution_horizon)
         if not continue_schedule:
-            return self.generate_chunk(self.encode_intent(batch), batch, cfg.resolved_flow_steps, noise, **rtc)
+            return self.generate_chunk(
+                self.encode_intent(batch), batch, cfg.resolved_flow_steps, noise, **rtc
+            )
         sched = self._loop
         if self.motion is not None:  # the previous request's frame is one executed prefix old
             batch = {**batch, MOTION_PREV_FRAME: self._request_cam.swap(batch[cfg.motion_camera_key])}
-        # LeRobot's RTC runner asks for the next chunk as soon as one lands, so the steps between two requests are
-        # the delay it measured (inference_delay), not an executed prefix.
+        # LeRobot's RTC runner asks for the next chunk as soon as one lands, so the steps between two requests
+        # are the delay it measured (inference_delay), not an executed prefix.
         timed = inference_delay is not None
         if timed and sched.intent is not None:
             sched.counts.steps += max(1, int(inference_delay))
         step = sched.counts.steps
-        if (sched.intent is None or cfg.inference_schedule is not InferenceSchedule.TIDAL
-                or step - sched.intent_step >= cfg.resolved_refresh_steps):
+        if (
+            sched.intent is None
+            or cfg.inference_schedule is not InferenceSchedule.TIDAL
+            or step - sched.intent_step >= cfg.resolved_refresh_steps
+        ):
             sched.intent, sched.intent_step = self.encode_intent(batch), step
             sched.counts.backbone_calls += 1
         chunk = self.generate_chunk(sched.intent, batch, cfg.resolved_flow_steps, noise, **rtc)
@@ -297,7 +368,11 @@ class TidalPolicy(PreTrainedPolicy):
     @property
     def execution_steps(self) -> int:
         """Actions a chunk request executes: the whole chunk for open_loop, N for tidal and replan."""
-        return self.config.chunk_size if self.config.inference_schedule is InferenceSchedule.OPEN_LOOP else self.config.n_action_steps
+        return (
+            self.config.chunk_size
+            if self.config.inference_schedule is InferenceSchedule.OPEN_LOOP
+            else self.config.n_action_steps
+        )
 
     # LeRobot 0.7's chunk contract (policy server, RTC runner): one current observation per request.
     def chunk_inference_spec(self) -> ChunkPolicySpec:
@@ -306,21 +381,26 @@ class TidalPolicy(PreTrainedPolicy):
         return ChunkPolicySpec(
             prediction_steps=self.config.chunk_size,
             execution_steps=self.execution_steps,
-            modes=(ExecutionMode.CHUNK, ExecutionMode.RTC_GUIDED, *((ExecutionMode.RTC_TRAINED,) if trained else ())),
+            modes=(
+                ExecutionMode.CHUNK,
+                ExecutionMode.RTC_GUIDED,
+                *((ExecutionMode.RTC_TRAINED,) if trained else ()),
+            ),
             current_observation_only=True,
-            retains_session_state=True,  # the cached intent, the schedule's step and φ_motion's previous frame
+            # the cached intent, the schedule's step and φ_motion's previous frame
+            retains_session_state=True,
             training_max_delay=trained,
         )
 
     def validate_chunk_input_features(self, features) -> None:
-        """A server's features: exactly the keys the policy reads (`TidalConfig.read_keys`), in the checkpoint's
-        shapes; the contact and environment state only where the motion cue uses them."""
+        """A server's features: exactly the keys the policy reads (`TidalConfig.read_keys`), in the
+        checkpoint's shapes; the contact and environment state only where the motion cue uses them."""
         supplied = {feature.name: feature for feature in features}
         wanted = self.config.read_keys
         if set(supplied) != set(wanted):
             missing, extra = sorted(set(wanted) - set(supplied)), sorted(set(supplied) - set(wanted))
             raise ValueError(
-                f"This TIDAL checkpoint (motion_source={self.config.motion_source!r}, contact_key="
+                f"This TIDAL checkpoint (motion_source='{self.config.motion_source}', contact_key="
                 f"{self.config.contact_key!r}) reads {wanted}; the server's features give {sorted(supplied)} "
                 f"(missing {missing}, not read {extra}). List exactly those features in the server config."
             )
@@ -334,8 +414,10 @@ class TidalPolicy(PreTrainedPolicy):
                 ok = feature.kind == "tensor" and tuple(feature.shape) == want
             if not ok:
                 raise ValueError(
-                    f"Server feature {name!r} is {feature.kind} {list(feature.shape)}; this checkpoint was trained "
-                    f"on {'rgb' if expected.type is FeatureType.VISUAL else 'tensor'} {list(want)}. Give it that "
+                    f"Server feature {name!r} is {feature.kind} {list(feature.shape)}; this checkpoint was "
+                    "trained "
+                    f"on {'rgb' if expected.type is FeatureType.VISUAL else 'tensor'} {list(want)}. Give it "
+                    "that "
                     "shape in the server config (rgb as [H, W, 3])."
                 )
 
@@ -351,37 +433,55 @@ class TidalPolicy(PreTrainedPolicy):
             return
         if self.config.chunk_blend_steps:
             raise ValueError(
-                f"--policy.chunk_blend_steps={self.config.chunk_blend_steps} with RTC: RTC guides each chunk towards "
-                "the previous one itself, and LeRobot blends plain chunks only. Set --policy.chunk_blend_steps=0 or "
+                f"--policy.chunk_blend_steps={self.config.chunk_blend_steps} with RTC: RTC guides each chunk "
+                "towards "
+                "the previous one itself, and LeRobot blends plain chunks only. Set "
+                "--policy.chunk_blend_steps=0 or "
                 "turn RTC off."
             )
         if not 1 <= rtc.execution_horizon <= self.config.chunk_size:
             raise ValueError(
                 f"RTC execution_horizon={rtc.execution_horizon} (--inference.rtc.execution_horizon / "
-                f"--policy.rtc_config.execution_horizon): it counts actions of this policy's chunk, which holds "
-                f"chunk_size={self.config.chunk_size}; give a value from 1 to {self.config.chunk_size} (8 is the "
+                "--policy.rtc_config.execution_horizon): it counts actions of this policy's chunk, which "
+                "holds "
+                f"chunk_size={self.config.chunk_size}; give a value from 1 to {self.config.chunk_size} (8 is "
+                "the "
                 "league's)."
             )
         if rtc.mode == "guided" and self.config.resolved_flow_steps == 1 and rtc.max_guidance_weight > 1:
             logger.warning(
-                "RTC guidance with max_guidance_weight=%g on this policy's one Euler step (num_flow_steps=1): the "
-                "guided step moves the frozen prefix %g times past the previous chunk's actions instead of onto "
+                "RTC guidance with max_guidance_weight=%g on this policy's one Euler step "
+                "(num_flow_steps=1): "
+                "the "
+                "guided step moves the frozen prefix %g times past the previous chunk's actions instead of "
+                "onto "
                 "them, which costs most of its success (docs/deployment.md, RTC with TIDAL). Set "
-                "--inference.rtc.max_guidance_weight=1 (lerobot-eval: --policy.rtc_config.max_guidance_weight=1), "
-                "unless the weight is what you are testing.", rtc.max_guidance_weight, rtc.max_guidance_weight)
+                "--inference.rtc.max_guidance_weight=1 (lerobot-eval: "
+                "--policy.rtc_config.max_guidance_weight=1), "
+                "unless the weight is what you are testing.",
+                rtc.max_guidance_weight,
+                rtc.max_guidance_weight,
+            )
         trained = self.config.rtc_training_max_delay
         if rtc.mode == "trained" and not trained:
             raise ValueError(
-                "RTC mode 'trained' (--inference.rtc.mode / --policy.rtc_config.mode) clamps a clean prefix the model "
-                "must have been trained to continue, and this checkpoint has rtc_training_max_delay=0. Use mode "
-                "'guided', or train with --policy.rtc_training_max_delay=D (D >= the deployment's delay in steps)."
+                "RTC mode 'trained' (--inference.rtc.mode / --policy.rtc_config.mode) clamps a clean prefix "
+                "the model "
+                "must have been trained to continue, and this checkpoint has rtc_training_max_delay=0. Use "
+                "mode "
+                "'guided', or train with --policy.rtc_training_max_delay=D (D >= the deployment's delay in "
+                "steps)."
             )
         longest = max(self.config.elapsed_steps.values()) if self.config.skip_elapsed_actions else 0
         if rtc.mode == "trained" and longest > trained:
             raise ValueError(
-                f"RTC mode 'trained' with deployment_latency={self.config.deployment_latency!r}: a call takes up to "
+                f"RTC mode 'trained' with deployment_latency={self.config.deployment_latency!r}: a call "
+                "takes "
+                "up to "
                 f"{longest} control steps, and the checkpoint was trained with clean prefixes of at most "
-                f"rtc_training_max_delay={trained}. Retrain with --policy.rtc_training_max_delay={longest} or use "
+                f"rtc_training_max_delay={trained}. Retrain with --policy.rtc_training_max_delay={longest} "
+                "or "
+                "use "
                 "mode 'guided'."
             )
         self.rtc_processor = RTCProcessor(rtc, trained_mode_supported=bool(trained))
@@ -392,8 +492,13 @@ class TidalPolicy(PreTrainedPolicy):
             return {}
         if prev_chunk_left_over is not None and prev_chunk_left_over.dim() == 2:  # LeRobot's runner: (T, A)
             prev_chunk_left_over = prev_chunk_left_over.unsqueeze(0)
-        return dict(rtc_processor=self.rtc_processor, rtc_enabled=True, inference_delay=inference_delay,
-                    prev_chunk_left_over=prev_chunk_left_over, execution_horizon=execution_horizon)
+        return dict(
+            rtc_processor=self.rtc_processor,
+            rtc_enabled=True,
+            inference_delay=inference_delay,
+            prev_chunk_left_over=prev_chunk_left_over,
+            execution_horizon=execution_horizon,
+        )
 
     # LeRobot's rollout drops queued actions on a task change.
     def drop_queued_actions(self) -> None:
@@ -403,7 +508,8 @@ class TidalPolicy(PreTrainedPolicy):
         return len(self._loop.queue)
 
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
-        """Algorithm 1: the inference loop decides between backbone, head and queue (both run without grad). (B, A)"""
+        """Algorithm 1: the inference loop decides between backbone, head and queue (both run without grad).
+        (B, A)"""
         if self._loop.counts.steps == 0:
             check_frame_shapes(self.config, batch)
         if self.motion is not None:
@@ -438,8 +544,9 @@ class TidalPolicy(PreTrainedPolicy):
         self.backbone.save_assets(Path(save_directory) / ASSETS_DIR)
 
     @classmethod
-    def from_pretrained(cls, pretrained_name_or_path, *, config: TidalConfig | None = None, strict: bool = False,
-                        **kwargs):
+    def from_pretrained(
+        cls, pretrained_name_or_path, *, config: TidalConfig | None = None, strict: bool = False, **kwargs
+    ):
         # model.safetensors holds every weight, the intent backbone's included, so the config says so while
         # the policy is built: a `transformers` backbone is then built from its config alone.
         if config is None:
@@ -468,14 +575,16 @@ class TidalPolicy(PreTrainedPolicy):
         if broken:
             raise CheckpointError(
                 f"Checkpoint file {model_file} holds NaN or inf in {len(broken)} tensor(s) "
-                f"({', '.join(broken[:3])}{' ...' if len(broken) > 3 else ''}): its bytes are corrupt. Restore it or use "
+                f"({', '.join(broken[:3])}{' ...' if len(broken) > 3 else ''}): its bytes are corrupt. "
+                "Restore it or use "
                 "another checkpoint (e.g. an earlier step under checkpoints/)."
             )
         check_checksums(model_file, state)
         expected = model.state_dict()
         if model.config.motion_pretrained_path and not any(k.startswith("motion.") for k in state):
-            # A checkpoint without φ_motion (trained on the privileged cue, or on none) deployed with a pretrained
-            # one: φ_motion's weights are those motion_pretrained_path gave it when the policy was built.
+            # A checkpoint without φ_motion (trained on the privileged cue, or on none) deployed with a
+            # pretrained one: φ_motion's weights are those motion_pretrained_path gave it when the policy was
+            # built.
             state |= {k: v for k, v in expected.items() if k.startswith("motion.")}
         missing = sorted(set(expected) - set(state))
         unexpected = sorted(set(state) - set(expected))
@@ -483,19 +592,30 @@ class TidalPolicy(PreTrainedPolicy):
         if missing or unexpected or wrong:
             detail = "; ".join(
                 f"{label}: {keys[:5]}{' ...' if len(keys) > 5 else ''}"
-                for label, keys in (("missing", missing), ("unexpected", unexpected)) if keys
+                for label, keys in (("missing", missing), ("unexpected", unexpected))
+                if keys
             )
-            shapes = "; ".join(f"{k}: file {tuple(state[k].shape)}, policy {tuple(expected[k].shape)}" for k in wrong[:3])
+            shapes = "; ".join(
+                f"{k}: file {tuple(state[k].shape)}, policy {tuple(expected[k].shape)}" for k in wrong[:3]
+            )
             action = model.config.action_feature.shape[0]
             trained = state["head.action_out.bias"].shape[0] if "head.action_out.bias" in state else None
             if trained is not None and trained != action:
-                cause = (f"the checkpoint predicts {trained}-d actions, this policy was built for {action}-d ones: "
-                         "evaluate it where its action has that size (the env or dataset it was trained on)")
+                cause = (
+                    f"the checkpoint predicts {trained}-d actions, this policy was built for {action}-d "
+                    "ones: "
+                    "evaluate it where its action has that size (the env or dataset it was trained on)"
+                )
             else:
-                cause = ("the policy was built with other features or dimensions than the checkpoint was trained with: "
-                         "build it from the checkpoint's own config.json and features, or retrain")
-            raise RuntimeError(f"{model_file} does not fit this policy ({'; '.join(p for p in (detail, shapes) if p)}): "
-                               f"{cause}.")
+                cause = (
+                    "the policy was built with other features or dimensions than the checkpoint was trained "
+                    "with: "
+                    "build it from the checkpoint's own config.json and features, or retrain"
+                )
+            raise RuntimeError(
+                f"{model_file} does not fit this policy ({'; '.join(p for p in (detail, shapes) if p)}): "
+                f"{cause}."
+            )
         model.load_state_dict(state, strict=True)
         return model
 
@@ -512,7 +632,8 @@ class FlowActionHead(nn.Module):
         self.time_mlp = nn.Sequential(nn.Linear(d, d), nn.SiLU(), nn.Linear(d, d))
         self.state_mlp = nn.Sequential(nn.Linear(state_dim, d), nn.SiLU(), nn.Linear(d, d))
         self.blocks = nn.ModuleList(
-            DiTBlock(d, config.n_heads, config.dim_feedforward, config.dropout) for _ in range(config.n_head_layers)
+            DiTBlock(d, config.n_heads, config.dim_feedforward, config.dropout)
+            for _ in range(config.n_head_layers)
         )
         self.final_mod = nn.Linear(d, 2 * d)
         self.final_norm = nn.LayerNorm(d, elementwise_affine=False)
@@ -535,7 +656,8 @@ class FlowActionHead(nn.Module):
 
 
 class DiTBlock(nn.Module):
-    """One DiT block: adaLN-Zero self-attention over the action tokens, cross-attention to the intent, an MLP."""
+    """One DiT block: adaLN-Zero self-attention over the action tokens, cross-attention to the intent, an
+    MLP."""
 
     def __init__(self, dim: int, heads: int, ff: int, dropout: float):
         super().__init__()
@@ -559,7 +681,8 @@ class DiTBlock(nn.Module):
 
 
 def _per_action(modulation: Tensor) -> Tensor:
-    """adaLN modulation of one condition per chunk (B, k D) for every action token (B, 1, k D); per action as is."""
+    """adaLN modulation of one condition per chunk (B, k D) for every action token (B, 1, k D); per action as
+    is."""
     return modulation.unsqueeze(1) if modulation.dim() == 2 else modulation
 
 

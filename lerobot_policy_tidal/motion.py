@@ -25,7 +25,9 @@ class MotionPredictor(nn.Module):
     normalised target labels (the pretraining loss; the `decoded` motion representation feeds its output).
     """
 
-    def __init__(self, motion_dim: int = 64, image_size: int = 64, label_dim: int = 6, with_frame: bool = False):
+    def __init__(
+        self, motion_dim: int = 64, image_size: int = 64, label_dim: int = 6, with_frame: bool = False
+    ):
         super().__init__()
         self.image_size = image_size
         self.with_frame = with_frame
@@ -34,15 +36,18 @@ class MotionPredictor(nn.Module):
             return [nn.Conv2d(cin, cout, 3, stride=2, padding=1), nn.GroupNorm(4, cout), nn.SiLU()]
 
         # Flatten rather than pool: where the target is in the frame is half of what m must encode.
-        self.cnn = nn.Sequential(*block(6 if with_frame else 3, 16), *block(16, 32), *block(32, 32), *block(32, 32),
-                                 nn.Flatten())
+        self.cnn = nn.Sequential(
+            *block(6 if with_frame else 3, 16), *block(16, 32), *block(32, 32), *block(32, 32), nn.Flatten()
+        )
         self.proj = nn.Linear(32 * (image_size // 16) ** 2, motion_dim)
         self.pretrain_head = nn.Linear(motion_dim, label_dim)
 
     def transform(self, frame: Tensor) -> Tensor:
         """T(I): resize to image_size and map [0, 1] to [-1, 1]."""
         if frame.shape[-1] != self.image_size or frame.shape[-2] != self.image_size:
-            frame = F.interpolate(frame, size=(self.image_size, self.image_size), mode="bilinear", align_corners=False)
+            frame = F.interpolate(
+                frame, size=(self.image_size, self.image_size), mode="bilinear", align_corners=False
+            )
         return frame * 2.0 - 1.0
 
     def forward(self, prev: Tensor, curr: Tensor) -> Tensor:
@@ -97,13 +102,15 @@ def load_motion_weights(module: MotionPredictor, path: str | Path) -> None:
     if not path.is_file():
         raise FileNotFoundError(
             f"TidalConfig.motion_pretrained_path={str(path)!r} does not exist; write it with "
-            "`python -m lerobot_policy_tidal.cli.pretrain_motion --dataset-root DIR --out motion.safetensors`."
+            "`python -m lerobot_policy_tidal.cli.pretrain_motion --dataset-root DIR --out "
+            "motion.safetensors`."
         )
     state = load_file(str(path))
     try:
         module.load_state_dict(state, strict=True)
     except RuntimeError as err:
         raise RuntimeError(
-            f"{path} does not match motion_dim/motion_image_size/motion_input of this config (its .json report "
+            f"{path} does not match motion_dim/motion_image_size/motion_input of this config (its .json "
+            "report "
             f"beside it names the settings it was pretrained with): {err}"
         ) from err

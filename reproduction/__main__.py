@@ -10,55 +10,91 @@ from pathlib import Path
 
 import reproduction
 from reproduction import league, report, stages
-from reproduction.processes import OFFLINE_ENV
 from reproduction.presets import PRESETS
+from reproduction.processes import OFFLINE_ENV
 
 STAGES = ("collect", "rollout", "motion", "train", "eval", "latency", "report")
-# The league's and its budget check's (reproduction.league): the same first four, then validation episodes (the
-# budget check, RTC's weight), the test episodes, the report.
+# The league's and its budget check's (reproduction.league): the same first four, then validation episodes
+# (the budget check, RTC's weight), the test episodes, the report.
 LEAGUE_STAGES = ("collect", "rollout", "motion", "train", "tune", "eval", "report")
 DATA_STAGES = ("collect", "rollout", "motion")  # under budget_of, run with that preset: its data and φ_motion
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m reproduction", description=reproduction.__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="python -m reproduction",
+        description=reproduction.__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     parser.add_argument("--preset", choices=sorted(PRESETS), default="quick")
-    parser.add_argument("--out", type=Path, default=None,
-                        help="run directory (default results/<preset>); with --report-only: a published results dir")
-    parser.add_argument("--publish", type=Path, default=None, help="where the report stage writes results.json, "
-                        "tables, figures and eval summaries (default docs/results/<preset>)")
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="run directory (default results/<preset>); with --report-only: a published results dir",
+    )
+    parser.add_argument(
+        "--publish",
+        type=Path,
+        default=None,
+        help="where the report stage writes results.json, "
+        "tables, figures and eval summaries (default docs/results/<preset>)",
+    )
     parser.add_argument("--device", default=None, help="torch device; default: cuda when available, else cpu")
-    parser.add_argument("--stages", default=None, help=f"comma-separated subset of {','.join(STAGES)} (preset "
-                        f"league: {','.join(LEAGUE_STAGES)}); default: all of them")
-    parser.add_argument("--split", choices=("test", "validation"), default="test",
-                        help="episodes to evaluate on: test (reported) or validation (tuning; never reported as results)")
-    parser.add_argument("--recipes", default=None, help="comma-separated subset of the preset's recipes to train "
-                        "and evaluate (default: all of them)")
-    parser.add_argument("--carry-from", type=Path, default=None,
-                        help="preset league: a published league results.json whose cells this run reports as they "
-                        "ran there instead of evaluating them again")
-    parser.add_argument("--report-only", action="store_true",
-                        help="rebuild tables.md and the figures in --out from its results.json; runs nothing")
+    parser.add_argument(
+        "--stages",
+        default=None,
+        help=f"comma-separated subset of {','.join(STAGES)} (preset "
+        f"league: {','.join(LEAGUE_STAGES)}); default: all of them",
+    )
+    parser.add_argument(
+        "--split",
+        choices=("test", "validation"),
+        default="test",
+        help="episodes to evaluate on: test (reported) or validation (tuning; never reported as results)",
+    )
+    parser.add_argument(
+        "--recipes",
+        default=None,
+        help="comma-separated subset of the preset's recipes to train and evaluate (default: all of them)",
+    )
+    parser.add_argument(
+        "--carry-from",
+        type=Path,
+        default=None,
+        help="preset league: a published league results.json whose cells this run reports as they "
+        "ran there instead of evaluating them again",
+    )
+    parser.add_argument(
+        "--report-only",
+        action="store_true",
+        help="rebuild tables.md and the figures in --out from its results.json; runs nothing",
+    )
     args = parser.parse_args(argv)
     preset = PRESETS[args.preset]
     is_league = args.preset == "league" or preset.budget_of is not None
     if args.report_only:
         if args.out is None or not (args.out / "results.json").is_file():
-            parser.error("--report-only needs --out DIR holding a results.json (e.g. docs/results/quick; with "
-                         "--preset league, docs/results/league)")
+            parser.error(
+                "--report-only needs --out DIR holding a results.json (e.g. docs/results/quick; with "
+                "--preset league, docs/results/league)"
+            )
         return report.rebuild(args.out, league.render if is_league else report.render)
     stages_of_preset = LEAGUE_STAGES if is_league else STAGES
     chosen = stages_of_preset if args.stages is None else args.stages.split(",")
     unknown = set(chosen) - set(stages_of_preset)
     if unknown:
-        parser.error(f"--stages: unknown {sorted(unknown)} for preset {args.preset!r}; choose from "
-                     f"{list(stages_of_preset)}")
+        parser.error(
+            f"--stages: unknown {sorted(unknown)} for preset {args.preset!r}; choose from "
+            f"{list(stages_of_preset)}"
+        )
     if args.recipes is not None:
         recipes = tuple(args.recipes.split(","))
         if set(recipes) - set(preset.recipes):
-            parser.error(f"--recipes: {sorted(set(recipes) - set(preset.recipes))} are not recipes of preset "
-                         f"{args.preset!r}, which trains {list(preset.recipes)}")
+            parser.error(
+                f"--recipes: {sorted(set(recipes) - set(preset.recipes))} are not recipes of preset "
+                f"{args.preset!r}, which trains {list(preset.recipes)}"
+            )
         preset = dataclasses.replace(preset, recipes=recipes)
     out = (args.out or Path("results") / args.preset).resolve()
     suffix = "" if args.split == "test" else f"-{args.split}"
@@ -67,8 +103,10 @@ def main(argv: list[str] | None = None) -> None:
         if args.preset != "league":
             parser.error("--carry-from applies to --preset league only")
         if not args.carry_from.is_file():
-            parser.error(f"--carry-from {args.carry_from}: no such file; pass a published league run's results.json "
-                         "(e.g. docs/results/league/results.json)")
+            parser.error(
+                f"--carry-from {args.carry_from}: no such file; pass a published league run's results.json "
+                "(e.g. docs/results/league/results.json)"
+            )
     out.mkdir(parents=True, exist_ok=True)
     if args.carry_from is not None:
         league.carry(out, args.carry_from.resolve())
@@ -78,20 +116,35 @@ def main(argv: list[str] | None = None) -> None:
     import torch
 
     device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
-    run = {"collect": stages.collect, "rollout": partial(stages.rollout, device=device),
-           "motion": stages.pretrain_motion, "train": partial(stages.train, device=device),
-           "eval": partial(stages.evaluate, device=device, split=args.split), "latency": stages.latency}
+    run = {
+        "collect": stages.collect,
+        "rollout": partial(stages.rollout, device=device),
+        "motion": stages.pretrain_motion,
+        "train": partial(stages.train, device=device),
+        "eval": partial(stages.evaluate, device=device, split=args.split),
+        "latency": stages.latency,
+    }
     if is_league:
-        run |= {"tune": partial(league.tune, device=device),
-                "eval": partial(league.evaluate, device=device, split="test")}
+        run |= {
+            "tune": partial(league.tune, device=device),
+            "eval": partial(league.evaluate, device=device, split="test"),
+        }
     times = out / "stage_times.json"
     for stage in stages_of_preset[:-1]:
         if stage in chosen:
             began = time.time()
-            run[stage](PRESETS[preset.budget_of] if preset.budget_of and stage in DATA_STAGES else preset, out)
+            run[stage](
+                PRESETS[preset.budget_of] if preset.budget_of and stage in DATA_STAGES else preset, out
+            )
             log = json.loads(times.read_text()) if times.exists() else []
-            log.append({"stage": stage, "seconds": round(time.time() - began, 1), "ended": time.strftime("%FT%T"),
-                        "commit": report.commit()})
+            log.append(
+                {
+                    "stage": stage,
+                    "seconds": round(time.time() - began, 1),
+                    "ended": time.strftime("%FT%T"),
+                    "commit": report.commit(),
+                }
+            )
             times.write_text(json.dumps(log, indent=1))
     if "report" in chosen and is_league:
         league.publish(league.collect_results(args.preset, preset, out, device), out, publish)

@@ -8,7 +8,8 @@ mean square over those actions, in units of each action entry's standard deviati
 anywhere between the dataset and the policy at evaluation (prompt, keys, normalisation, what training learned)
 moves it, and it needs no success-rate episodes.
 
-    python -m reproduction.action_error --policy-path CKPT --dataset-root DATA --episodes 58 59 [--instruction TEXT]
+    python -m reproduction.action_error --policy-path CKPT --dataset-root DATA --episodes 58 59 [--instruction
+    TEXT]
 """
 
 from __future__ import annotations
@@ -18,17 +19,22 @@ import json
 from pathlib import Path
 
 
-def held_out_action_error(policy_path: Path, dataset_root: Path, episodes: list[int],
-                          instruction: str | None = None, noise_seed: int = 0) -> float:
+def held_out_action_error(
+    policy_path: Path,
+    dataset_root: Path,
+    episodes: list[int],
+    instruction: str | None = None,
+    noise_seed: int = 0,
+) -> float:
     import numpy as np
     import torch
+    from gym_intercept.collect import episode_origins
+    from gym_intercept.lerobot_config import InterceptEnvConfig
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.envs.factory import make_env
     from lerobot.envs.utils import prepare_canonical_observation
     from lerobot.policies.factory import make_pre_post_processors
 
-    from gym_intercept.collect import episode_origins
-    from gym_intercept.lerobot_config import InterceptEnvConfig
     from lerobot_policy_tidal import TidalPolicy
 
     policy = TidalPolicy.from_pretrained(policy_path).eval()
@@ -59,24 +65,30 @@ def held_out_action_error(policy_path: Path, dataset_root: Path, episodes: list[
                     with torch.inference_mode():
                         chunk = policy.predict_action_chunk(pre(obs), continue_schedule=False, noise=noise)
                         chunk = post(chunk)[0, :n]
-                    target = actions[t:t + n]
-                    squared += float((((chunk[:len(target)] - target) / std) ** 2).sum())
+                    target = actions[t : t + n]
+                    squared += float((((chunk[: len(target)] - target) / std) ** 2).sum())
                     count += target.numel()
-                raw, *_ = env.step(actions[t:t + 1].numpy())
+                raw, *_ = env.step(actions[t : t + 1].numpy())
         finally:
             env.close()
     return (squared / count) ** 0.5
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--policy-path", type=Path, required=True, help="a pretrained_model directory")
     parser.add_argument("--dataset-root", type=Path, required=True, help="a dataset the collector wrote")
     parser.add_argument("--episodes", type=int, nargs="+", required=True, help="held-out episode indices")
     parser.add_argument("--instruction", default=None, help="the prompt; default: the tier's, as in training")
     args = parser.parse_args(argv)
     error = held_out_action_error(args.policy_path, args.dataset_root, args.episodes, args.instruction)
-    print(json.dumps({"held_out_action_rmse_std": error, "episodes": args.episodes, "instruction": args.instruction}))
+    print(
+        json.dumps(
+            {"held_out_action_rmse_std": error, "episodes": args.episodes, "instruction": args.instruction}
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -10,24 +10,37 @@ NATIVE_REFRESH = 16
 
 # Table II's paper rows: (row, recipe, schedule). Every model takes the preset's learned motion cue, so the
 # rows differ by schedule and training recipe only.
-MAIN_ROWS = (("Open-loop baseline", "baseline_motion", "open_loop"),
-             ("Compute-heavy replan", "baseline_motion", "replan"),
-             ("TIDAL", "tidal", "tidal"))
-CUE_ROWS = (("TIDAL, φ_motion embedding (the paper's cue)", "tidal_embedding"),
-            ("TIDAL, privileged cue (upper bound)", "tidal_privileged"))
+MAIN_ROWS = (
+    ("Open-loop baseline", "baseline_motion", "open_loop"),
+    ("Compute-heavy replan", "baseline_motion", "replan"),
+    ("TIDAL", "tidal", "tidal"),
+)
+CUE_ROWS = (
+    ("TIDAL, φ_motion embedding (the paper's cue)", "tidal_embedding"),
+    ("TIDAL, privileged cue (upper bound)", "tidal_privileged"),
+)
 # The models a robot can run through lerobot-rollout (no contact gate), which the deployment measurement uses:
 # (row, recipe, schedule, the same recipe with the gate).
-DEPLOYABLE_ROWS = (("Open-loop baseline", "baseline_motion_nocontact", "open_loop", "baseline_motion"),
-                   ("Compute-heavy replan", "baseline_motion_nocontact", "replan", "baseline_motion"),
-                   ("TIDAL", "tidal_nocontact", "tidal", "tidal"))
+DEPLOYABLE_ROWS = (
+    ("Open-loop baseline", "baseline_motion_nocontact", "open_loop", "baseline_motion"),
+    ("Compute-heavy replan", "baseline_motion_nocontact", "replan", "baseline_motion"),
+    ("TIDAL", "tidal_nocontact", "tidal", "tidal"),
+)
 MOVING_TIERS = ("easy", "hard")
-# The paused claims with a margin, "a within `margin` of b": (text, tier, a's (recipe, schedule), b's, margin).
-# Telling two rates apart by less than a margin needs a narrower interval than an ordering does, so the cells
-# these claims pair run `Preset.margin_episodes` episodes per training seed.
-MARGIN_CLAIMS = (("TIDAL within 0.1 of replan", "easy", ("tidal", "tidal"), MAIN_ROWS[1][1:], 0.1),
-                 ("TIDAL within 0.05 of the open-loop baseline", "static", ("tidal", "tidal"), MAIN_ROWS[0][1:], 0.05),
-                 ("learned cue within 0.1 of the privileged cue (TIDAL)", "easy", ("tidal", "tidal"),
-                  (CUE_ROWS[1][1], "tidal"), 0.1))
+# The paused claims with a margin, "a within `margin` of b": (text, tier, a's (recipe, schedule), b's,
+# margin). Telling two rates apart by less than a margin needs a narrower interval than an ordering does, so
+# the cells these claims pair run `Preset.margin_episodes` episodes per training seed.
+MARGIN_CLAIMS = (
+    ("TIDAL within 0.1 of replan", "easy", ("tidal", "tidal"), MAIN_ROWS[1][1:], 0.1),
+    ("TIDAL within 0.05 of the open-loop baseline", "static", ("tidal", "tidal"), MAIN_ROWS[0][1:], 0.05),
+    (
+        "learned cue within 0.1 of the privileged cue (TIDAL)",
+        "easy",
+        ("tidal", "tidal"),
+        (CUE_ROWS[1][1], "tidal"),
+        0.1,
+    ),
+)
 
 
 @dataclass(frozen=True)
@@ -61,8 +74,12 @@ class Cell:
     def episodes(self, preset: Preset) -> int:
         """Episodes per training seed: `preset.margin_episodes` in a cell that a margin claim pairs,
         `preset.claim_episodes` in a non-paused Table II cell (which the paper's ordering claims read)."""
-        plain_paused = self.protocol == "paused" and self.refresh == NATIVE_REFRESH and self.flow_steps is None
-        paired = any(self.tier == tier and (self.recipe, self.schedule) in (a, b) for _, tier, a, b, _ in MARGIN_CLAIMS)
+        plain_paused = (
+            self.protocol == "paused" and self.refresh == NATIVE_REFRESH and self.flow_steps is None
+        )
+        paired = any(
+            self.tier == tier and (self.recipe, self.schedule) in (a, b) for _, tier, a, b, _ in MARGIN_CLAIMS
+        )
         if plain_paused and paired and preset.margin_episodes is not None:
             return preset.margin_episodes
         if self.table == "main" and self.protocol == "non_paused" and preset.claim_episodes is not None:
@@ -84,38 +101,102 @@ def _all_cells(preset: Preset) -> list[Cell]:
     cells = []
     for row, recipe, schedule in MAIN_ROWS:
         cells += [Cell("main", row, recipe, schedule, tier) for tier in preset.tiers]
-        cells += [Cell("main", row, recipe, schedule, tier, "non_paused", profile)
-                  for profile in preset.profiles for tier in MOVING_TIERS]
+        cells += [
+            Cell("main", row, recipe, schedule, tier, "non_paused", profile)
+            for profile in preset.profiles
+            for tier in MOVING_TIERS
+        ]
     # A measured cell and the same cell replayed from its held-step log (run in this order, in one worker).
     for source in ("measured", "replay"):
-        cells.append(Cell("measured", "TIDAL", "tidal", "tidal", "easy", "non_paused", preset.profiles[0], source,
-                          first_seed_only=True))
+        cells.append(
+            Cell(
+                "measured",
+                "TIDAL",
+                "tidal",
+                "tidal",
+                "easy",
+                "non_paused",
+                preset.profiles[0],
+                source,
+                first_seed_only=True,
+            )
+        )
     for row, recipe, schedule in MAIN_ROWS:
-        cells += [Cell("compensation", f"{row} + skip", recipe, schedule, tier, "non_paused", profile, skip=True,
-                       first_seed_only=preset.extras_first_seed) for profile in preset.profiles for tier in MOVING_TIERS]
+        cells += [
+            Cell(
+                "compensation",
+                f"{row} + skip",
+                recipe,
+                schedule,
+                tier,
+                "non_paused",
+                profile,
+                skip=True,
+                first_seed_only=preset.extras_first_seed,
+            )
+            for profile in preset.profiles
+            for tier in MOVING_TIERS
+        ]
     for profile in preset.profiles:
         recipe = f"tidal_matched_{profile}"
         if recipe in RECIPES:
             for skip in (False, True):
                 row = "TIDAL, latency-matched training" + (" + skip" if skip else "")
-                cells += [Cell("compensation", row, recipe, "tidal", tier, "non_paused", profile, skip=skip)
-                          for tier in MOVING_TIERS]
+                cells += [
+                    Cell("compensation", row, recipe, "tidal", tier, "non_paused", profile, skip=skip)
+                    for tier in MOVING_TIERS
+                ]
     for row, recipe in CUE_ROWS:
         cells += [Cell("cue", row, recipe, "tidal", tier) for tier in MOVING_TIERS]
-        cells += [Cell("cue", row, recipe, "tidal", tier, "non_paused", preset.profiles[0]) for tier in MOVING_TIERS]
+        cells += [
+            Cell("cue", row, recipe, "tidal", tier, "non_paused", preset.profiles[0]) for tier in MOVING_TIERS
+        ]
     for row, recipe, schedule, _ in DEPLOYABLE_ROWS:
-        cells += [Cell("deployable", row, recipe, schedule, "easy"),
-                  Cell("deployable", row, recipe, schedule, "easy", "non_paused", preset.profiles[0])]
+        cells += [
+            Cell("deployable", row, recipe, schedule, "easy"),
+            Cell("deployable", row, recipe, schedule, "easy", "non_paused", preset.profiles[0]),
+        ]
     cells.append(Cell("ablation", "Baseline", "baseline", "open_loop", "easy"))
     cells.append(Cell("ablation", "w/o motion", "tidal_nomotion", "tidal", "easy"))
     for refresh in preset.lifespan:
         if refresh != NATIVE_REFRESH:
-            cells.append(Cell("lifespan", "TIDAL", "tidal", "tidal", "easy", refresh=refresh,
-                              first_seed_only=preset.extras_first_seed))
-            cells.append(Cell("lifespan", "TIDAL", "tidal", "tidal", "easy", "non_paused", preset.profiles[0],
-                              refresh=refresh, first_seed_only=preset.extras_first_seed))
+            cells.append(
+                Cell(
+                    "lifespan",
+                    "TIDAL",
+                    "tidal",
+                    "tidal",
+                    "easy",
+                    refresh=refresh,
+                    first_seed_only=preset.extras_first_seed,
+                )
+            )
+            cells.append(
+                Cell(
+                    "lifespan",
+                    "TIDAL",
+                    "tidal",
+                    "tidal",
+                    "easy",
+                    "non_paused",
+                    preset.profiles[0],
+                    refresh=refresh,
+                    first_seed_only=preset.extras_first_seed,
+                )
+            )
     for tier in preset.tiers:
-        cells.append(Cell("onestep", "TIDAL model", "tidal", "tidal", tier, flow_steps=4, first_seed_only=True))
-        cells.append(Cell("onestep", "Base + Motion model", "baseline_motion", "open_loop", tier, flow_steps=1,
-                          first_seed_only=True))
+        cells.append(
+            Cell("onestep", "TIDAL model", "tidal", "tidal", tier, flow_steps=4, first_seed_only=True)
+        )
+        cells.append(
+            Cell(
+                "onestep",
+                "Base + Motion model",
+                "baseline_motion",
+                "open_loop",
+                tier,
+                flow_steps=1,
+                first_seed_only=True,
+            )
+        )
     return cells

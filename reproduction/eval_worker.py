@@ -1,6 +1,6 @@
 """Runs a list of lerobot-eval argument lists in this one process (one JSON file of them):
 
-    python -m reproduction.eval_worker SPEC.json
+python -m reproduction.eval_worker SPEC.json
 """
 
 import shutil
@@ -20,7 +20,9 @@ def main(spec: Path) -> None:
     from lerobot.scripts import lerobot_eval
 
     for argv in tqdm(json.loads(spec.read_text()), desc="eval"):
-        shutil.rmtree(flag(argv, "output_dir"), ignore_errors=True)  # a cell interrupted midway is redone whole
+        shutil.rmtree(
+            flag(argv, "output_dir"), ignore_errors=True
+        )  # a cell interrupted midway is redone whole
         held = flag(argv, "env.held_log_path")
         if held:
             Path(held).unlink(missing_ok=True)

@@ -1,31 +1,32 @@
 """The latency league: TIDAL against what a LeRobot user would run a slow policy with instead, on the same
 episodes, models trained on one budget.
 
-Methods (`METHODS`) are execution options of two trained recipes, so that the execution method is what differs:
-the paper's baseline recipe (aligned samples, uniform flow time, flat loss weights) run open-loop, as replan,
-with asynchronous chunking (with and without blending) and with LeRobot's real-time chunking (RTC, guided);
-the baseline recipe trained with clean action prefixes (training-time RTC, LeRobot's RTC mode "trained"), and
-those weights run without a prefix as a control;
+Methods (`METHODS`) are execution options of two trained recipes, so that the execution method is what
+differs: the paper's baseline recipe (aligned samples, uniform flow time, flat loss weights) run open-loop, as
+replan, with asynchronous chunking (with and without blending) and with LeRobot's real-time chunking (RTC,
+guided); the baseline recipe trained with clean action prefixes (training-time RTC, LeRobot's RTC mode
+"trained"), and those weights run without a prefix as a control;
 TIDAL's recipe run as published, with stale-action skipping, with RTC, with asynchronous intent refresh, with
-latency-matched training (the training-time delay row: trained on the offsets the sync deployment presents) and, as
-schedule-only controls, as replan and as open-loop on one Euler step.
+latency-matched training (the training-time delay row: trained on the offsets the sync deployment presents)
+and, as schedule-only controls, as replan and as open-loop on one Euler step.
 
 Protocols (gym_intercept's, all declared latency, replayable from seeds):
 - `paused`: the world waits for every call;
 - `sync`: `non_paused`, the arm holds while a call computes (profiles `orin`, `heavy`);
-- `async`: `async_delay`, the arm plays queued actions while the next chunk computes, and a chunk computed from
-  the observation at step t is executable from step t + d (`DELAYS`, `delay_profile`).
+- `async`: `async_delay`, the arm plays queued actions while the next chunk computes, and a chunk computed
+  from the observation at step t is executable from step t + d (`DELAYS`, `delay_profile`).
 
 Asynchronous chunking and RTC run the baseline with an execution horizon of s = H / 2 = 8 actions a chunk
-(LeRobot 0.6's async client asked for the next chunk when half its queue was left; RTC needs d <= s <= H - d), so the
-sweep stays at d <= 8 and no two chunks of one method compute at once. TIDAL's backbone runs once per H = 16
-steps and its head (one control step, the profiles' 19 ms) every N = 4.
+(LeRobot 0.6's async client asked for the next chunk when half its queue was left; RTC needs d <= s <= H - d),
+so the sweep stays at d <= 8 and no two chunks of one method compute at once. TIDAL's backbone runs once per H
+= 16 steps and its head (one control step, the profiles' 19 ms) every N = 4.
 
 Stages: `tune` (validation episodes: each recipe at half and all of its updates, and RTC's guidance weight),
 `eval` (test episodes, a range no earlier run used), `report`. The claims (`CLAIMS`) are fixed here before the
 test episodes run; their verdicts come from a Student t interval on per-seed mean differences. A preset with
-`budget_of` (league_plateau) repeats the budget check at more updates and reads the claims across its recipes again,
-on validation episodes, then on test episodes of its own (the plateau check, at the end of this module).
+`budget_of` (league_plateau) repeats the budget check at more updates and reads the claims across its recipes
+again, on validation episodes, then on test episodes of its own (the plateau check, at the end of this
+module).
 """
 
 from __future__ import annotations
@@ -41,19 +42,24 @@ from reproduction.cells import NATIVE_REFRESH
 from reproduction.presets import PRESETS, Preset
 from reproduction.seeds import MAX_EPISODES, episode_seeds, validation_seed_base
 
-HEAD_MS = LATENCY_PROFILES["orin"]["micro"]  # one action-head call (the orin and heavy profiles' micro): one control step
+HEAD_MS = LATENCY_PROFILES["orin"][
+    "micro"
+]  # one action-head call (the orin and heavy profiles' micro): one control step
 DELAYS = (0, 2, 4, 6, 8)  # control steps a backbone call takes under the async protocol
 N_ACTION_STEPS = 4  # N of the league's models (TidalConfig's default): TIDAL's micro stride
-ASYNC_HORIZON = 8  # s: actions of a chunk executed before the next one takes over (asynchronous chunking, RTC)
+ASYNC_HORIZON = (
+    8  # s: actions of a chunk executed before the next one takes over (asynchronous chunking, RTC)
+)
 SYNC_PROFILES = ("orin", "heavy")
 TIERS = ("hard", "easy")
 CLAIM_DELAY = 4  # the delay the async claims read on both tiers (orin's backbone, 63-93 ms, is 3-5 steps)
 # The league's test episodes: training seed s runs LEAGUE_TEST_BASE + 1000 s + i, above every range an earlier
-# committed run used (reproduction.seeds: test 1000.., validation 500000.., policy episodes 2000000..; the league
-# at 1,000 updates: 3000000..).
+# committed run used (reproduction.seeds: test 1000.., validation 500000.., policy episodes 2000000..; the
+# league at 1,000 updates: 3000000..).
 LEAGUE_TEST_BASE = 4_000_000
 PLATEAU_TEST_BASE = 5_000_000  # a plateau check's test episodes: above the league's
-# max_guidance_weight, tuned on validation: 1 (TIDAL's one-step head then reproduces the frozen prefix), LeRobot's 10
+# max_guidance_weight, tuned on validation: 1 (TIDAL's one-step head then reproduces the frozen prefix),
+# LeRobot's 10
 RTC_WEIGHTS = (1.0, 10.0)
 LEAGUE = PRESETS["league"]
 
@@ -62,7 +68,9 @@ def delay_profile(d: int) -> str:
     """Declared latency of the async sweep: a backbone call (full or macro) takes d control steps, an
     action-head call one (none at d = 0)."""
     backbone = CONTROL.period_ms * d
-    return str(LatencyProfile({"full": backbone, "macro": backbone, "micro": min(backbone, HEAD_MS), "queued": 0}))
+    return str(
+        LatencyProfile({"full": backbone, "macro": backbone, "micro": min(backbone, HEAD_MS), "queued": 0})
+    )
 
 
 @dataclass(frozen=True)
@@ -77,37 +85,101 @@ class Method:
     flow_steps: int | None = None
     n_action_steps: int | None = None  # the replan stride; None: the model's N
     tiers: tuple[str, ...] = TIERS
-    blend_steps: int = 0  # chunk_blend_steps at LeRobot's incoming weight of 0.5 (asynchronous chunking's blending)
-    async_refresh: bool = False  # asynchronous intent refresh, swapped once the cell's backbone time has passed
+    blend_steps: int = (
+        0  # chunk_blend_steps at LeRobot's incoming weight of 0.5 (asynchronous chunking's blending)
+    )
+    async_refresh: bool = (
+        False  # asynchronous intent refresh, swapped once the cell's backbone time has passed
+    )
 
 
 METHODS = {
     "open_loop": Method("Open-loop", "baseline_motion", "open_loop", ("paused", "sync")),
     "replan": Method("Replan", "baseline_motion", "replan", ("paused", "sync")),
-    "async_chunking": Method("Async chunking (s = 8)", "baseline_motion", "replan", ("async",), skip=True,
-                             n_action_steps=ASYNC_HORIZON),
-    "async_blend": Method("Async chunking + blending (s = 8)", "baseline_motion", "replan", ("async",), skip=True,
-                          n_action_steps=ASYNC_HORIZON, blend_steps=ASYNC_HORIZON),
-    "rtc": Method("RTC (s = 8)", "baseline_motion", "replan", ("async",), skip=True, rtc=True,
-                  n_action_steps=ASYNC_HORIZON),
-    "ttrtc": Method("Training-time RTC (s = 8)", "baseline_ttrtc", "replan", ("async",), skip=True, rtc=True,
-                    rtc_mode="trained", n_action_steps=ASYNC_HORIZON),
-    # Control: training-time RTC's weights run as asynchronous chunking, no prefix handed over (what the prefix does).
-    "ttrtc_no_prefix": Method("Training-time RTC's weights, no prefix (s = 8)", "baseline_ttrtc", "replan", ("async",),
-                              skip=True, n_action_steps=ASYNC_HORIZON, tiers=("hard",)),
+    "async_chunking": Method(
+        "Async chunking (s = 8)",
+        "baseline_motion",
+        "replan",
+        ("async",),
+        skip=True,
+        n_action_steps=ASYNC_HORIZON,
+    ),
+    "async_blend": Method(
+        "Async chunking + blending (s = 8)",
+        "baseline_motion",
+        "replan",
+        ("async",),
+        skip=True,
+        n_action_steps=ASYNC_HORIZON,
+        blend_steps=ASYNC_HORIZON,
+    ),
+    "rtc": Method(
+        "RTC (s = 8)",
+        "baseline_motion",
+        "replan",
+        ("async",),
+        skip=True,
+        rtc=True,
+        n_action_steps=ASYNC_HORIZON,
+    ),
+    "ttrtc": Method(
+        "Training-time RTC (s = 8)",
+        "baseline_ttrtc",
+        "replan",
+        ("async",),
+        skip=True,
+        rtc=True,
+        rtc_mode="trained",
+        n_action_steps=ASYNC_HORIZON,
+    ),
+    # Control: training-time RTC's weights run as asynchronous chunking, no prefix handed over (what the
+    # prefix does).
+    "ttrtc_no_prefix": Method(
+        "Training-time RTC's weights, no prefix (s = 8)",
+        "baseline_ttrtc",
+        "replan",
+        ("async",),
+        skip=True,
+        n_action_steps=ASYNC_HORIZON,
+        tiers=("hard",),
+    ),
     "tidal": Method("TIDAL", "tidal", "tidal", ("paused", "sync", "async")),
     "tidal_skip": Method("TIDAL + skip", "tidal", "tidal", ("sync", "async"), skip=True),
     "tidal_rtc": Method("TIDAL + RTC", "tidal", "tidal", ("async",), skip=True, rtc=True),
-    "tidal_async_refresh": Method("TIDAL + async intent refresh + skip", "tidal", "tidal", ("sync", "async"), skip=True,
-                                  async_refresh=True),
-    "tidal_matched": Method("TIDAL, latency-matched training + skip", "tidal_matched_orin", "tidal", ("sync",),
-                            skip=True),
-    "tidal_as_replan": Method("TIDAL's weights as replan (1 step)", "tidal", "replan", ("paused", "sync"),
-                              flow_steps=1, tiers=("hard",)),
-    "tidal_as_open_loop": Method("TIDAL's weights as open-loop (1 step)", "tidal", "open_loop", ("paused", "sync"),
-                                 flow_steps=1, tiers=("hard",)),
-    "tidal_privileged": Method("TIDAL, privileged cue (upper bound)", "tidal_privileged", "tidal",
-                               ("paused", "sync", "async"), tiers=("hard",)),
+    "tidal_async_refresh": Method(
+        "TIDAL + async intent refresh + skip",
+        "tidal",
+        "tidal",
+        ("sync", "async"),
+        skip=True,
+        async_refresh=True,
+    ),
+    "tidal_matched": Method(
+        "TIDAL, latency-matched training + skip", "tidal_matched_orin", "tidal", ("sync",), skip=True
+    ),
+    "tidal_as_replan": Method(
+        "TIDAL's weights as replan (1 step)",
+        "tidal",
+        "replan",
+        ("paused", "sync"),
+        flow_steps=1,
+        tiers=("hard",),
+    ),
+    "tidal_as_open_loop": Method(
+        "TIDAL's weights as open-loop (1 step)",
+        "tidal",
+        "open_loop",
+        ("paused", "sync"),
+        flow_steps=1,
+        tiers=("hard",),
+    ),
+    "tidal_privileged": Method(
+        "TIDAL, privileged cue (upper bound)",
+        "tidal_privileged",
+        "tidal",
+        ("paused", "sync", "async"),
+        tiers=("hard",),
+    ),
 }
 ENV_PROTOCOL = {"paused": "paused", "sync": "non_paused", "async": "async_delay"}
 
@@ -121,9 +193,9 @@ class LeagueCell:
     delay: int | None = None  # async: control steps of a backbone call
     checkpoint: str = "last"  # lerobot-train's checkpoint directory: last | half_budget (the budget check)
     rtc_weight: float | None = None  # RTC's max_guidance_weight; None: the tuned one
-    # The cell evaluated again on the models retrained by a run carried from a published one (`carry`), for the
-    # claims that pair it with a method new in that run: retraining is not bit for bit, so a claim reads the
-    # episodes of one run's models on both sides.
+    # The cell evaluated again on the models retrained by a run carried from a published one (`carry`), for
+    # the claims that pair it with a method new in that run: retraining is not bit for bit, so a claim reads
+    # the episodes of one run's models on both sides.
     retrained: bool = False
 
     @property
@@ -154,8 +226,9 @@ class LeagueCell:
 
     @property
     def swap_calls(self) -> int | None:
-        """Asynchronous intent refresh: calls from a refresh to the one that uses its intent, the fewest multiple
-        of N that covers the backbone's steps (a call takes at least one step, so the backbone has finished)."""
+        """Asynchronous intent refresh: calls from a refresh to the one that uses its intent, the fewest
+        multiple of N that covers the backbone's steps (a call takes at least one step, so the backbone has
+        finished)."""
         if not self.spec.async_refresh:
             return None
         backbone = LatencyProfile.parse(self.latency).held("macro")
@@ -180,7 +253,8 @@ class LeagueCell:
 
 @dataclass(frozen=True)
 class Claim:
-    """"a beats b by more than `threshold`" (greater) or "|a - b| <= threshold" (within), on paired episodes."""
+    """ "a beats b by more than `threshold`" (greater) or "|a - b| <= threshold" (within), on paired
+    episodes."""
 
     text: str
     a: LeagueCell
@@ -193,41 +267,84 @@ def _async(method: str, tier: str = "hard", delay: int = CLAIM_DELAY, retrained:
     return LeagueCell(method, tier, "async", delay=delay, retrained=retrained)
 
 
-# Written before the test episodes ran (the commit that adds them precedes the run's); verdicts are read off the
-# t interval of a - b over the training seeds: holds when all of it satisfies the claim, fails when none does.
+# Written before the test episodes ran (the commit that adds them precedes the run's); verdicts are read off
+# the t interval of a - b over the training seeds: holds when all of it satisfies the claim, fails when none
+# does.
 CLAIMS = (
-    Claim("async d=4, hard: TIDAL + skip beats async chunking", _async("tidal_skip"), _async("async_chunking")),
+    Claim(
+        "async d=4, hard: TIDAL + skip beats async chunking", _async("tidal_skip"), _async("async_chunking")
+    ),
     Claim("async d=4, hard: TIDAL + skip beats RTC", _async("tidal_skip"), _async("rtc")),
     Claim("async d=8, hard: TIDAL + skip beats RTC", _async("tidal_skip", delay=8), _async("rtc", delay=8)),
     Claim("async d=4, easy: TIDAL + skip beats RTC", _async("tidal_skip", "easy"), _async("rtc", "easy")),
-    Claim("async d=4, hard: RTC beats async chunking (RTC's own claim)", _async("rtc"), _async("async_chunking")),
+    Claim(
+        "async d=4, hard: RTC beats async chunking (RTC's own claim)", _async("rtc"), _async("async_chunking")
+    ),
     Claim("async d=4, hard: RTC on TIDAL beats TIDAL + skip", _async("tidal_rtc"), _async("tidal_skip")),
-    Claim("sync orin, hard: TIDAL beats replan", LeagueCell("tidal", "hard", "sync", "orin"),
-          LeagueCell("replan", "hard", "sync", "orin")),
-    Claim("sync heavy, hard: TIDAL beats replan", LeagueCell("tidal", "hard", "sync", "heavy"),
-          LeagueCell("replan", "hard", "sync", "heavy")),
-    Claim("sync orin, hard: TIDAL beats its own weights run as replan (the schedule, weights fixed)",
-          LeagueCell("tidal", "hard", "sync", "orin"), LeagueCell("tidal_as_replan", "hard", "sync", "orin")),
-    Claim("sync orin, hard: latency-matched training + skip beats TIDAL as published",
-          LeagueCell("tidal_matched", "hard", "sync", "orin"), LeagueCell("tidal", "hard", "sync", "orin")),
-    Claim("paused, hard: TIDAL within 0.1 of replan", LeagueCell("tidal", "hard", "paused"),
-          LeagueCell("replan", "hard", "paused"), "within", 0.1),
-    Claim("paused, hard: TIDAL's weights as replan beat the baseline's replan (the recipe, schedule fixed)",
-          LeagueCell("tidal_as_replan", "hard", "paused"), LeagueCell("replan", "hard", "paused")),
-    Claim("async d=4, hard: TIDAL + skip beats async chunking + blending",
-          _async("tidal_skip"), _async("async_blend")),
-    Claim("sync heavy, hard: TIDAL + async intent refresh + skip beats TIDAL as published",
-          LeagueCell("tidal_async_refresh", "hard", "sync", "heavy"), LeagueCell("tidal", "hard", "sync", "heavy")),
-    Claim("async d=8, hard: TIDAL + async intent refresh + skip beats TIDAL + skip",
-          _async("tidal_async_refresh", delay=8), _async("tidal_skip", delay=8)),
+    Claim(
+        "sync orin, hard: TIDAL beats replan",
+        LeagueCell("tidal", "hard", "sync", "orin"),
+        LeagueCell("replan", "hard", "sync", "orin"),
+    ),
+    Claim(
+        "sync heavy, hard: TIDAL beats replan",
+        LeagueCell("tidal", "hard", "sync", "heavy"),
+        LeagueCell("replan", "hard", "sync", "heavy"),
+    ),
+    Claim(
+        "sync orin, hard: TIDAL beats its own weights run as replan (the schedule, weights fixed)",
+        LeagueCell("tidal", "hard", "sync", "orin"),
+        LeagueCell("tidal_as_replan", "hard", "sync", "orin"),
+    ),
+    Claim(
+        "sync orin, hard: latency-matched training + skip beats TIDAL as published",
+        LeagueCell("tidal_matched", "hard", "sync", "orin"),
+        LeagueCell("tidal", "hard", "sync", "orin"),
+    ),
+    Claim(
+        "paused, hard: TIDAL within 0.1 of replan",
+        LeagueCell("tidal", "hard", "paused"),
+        LeagueCell("replan", "hard", "paused"),
+        "within",
+        0.1,
+    ),
+    Claim(
+        "paused, hard: TIDAL's weights as replan beat the baseline's replan (the recipe, schedule fixed)",
+        LeagueCell("tidal_as_replan", "hard", "paused"),
+        LeagueCell("replan", "hard", "paused"),
+    ),
+    Claim(
+        "async d=4, hard: TIDAL + skip beats async chunking + blending",
+        _async("tidal_skip"),
+        _async("async_blend"),
+    ),
+    Claim(
+        "sync heavy, hard: TIDAL + async intent refresh + skip beats TIDAL as published",
+        LeagueCell("tidal_async_refresh", "hard", "sync", "heavy"),
+        LeagueCell("tidal", "hard", "sync", "heavy"),
+    ),
+    Claim(
+        "async d=8, hard: TIDAL + async intent refresh + skip beats TIDAL + skip",
+        _async("tidal_async_refresh", delay=8),
+        _async("tidal_skip", delay=8),
+    ),
     # Training-time RTC's: its models were trained in a run carried from the one above, whose other models it
     # retrained; the methods it is compared with run again on those (`retrained`).
-    Claim("async d=8, hard: training-time RTC beats RTC (its paper's claim at the longest delay)",
-          _async("ttrtc", delay=8), _async("rtc", delay=8, retrained=True)),
-    Claim("async d=4, hard: TIDAL + skip beats training-time RTC", _async("tidal_skip", retrained=True),
-          _async("ttrtc")),
-    Claim("async d=8, hard: TIDAL + async intent refresh + skip beats training-time RTC",
-          _async("tidal_async_refresh", delay=8, retrained=True), _async("ttrtc", delay=8)),
+    Claim(
+        "async d=8, hard: training-time RTC beats RTC (its paper's claim at the longest delay)",
+        _async("ttrtc", delay=8),
+        _async("rtc", delay=8, retrained=True),
+    ),
+    Claim(
+        "async d=4, hard: TIDAL + skip beats training-time RTC",
+        _async("tidal_skip", retrained=True),
+        _async("ttrtc"),
+    ),
+    Claim(
+        "async d=8, hard: TIDAL + async intent refresh + skip beats training-time RTC",
+        _async("tidal_async_refresh", delay=8, retrained=True),
+        _async("ttrtc", delay=8),
+    ),
 )
 
 
@@ -264,15 +381,20 @@ def half_budget(save_freq: int) -> str:
 
 def budget_cell(method: str, checkpoint: str = "last") -> LeagueCell:
     protocol = "paused" if "paused" in METHODS[method].protocols else "async"
-    return LeagueCell(method, "hard", protocol, delay=CLAIM_DELAY if protocol == "async" else None,
-                      checkpoint=checkpoint)
+    return LeagueCell(
+        method, "hard", protocol, delay=CLAIM_DELAY if protocol == "async" else None, checkpoint=checkpoint
+    )
 
 
 def tuning_cells(preset: Preset = LEAGUE) -> list[LeagueCell]:
-    """The budget check's cells of the methods whose recipe `preset` trains, and RTC's guidance weights (a preset
-    that only repeats another's budget check runs no RTC)."""
-    cells = [budget_cell(method, checkpoint) for method in BUDGET_METHODS if METHODS[method].recipe in preset.recipes
-             for checkpoint in (half_budget(preset.save_freq), "last")]
+    """The budget check's cells of the methods whose recipe `preset` trains, and RTC's guidance weights (a
+    preset that only repeats another's budget check runs no RTC)."""
+    cells = [
+        budget_cell(method, checkpoint)
+        for method in BUDGET_METHODS
+        if METHODS[method].recipe in preset.recipes
+        for checkpoint in (half_budget(preset.save_freq), "last")
+    ]
     if preset.budget_of is not None:
         return cells
     for method in ("rtc", "tidal_rtc"):
@@ -284,9 +406,9 @@ TUNING_EPISODES = 10  # per training seed in a validation cell
 
 
 def episodes(preset: Preset, cell: LeagueCell, split: str) -> int:
-    """Per training seed: `preset.claim_episodes` in a test cell a claim reads (and in a validation cell a plateau
-    check's claim reads), `preset.eval_episodes` in the other test cells, TUNING_EPISODES in the other validation
-    cells."""
+    """Per training seed: `preset.claim_episodes` in a test cell a claim reads (and in a validation cell a
+    plateau check's claim reads), `preset.eval_episodes` in the other test cells, TUNING_EPISODES in the other
+    validation cells."""
     if split == "validation":
         return preset.claim_episodes if cell in budget_claim_cells(preset) else TUNING_EPISODES
     return preset.claim_episodes if cell in claim_cells() else preset.eval_episodes
@@ -326,24 +448,52 @@ def call_pattern(cell: LeagueCell) -> str:
     return TidalConfig(device="cpu", **cell.policy_settings()).call_pattern
 
 
-def eval_argv(preset: Preset, out: Path, cell: LeagueCell, seed: int, device: str, split: str,
-              rtc_weights: dict[str, float] | None = None) -> list[str]:
+def eval_argv(
+    preset: Preset,
+    out: Path,
+    cell: LeagueCell,
+    seed: int,
+    device: str,
+    split: str,
+    rtc_weights: dict[str, float] | None = None,
+) -> list[str]:
     spec = cell.spec
-    argv = [f"--policy.path={model_path(out, spec.recipe, seed, cell.checkpoint)}", f"--policy.device={device}"]
-    argv += [f"--policy.{field}={str(value).lower() if isinstance(value, bool) else value}"
-             for field, value in cell.policy_settings().items()]
-    if spec.rtc and spec.rtc_mode == "trained":  # LeRobot's admission bound: max delay <= horizon <= H - max delay
-        argv += ["--policy.rtc_config.enabled=true", "--policy.rtc_config.mode=trained",
-                 f"--policy.rtc_config.execution_horizon={ASYNC_HORIZON}"]
+    argv = [
+        f"--policy.path={model_path(out, spec.recipe, seed, cell.checkpoint)}",
+        f"--policy.device={device}",
+    ]
+    argv += [
+        f"--policy.{field}={str(value).lower() if isinstance(value, bool) else value}"
+        for field, value in cell.policy_settings().items()
+    ]
+    if (
+        spec.rtc and spec.rtc_mode == "trained"
+    ):  # LeRobot's admission bound: max delay <= horizon <= H - max delay
+        argv += [
+            "--policy.rtc_config.enabled=true",
+            "--policy.rtc_config.mode=trained",
+            f"--policy.rtc_config.execution_horizon={ASYNC_HORIZON}",
+        ]
     elif spec.rtc:
         weight = cell.rtc_weight if cell.rtc_weight is not None else (rtc_weights or {})[cell.method]
-        argv += ["--policy.rtc_config.enabled=true", f"--policy.rtc_config.execution_horizon={NATIVE_REFRESH}",
-                 f"--policy.rtc_config.max_guidance_weight={weight:g}"]
-    argv += ["--env.type=intercept", f"--env.task={cell.tier}", f"--env.image_size={preset.image_size}",
-             f"--env.protocol={ENV_PROTOCOL[cell.protocol]}", "--env.latency_source=declared",
-             f"--env.latency_profile={cell.latency}", f"--env.call_pattern={call_pattern(cell)}",
-             f"--eval.n_episodes={episodes(preset, cell, split)}", f"--eval.batch_size={preset.eval_batch}",
-             f"--seed={league_seed_base(split, seed, preset)}", f"--output_dir={eval_dir(out, cell, seed, split)}"]
+        argv += [
+            "--policy.rtc_config.enabled=true",
+            f"--policy.rtc_config.execution_horizon={NATIVE_REFRESH}",
+            f"--policy.rtc_config.max_guidance_weight={weight:g}",
+        ]
+    argv += [
+        "--env.type=intercept",
+        f"--env.task={cell.tier}",
+        f"--env.image_size={preset.image_size}",
+        f"--env.protocol={ENV_PROTOCOL[cell.protocol]}",
+        "--env.latency_source=declared",
+        f"--env.latency_profile={cell.latency}",
+        f"--env.call_pattern={call_pattern(cell)}",
+        f"--eval.n_episodes={episodes(preset, cell, split)}",
+        f"--eval.batch_size={preset.eval_batch}",
+        f"--seed={league_seed_base(split, seed, preset)}",
+        f"--output_dir={eval_dir(out, cell, seed, split)}",
+    ]
     if cell.protocol != "paused":
         argv.append(f"--env.held_log_path={held_log_file(out, cell, seed, split)}")
     if preset.episode_length is not None:
@@ -365,22 +515,27 @@ def tuning_file(out: Path) -> Path:
     return out / "league-tuning.json"
 
 
-def pending(preset: Preset, out: Path, split: str,
-            cells: list[LeagueCell] | None = None) -> list[tuple[LeagueCell, int]]:
+def pending(
+    preset: Preset, out: Path, split: str, cells: list[LeagueCell] | None = None
+) -> list[tuple[LeagueCell, int]]:
     from reproduction.stages import recorded_successes
 
     carried = carried_records(out, split)
-    return [(c, s) for c in (cells_of(preset, split) if cells is None else cells) for s in seeds_of(preset, c)
-            if (c.name, s) not in carried
-            and len(recorded_successes(eval_dir(out, c, s, split)) or ()) != episodes(preset, c, split)]
+    return [
+        (c, s)
+        for c in (cells_of(preset, split) if cells is None else cells)
+        for s in seeds_of(preset, c)
+        if (c.name, s) not in carried
+        and len(recorded_successes(eval_dir(out, c, s, split)) or ()) != episodes(preset, c, split)
+    ]
 
 
-# ------------------------------------------------------------------------------------------------ carried cells
+# ---------------------------------------------------------------------------------------------- carried cells
 # A run may start from a published league run (`python -m reproduction --preset league --carry-from
-# docs/results/league/results.json`): its cells are reported with the episodes, argv and held-step summaries it
-# recorded, not evaluated again; this run evaluates the cells the published one lacks (new methods, and cells
-# `retrained` for the claims that compare a new method with an old one) on models it trains from the same seeds,
-# data and code.
+# docs/results/league/results.json`): its cells are reported with the episodes, argv and held-step summaries
+# it recorded, not evaluated again; this run evaluates the cells the published one lacks (new methods, and
+# cells `retrained` for the claims that compare a new method with an old one) on models it trains from the
+# same seeds, data and code.
 
 
 def carry_file(out: Path) -> Path:
@@ -391,8 +546,10 @@ def carry(out: Path, published: Path) -> None:
     """Copy the published run's results.json into the run directory, where every stage reads it."""
     results = json.loads(published.read_text())
     if results.get("preset") != "league":
-        raise ValueError(f"--carry-from {published}: a results.json of preset 'league' is needed, this one is of "
-                         f"{results.get('preset')!r}")
+        raise ValueError(
+            f"--carry-from {published}: a results.json of preset 'league' is needed, this one is of "
+            f"{results.get('preset')!r}"
+        )
     out.mkdir(parents=True, exist_ok=True)
     carry_file(out).write_text(json.dumps(results, indent=1) + "\n")
 
@@ -406,8 +563,11 @@ def carried_records(out: Path, split: str) -> dict[tuple[str, int], dict]:
     prior = _carried_run(out)
     if prior is None:
         return {}
-    return {(cell["name"], r["seed"]): r for cell in prior["cells" if split == "test" else "validation_cells"]
-            for r in cell["seeds"]}
+    return {
+        (cell["name"], r["seed"]): r
+        for cell in prior["cells" if split == "test" else "validation_cells"]
+        for r in cell["seeds"]
+    }
 
 
 def carried_summary(out: Path, results: dict) -> dict | None:
@@ -416,21 +576,32 @@ def carried_summary(out: Path, results: dict) -> dict | None:
     prior = _carried_run(out)
     if prior is None:
         return None
-    carried = {split: sorted({name for name, _ in carried_records(out, split)})
-               for split in ("test", "validation")}
+    carried = {
+        split: sorted({name for name, _ in carried_records(out, split)}) for split in ("test", "validation")
+    }
     before = {c["name"]: c["seeds"] for c in prior["cells"]}
     again = {}
     for cell in results["cells"]:
         original = before.get(cell["name"].removesuffix("-retrained"))
         if cell.get("retrained") and cell["seeds"] and original:
-            again[cell["name"]] = {"carried": original, "retrained": cell["seeds"],
-                                   "same_episodes": [r["successes"] for r in cell["seeds"]]
-                                   == [r["successes"] for r in original]}
-    return {"commit": prior["commit"], "stage_times": prior["stage_times"], "cells": carried["test"],
-            "validation_cells": carried["validation"], "retrained": again}
+            again[cell["name"]] = {
+                "carried": original,
+                "retrained": cell["seeds"],
+                "same_episodes": [r["successes"] for r in cell["seeds"]]
+                == [r["successes"] for r in original],
+            }
+    return {
+        "commit": prior["commit"],
+        "stage_times": prior["stage_times"],
+        "cells": carried["test"],
+        "validation_cells": carried["validation"],
+        "retrained": again,
+    }
 
 
-def evaluate(preset: Preset, out: Path, device: str, split: str, cells: list[LeagueCell] | None = None) -> None:
+def evaluate(
+    preset: Preset, out: Path, device: str, split: str, cells: list[LeagueCell] | None = None
+) -> None:
     """The split's cells (or `cells`) through lerobot-eval in `eval_workers` long-lived processes
     (reproduction.eval_worker); the test split needs the tuned RTC weights."""
     from reproduction.stages import finished, run_eval_workers
@@ -438,37 +609,54 @@ def evaluate(preset: Preset, out: Path, device: str, split: str, cells: list[Lea
     rtc_weights = None
     if preset.budget_of is not None:
         if split == "test" and (checked := pending(preset, out, "validation")):
-            raise RuntimeError(f"eval: the budget check has {len(checked)} validation cell-seeds left "
-                               f"({checked[0][0].name}, seed {checked[0][1]}, ...); run the tune stage first: "
-                               "the check precedes the test episodes")
+            raise RuntimeError(
+                f"eval: the budget check has {len(checked)} validation cell-seeds left "
+                f"({checked[0][0].name}, seed {checked[0][1]}, ...); run the tune stage first: "
+                "the check precedes the test episodes"
+            )
         rtc_weights = compared_run(preset)["tuning"]["rtc_weights"]
     elif split == "test":
         if not tuning_file(out).exists():
-            raise RuntimeError(f"eval: {tuning_file(out)} is missing; run the tune stage first (validation episodes)")
+            raise RuntimeError(
+                f"eval: {tuning_file(out)} is missing; run the tune stage first (validation episodes)"
+            )
         rtc_weights = json.loads(tuning_file(out).read_text())["rtc_weights"]
     todo = pending(preset, out, split, cells)
-    missing = sorted({str(model_path(out, c.spec.recipe, s, c.checkpoint)) for c, s in todo
-                      if not (finished(preset, out, c.spec.recipe, s) if c.checkpoint == "last"
-                              else model_path(out, c.spec.recipe, s, c.checkpoint).exists())})
+    missing = sorted(
+        {
+            str(model_path(out, c.spec.recipe, s, c.checkpoint))
+            for c, s in todo
+            if not (
+                finished(preset, out, c.spec.recipe, s)
+                if c.checkpoint == "last"
+                else model_path(out, c.spec.recipe, s, c.checkpoint).exists()
+            )
+        }
+    )
     if missing:
         raise RuntimeError(f"eval: models not trained yet: {missing}; run the train stage first")
     if todo:
-        queues = [todo[w::preset.eval_workers] for w in range(min(preset.eval_workers, len(todo)))]
-        run_eval_workers([[eval_argv(preset, out, c, s, device, split, rtc_weights) for c, s in q] for q in queues],
-                         out / "logs", f"league_{split}_todo")
+        queues = [todo[w :: preset.eval_workers] for w in range(min(preset.eval_workers, len(todo)))]
+        run_eval_workers(
+            [[eval_argv(preset, out, c, s, device, split, rtc_weights) for c, s in q] for q in queues],
+            out / "logs",
+            f"league_{split}_todo",
+        )
 
 
 def tune(preset: Preset, out: Path, device: str) -> None:
-    """Validation episodes: the budget check's cells and RTC's guidance weights; writes the weight with the higher
-    validation success (mean over training seeds; ties: 1, the exact prefix) for each RTC method."""
+    """Validation episodes: the budget check's cells and RTC's guidance weights; writes the weight with the
+    higher validation success (mean over training seeds; ties: 1, the exact prefix) for each RTC method."""
     evaluate(preset, out, device, "validation")
     if preset.budget_of is not None:
         return
     results = collect_cells(preset, out, "validation")
     weights = {}
     for method in ("rtc", "tidal_rtc"):
-        means = {w: _mean(results[LeagueCell(method, "hard", "async", delay=CLAIM_DELAY, rtc_weight=w).name])
-                 for w in RTC_WEIGHTS}
+        means = {
+            w: _mean(results[LeagueCell(method, "hard", "async", delay=CLAIM_DELAY, rtc_weight=w).name])
+            for w in RTC_WEIGHTS
+        }
         weights[method] = max(RTC_WEIGHTS, key=lambda w: (means[w], -w))
     tuning_file(out).write_text(json.dumps({"rtc_weights": weights}, indent=1) + "\n")
 
@@ -484,39 +672,54 @@ def seed_record(preset: Preset, out: Path, cell: LeagueCell, seed: int, split: s
     successes = recorded_successes(directory)
     if successes is None:
         return None
-    record = {"seed": seed, "episode_seeds": episode_seeds(league_seed_base(split, seed, preset), len(successes)),
-              "successes": successes, "argv": json.loads((directory / "argv.json").read_text())}
+    record = {
+        "seed": seed,
+        "episode_seeds": episode_seeds(league_seed_base(split, seed, preset), len(successes)),
+        "successes": successes,
+        "argv": json.loads((directory / "argv.json").read_text()),
+    }
     log = held_log_file(out, cell, seed, split)
     if log.exists():
-        record["held"] = held_summary([json.loads(line) for line in log.read_text().splitlines()], record["argv"])
+        record["held"] = held_summary(
+            [json.loads(line) for line in log.read_text().splitlines()], record["argv"]
+        )
     return record
 
 
 def held_summary(episodes: list[dict], argv: list[str]) -> dict:
-    """The env's held-step log of one seed's episodes, checked against the latency the cell declared: per episode
-    its seed, end and calls, and whether every call held (sync) or was delayed (async) the steps its kind declares
-    (a sync episode's last call may hold less: the episode ended during it)."""
+    """The env's held-step log of one seed's episodes, checked against the latency the cell declared: per
+    episode its seed, end and calls, and whether every call held (sync) or was delayed (async) the steps its
+    kind declares (a sync episode's last call may hold less: the episode ended during it)."""
     from chunk_timing import CallPattern, LatencyProfile
 
     from reproduction.eval_worker import flag
 
-    declared = CallPattern.parse(flag(argv, "env.call_pattern")).held(LatencyProfile.parse(flag(argv, "env.latency_profile")))
+    declared = CallPattern.parse(flag(argv, "env.call_pattern")).held(
+        LatencyProfile.parse(flag(argv, "env.latency_profile"))
+    )
     exact = flag(argv, "env.protocol") == "async_delay"
 
     def matches(held: list[int]) -> bool:
         expected = [declared.kind(i) for i in range(len(held))]
         return held == expected if exact else held[:-1] == expected[:-1] and held[-1] <= expected[-1]
 
-    return {"episodes": [{"seed": e["seed"], "end": e["end"], "calls": len(e["held"])} for e in episodes],
-            "as_declared": all(matches(e["held"]) for e in episodes)}
+    return {
+        "episodes": [{"seed": e["seed"], "end": e["end"], "calls": len(e["held"])} for e in episodes],
+        "as_declared": all(matches(e["held"]) for e in episodes),
+    }
 
 
 def collect_cells(preset: Preset, out: Path, split: str) -> dict[str, list[dict]]:
     """Each cell's seed records: this run's, else the carried run's (`carry`)."""
     carried = carried_records(out, split)
-    return {c.name: [r for s in seeds_of(preset, c)
-                     if (r := seed_record(preset, out, c, s, split) or carried.get((c.name, s))) is not None]
-            for c in cells_of(preset, split)}
+    return {
+        c.name: [
+            r
+            for s in seeds_of(preset, c)
+            if (r := seed_record(preset, out, c, s, split) or carried.get((c.name, s))) is not None
+        ]
+        for c in cells_of(preset, split)
+    }
 
 
 def _mean(cell: list[dict]) -> float | None:
@@ -531,40 +734,55 @@ def collect_results(preset_name: str, preset: Preset, out: Path, device: str) ->
     if preset.budget_of is not None:
         return collect_plateau(preset_name, preset, out, device)
     tuning = json.loads(tuning_file(out).read_text()) if tuning_file(out).exists() else None
-    results = report.relative_to_run({
-        **_run_record(preset_name, preset, out, device),
-        "delays": list(DELAYS), "delay_profiles": {d: delay_profile(d) for d in DELAYS},
-        "tuning": tuning,
-        **_training_record(preset, out, device),
-        "claims": claim_records(CLAIMS),
-        "validation_cells": run_cells(preset, out, "validation"),
-        "cells": run_cells(preset, out, "test"),
-    }, out)
+    results = report.relative_to_run(
+        {
+            **_run_record(preset_name, preset, out, device),
+            "delays": list(DELAYS),
+            "delay_profiles": {d: delay_profile(d) for d in DELAYS},
+            "tuning": tuning,
+            **_training_record(preset, out, device),
+            "claims": claim_records(CLAIMS),
+            "validation_cells": run_cells(preset, out, "validation"),
+            "cells": run_cells(preset, out, "test"),
+        },
+        out,
+    )
     results["carried"] = carried_summary(out, results)
     return results
 
 
 def claim_records(claims) -> list[dict]:
     """Claims as results.json records them (cells by name)."""
-    return [{"text": c.text, "a": c.a.name, "b": c.b.name, "kind": c.kind, "threshold": c.threshold} for c in claims]
+    return [
+        {"text": c.text, "a": c.a.name, "b": c.b.name, "kind": c.kind, "threshold": c.threshold}
+        for c in claims
+    ]
 
 
 def run_cells(preset: Preset, out: Path, split: str) -> list[dict]:
     found = collect_cells(preset, out, split)
-    return [{**asdict(c), "name": c.name, "row": c.spec.row, "seeds": found[c.name]} for c in cells_of(preset, split)]
+    return [
+        {**asdict(c), "name": c.name, "row": c.spec.row, "seeds": found[c.name]}
+        for c in cells_of(preset, split)
+    ]
 
 
 def _run_record(preset_name: str, preset: Preset, out: Path, device: str) -> dict:
     from reproduction import report
 
     times = out / "stage_times.json"
-    return {"preset": preset_name, "preset_config": asdict(preset), "commit": report.commit(),
-            "machine": report.machine(device), "stage_times": json.loads(times.read_text()) if times.exists() else []}
+    return {
+        "preset": preset_name,
+        "preset_config": asdict(preset),
+        "commit": report.commit(),
+        "machine": report.machine(device),
+        "stage_times": json.loads(times.read_text()) if times.exists() else [],
+    }
 
 
 def _training_record(preset: Preset, out: Path, device: str) -> dict:
-    """Each model's lerobot-train argv as the train stage launched it (or as the carried run recorded it; "rebuilt"
-    marks a model trained before the stage recorded its argv) and its last logged loss."""
+    """Each model's lerobot-train argv as the train stage launched it (or as the carried run recorded it;
+    "rebuilt" marks a model trained before the stage recorded its argv) and its last logged loss."""
     from reproduction import report
     from reproduction.stages import train_argv, train_jobs
 
@@ -572,15 +790,20 @@ def _training_record(preset: Preset, out: Path, device: str) -> dict:
 
     def launched(recipe: str, seed: int):
         key = f"{recipe}-seed{seed}"
-        return (_launched_argv(out, recipe, seed) or prior.get("train_argv", {}).get(key)
-                or {"rebuilt": train_argv(preset, out, recipe, seed, device)})
+        return (
+            _launched_argv(out, recipe, seed)
+            or prior.get("train_argv", {}).get(key)
+            or {"rebuilt": train_argv(preset, out, recipe, seed, device)}
+        )
 
     def loss(recipe: str, seed: int):
         key = f"{recipe}-seed{seed}"
         return report._last_loss(out / "logs" / f"train_{key}.log") or prior.get("train_loss", {}).get(key)
 
-    return {"train_argv": {f"{r}-seed{s}": launched(r, s) for r, s in train_jobs(preset)},
-            "train_loss": {f"{r}-seed{s}": loss(r, s) for r, s in train_jobs(preset)}}
+    return {
+        "train_argv": {f"{r}-seed{s}": launched(r, s) for r, s in train_jobs(preset)},
+        "train_loss": {f"{r}-seed{s}": loss(r, s) for r, s in train_jobs(preset)},
+    }
 
 
 def _launched_argv(out: Path, recipe: str, seed: int) -> list[str] | None:
@@ -625,13 +848,27 @@ def claim_verdicts(results: dict, split: str = "test") -> list[dict]:
     """Each of `results`' claims read off its cells of `split` (a plateau check's: validation)."""
     from reproduction import stats
 
-    cells = {c["name"]: c["seeds"] or None for c in results["cells" if split == "test" else "validation_cells"]}
+    cells = {
+        c["name"]: c["seeds"] or None for c in results["cells" if split == "test" else "validation_cells"]
+    }
     rows = []
     for claim in results["claims"]:
-        v = stats.verdict(claim["kind"], cells.get(claim["a"]), cells.get(claim["b"]), claim["threshold"],
-                          min_seeds=MIN_CLAIM_SEEDS, interval="t")
-        rows.append({**claim, **{k: value for k, value in v.items() if k not in ("a", "b")},
-                     "rate_a": v["a"], "rate_b": v["b"]})
+        v = stats.verdict(
+            claim["kind"],
+            cells.get(claim["a"]),
+            cells.get(claim["b"]),
+            claim["threshold"],
+            min_seeds=MIN_CLAIM_SEEDS,
+            interval="t",
+        )
+        rows.append(
+            {
+                **claim,
+                **{k: value for k, value in v.items() if k not in ("a", "b")},
+                "rate_a": v["a"],
+                "rate_b": v["b"],
+            }
+        )
     return rows
 
 
@@ -659,77 +896,136 @@ def render_league(results: dict, dest: Path) -> None:
     """tables.md and success_vs_delay.png from results.json alone."""
     cells = {c["name"]: c for c in results["cells"]}
     preset = results["preset_config"]
-    lines = [f"# The latency league ({results['preset']})", "",
-             f"Commit {results['commit']}; {results['machine']['cpu']}, {results['machine']['cores']} cores; "
-             f"LeRobot {results['machine']['lerobot']}, torch {results['machine']['torch']}, "
-             f"MuJoCo {results['machine']['mujoco']}. Training seeds {list(preset['seeds'])}; "
-             f"{preset['steps']} updates of 32 (window, stage) samples per model. A cell reads "
-             "`mean [95 % t interval over training seeds] (seeds × episodes per seed)`.", "",
-             "## Claims (fixed before the test episodes ran)", "",
-             "| claim | a | b | a − b [t interval] | verdict |", "|---|---|---|---|---|"]
+    lines = [
+        f"# The latency league ({results['preset']})",
+        "",
+        f"Commit {results['commit']}; {results['machine']['cpu']}, {results['machine']['cores']} cores; "
+        f"LeRobot {results['machine']['lerobot']}, torch {results['machine']['torch']}, "
+        f"MuJoCo {results['machine']['mujoco']}. Training seeds {list(preset['seeds'])}; "
+        f"{preset['steps']} updates of 32 (window, stage) samples per model. A cell reads "
+        "`mean [95 % t interval over training seeds] (seeds × episodes per seed)`.",
+        "",
+        "## Claims (fixed before the test episodes ran)",
+        "",
+        "| claim | a | b | a − b [t interval] | verdict |",
+        "|---|---|---|---|---|",
+    ]
     for row in claim_verdicts(results):
-        lines.append(f"| {row['text']} | {_fmt_rate(cells[row['a']]['seeds'])} | {_fmt_rate(cells[row['b']]['seeds'])} "
-                     f"| {_fmt_difference(row.get('difference'))} | **{row['verdict']}** |")
-    lines += ["", "## Budget check (validation episodes, hard)", "",
-              "Each recipe's model after half of its updates (the middle of its learning-rate schedule, not a model "
-              "trained for half the budget) and after all of them.", "",
-              f"| method | {preset['save_freq']} updates | {preset['steps']} updates | "
-              f"{preset['steps']} − {preset['save_freq']} |",
-              "|---|---|---|---|"]
+        lines.append(
+            f"| {row['text']} | {_fmt_rate(cells[row['a']]['seeds'])} | "
+            f"{_fmt_rate(cells[row['b']]['seeds'])} "
+            f"| {_fmt_difference(row.get('difference'))} | **{row['verdict']}** |"
+        )
+    lines += [
+        "",
+        "## Budget check (validation episodes, hard)",
+        "",
+        "Each recipe's model after half of its updates (the middle of its learning-rate schedule, not a "
+        "model "
+        "trained for half the budget) and after all of them.",
+        "",
+        f"| method | {preset['save_freq']} updates | {preset['steps']} updates | "
+        f"{preset['steps']} − {preset['save_freq']} |",
+        "|---|---|---|---|",
+    ]
     lines += [f"| {' | '.join(row)} |" for row in budget_rows(results)]
     if results.get("tuning"):
         weights = ", ".join(f"{METHODS[m].row}: {w:g}" for m, w in results["tuning"]["rtc_weights"].items())
         val = {c["name"]: c["seeds"] for c in results["validation_cells"]}
-        lines += ["", "## RTC's guidance weight (validation episodes, hard, async d=4)", "",
-                  "| method | " + " | ".join(f"max_guidance_weight {w:g}" for w in RTC_WEIGHTS) + " |",
-                  "|---|" + "---|" * len(RTC_WEIGHTS)]
+        lines += [
+            "",
+            "## RTC's guidance weight (validation episodes, hard, async d=4)",
+            "",
+            "| method | " + " | ".join(f"max_guidance_weight {w:g}" for w in RTC_WEIGHTS) + " |",
+            "|---|" + "---|" * len(RTC_WEIGHTS),
+        ]
         for method in ("rtc", "tidal_rtc"):
-            lines.append(f"| {METHODS[method].row} | " + " | ".join(
-                _fmt_rate(val[LeagueCell(method, 'hard', 'async', delay=CLAIM_DELAY, rtc_weight=w).name])
-                for w in RTC_WEIGHTS) + " |")
+            lines.append(
+                f"| {METHODS[method].row} | "
+                + " | ".join(
+                    _fmt_rate(val[LeagueCell(method, "hard", "async", delay=CLAIM_DELAY, rtc_weight=w).name])
+                    for w in RTC_WEIGHTS
+                )
+                + " |"
+            )
         lines += ["", f"Used on the test episodes: {weights}."]
     for tier in TIERS:
-        lines += ["", f"## Paused and sync latency, {tier}", "",
-                  "| method | paused | sync orin | sync heavy |", "|---|---|---|---|"]
+        lines += [
+            "",
+            f"## Paused and sync latency, {tier}",
+            "",
+            "| method | paused | sync orin | sync heavy |",
+            "|---|---|---|---|",
+        ]
         for name, method in METHODS.items():
             if tier not in method.tiers or not ({"paused", "sync"} & set(method.protocols)):
                 continue
             row = [cells.get(LeagueCell(name, tier, "paused").name)]
             row += [cells.get(LeagueCell(name, tier, "sync", p).name) for p in SYNC_PROFILES]
-            lines.append(f"| {method.row} | " + " | ".join(_fmt_rate(c["seeds"] if c else None) for c in row) + " |")
+            lines.append(
+                f"| {method.row} | " + " | ".join(_fmt_rate(c["seeds"] if c else None) for c in row) + " |"
+            )
     lines += ["", "## Async delay (success against delay d, control steps of a backbone call)", ""]
     for tier in TIERS:
-        delays = [d for d in DELAYS if any(cells.get(LeagueCell(m, tier, "async", delay=d).name) for m in METHODS)]
-        lines += [f"{tier}:", "", "| method | " + " | ".join(f"d={d}" for d in delays) + " |",
-                  "|---|" + "---|" * len(delays)]
+        delays = [
+            d for d in DELAYS if any(cells.get(LeagueCell(m, tier, "async", delay=d).name) for m in METHODS)
+        ]
+        lines += [
+            f"{tier}:",
+            "",
+            "| method | " + " | ".join(f"d={d}" for d in delays) + " |",
+            "|---|" + "---|" * len(delays),
+        ]
         for name, method in METHODS.items():
             if "async" in method.protocols and tier in method.tiers:
-                lines.append(f"| {method.row} | " + " | ".join(
-                    _fmt_rate((cells.get(LeagueCell(name, tier, "async", delay=d).name) or {}).get("seeds"))
-                    for d in delays) + " |")
+                lines.append(
+                    f"| {method.row} | "
+                    + " | ".join(
+                        _fmt_rate(
+                            (cells.get(LeagueCell(name, tier, "async", delay=d).name) or {}).get("seeds")
+                        )
+                        for d in delays
+                    )
+                    + " |"
+                )
         lines.append("")
     if results.get("stage_times"):
         lines += [*_stage_time_lines(results["stage_times"]), ""]
     carried = results.get("carried")
     if carried:
         minutes = sum(t["seconds"] for t in carried["stage_times"]) / 60
-        lines += ["## Carried from an earlier run", "",
-                  f"{len(carried['cells'])} test and {len(carried['validation_cells'])} validation cells are those of "
-                  f"the run at {carried['commit'][:7]} ({minutes:.1f} min), as it recorded them. This run trained the "
-                  "new methods' models and retrained those it evaluates again from the same seeds, data and code; "
-                  "the claims on the new methods read the retrained models' cells.", ""]
+        lines += [
+            "## Carried from an earlier run",
+            "",
+            f"{len(carried['cells'])} test and {len(carried['validation_cells'])} validation cells are those "
+            "of "
+            f"the run at {carried['commit'][:7]} ({minutes:.1f} min), as it recorded them. This run trained "
+            "the "
+            "new methods' models and retrained those it evaluates again from the same seeds, data and code; "
+            "the claims on the new methods read the retrained models' cells.",
+            "",
+        ]
         if carried["retrained"]:
-            lines += ["| cell | carried run's models | retrained models | every seed's episodes alike |",
-                      "|---|---|---|---|"]
-            lines += [f"| {name.removesuffix('-retrained')} | {_fmt_rate(c['carried'])} | {_fmt_rate(c['retrained'])} "
-                      f"| {'yes' if c['same_episodes'] else 'no'} |" for name, c in carried["retrained"].items()]
+            lines += [
+                "| cell | carried run's models | retrained models | every seed's episodes alike |",
+                "|---|---|---|---|",
+            ]
+            lines += [
+                f"| {name.removesuffix('-retrained')} | {_fmt_rate(c['carried'])} | "
+                f"{_fmt_rate(c['retrained'])} "
+                f"| {'yes' if c['same_episodes'] else 'no'} |"
+                for name, c in carried["retrained"].items()
+            ]
             lines.append("")
     lines += ["![success against delay](success_vs_delay.png)", ""]
     (dest / "tables.md").write_text("\n".join(lines))
     _plot(cells, dest / "success_vs_delay.png")
 
 
-UNPLOTTED = ("tidal_privileged", "ttrtc_no_prefix")  # the upper bound (one seed) and a control: in the tables only
+UNPLOTTED = (
+    "tidal_privileged",
+    "ttrtc_no_prefix",
+)  # the upper bound (one seed) and a control: in the tables only
 
 
 def _plot(cells: dict, target: Path) -> None:
@@ -745,8 +1041,11 @@ def _plot(cells: dict, target: Path) -> None:
     plotted = [n for n, m in METHODS.items() if "async" in m.protocols and n not in UNPLOTTED]
     for i, name in enumerate(plotted):
         method = METHODS[name]
-        points = [(d, stats.t_rate(c["seeds"])) for d in DELAYS
-                  if (c := cells.get(LeagueCell(name, "hard", "async", delay=d).name)) and c["seeds"]]
+        points = [
+            (d, stats.t_rate(c["seeds"]))
+            for d in DELAYS
+            if (c := cells.get(LeagueCell(name, "hard", "async", delay=d).name)) and c["seeds"]
+        ]
         if not points:
             continue
         xs = [d + 0.12 * (i - (len(plotted) - 1) / 2) for d, _ in points]  # side by side at each delay
@@ -767,29 +1066,34 @@ def _plot(cells: dict, target: Path) -> None:
     plt.close(fig)
 
 
-# ------------------------------------------------------------------------------------------------ plateau check
-# A preset with `budget_of` (league_plateau) repeats the league's budget check at more updates: its models, trained on
-# the league's data, φ_motion and seeds, run the budget cells after half and all of their updates, and the report sets
-# them beside the published league run's own (the same validation episodes, so each training seed pairs episode by
-# episode). A method's recipe is at its plateau at the league's budget when the t interval of (its success at all of
-# the longer budget − at the league's) lies within ±PLATEAU_MARGIN; it is not when the interval excludes 0.
+# ---------------------------------------------------------------------------------------------- plateau check
+# A preset with `budget_of` (league_plateau) repeats the league's budget check at more updates: its models,
+# trained on the league's data, φ_motion and seeds, run the budget cells after half and all of their updates,
+# and the report sets them beside the published league run's own (the same validation episodes, so each
+# training seed pairs episode by episode). A method's recipe is at its plateau at the league's budget when the
+# t interval of (its success at all of the longer budget − at the league's) lies within ±PLATEAU_MARGIN; it is
+# not when the interval excludes 0.
 #
-# Beside it, the league's claims that set one recipe's model against another's (`budget_claims`) are read again with
-# both recipes at the longer budget, on validation episodes (the league's claim episode count a seed, RTC at the
-# league's tuned guidance weight): a claim whose verdict stands when both recipes get twice the updates is not one the
-# budget decides. Each verdict is read as the league reads its own (MIN_CLAIM_SEEDS, a t interval).
+# Beside it, the league's claims that set one recipe's model against another's (`budget_claims`) are read
+# again with both recipes at the longer budget, on validation episodes (the league's claim episode count a
+# seed, RTC at the league's tuned guidance weight): a claim whose verdict stands when both recipes get twice
+# the updates is not one the budget decides. Each verdict is read as the league reads its own
+# (MIN_CLAIM_SEEDS, a t interval).
 PLATEAU_MARGIN = 0.1  # fixed before the plateau check's episodes ran
 PLATEAU_MIN_SEEDS = 3  # a t interval's coverage holds at any seed count; with 3 it is wide (t = 4.3)
 
 
 def budget_claims(preset: Preset) -> list[Claim]:
     """A plateau check's claims: the league's claims whose two sides are models of two recipes `preset` trains
-    (none for a preset that repeats no budget check), on its own models (no cell `retrained`: every model of the
-    check is trained in it)."""
+    (none for a preset that repeats no budget check), on its own models (no cell `retrained`: every model of
+    the check is trained in it)."""
     if preset.budget_of is None:
         return []
-    return [replace(c, a=replace(c.a, retrained=False), b=replace(c.b, retrained=False)) for c in CLAIMS
-            if c.a.spec.recipe != c.b.spec.recipe and {c.a.spec.recipe, c.b.spec.recipe} <= set(preset.recipes)]
+    return [
+        replace(c, a=replace(c.a, retrained=False), b=replace(c.b, retrained=False))
+        for c in CLAIMS
+        if c.a.spec.recipe != c.b.spec.recipe and {c.a.spec.recipe, c.b.spec.recipe} <= set(preset.recipes)
+    ]
 
 
 def budget_claim_cells(preset: Preset) -> list[LeagueCell]:
@@ -798,13 +1102,23 @@ def budget_claim_cells(preset: Preset) -> list[LeagueCell]:
 
 
 def _on_episodes_of(cell: list[dict] | None, like: list[dict] | None) -> list[dict] | None:
-    """`cell`'s records of the training seeds `like` has, each on the episodes `like`'s record of that seed ran (the
-    longer budget runs a claim's cells on more episodes than the league's budget cells, the league's first)."""
+    """`cell`'s records of the training seeds `like` has, each on the episodes `like`'s record of that seed
+    ran (the longer budget runs a claim's cells on more episodes than the league's budget cells, the league's
+    first)."""
     if cell is None or like is None:
         return cell
     ran = {r["seed"]: set(r["episode_seeds"]) for r in like}
-    return [{**r, **{key: [v for e, v in zip(r["episode_seeds"], r[key]) if e in ran[r["seed"]]]
-                     for key in ("episode_seeds", "successes")}} for r in cell if r["seed"] in ran]
+    return [
+        {
+            **r,
+            **{
+                key: [v for e, v in zip(r["episode_seeds"], r[key]) if e in ran[r["seed"]]]
+                for key in ("episode_seeds", "successes")
+            },
+        }
+        for r in cell
+        if r["seed"] in ran
+    ]
 
 
 def published_results(preset_name: str) -> str:
@@ -821,21 +1135,37 @@ def collect_plateau(preset_name: str, preset: Preset, out: Path, device: str) ->
     from reproduction import report
 
     base = compared_run(preset)
-    names = {budget_cell(m, c).name for m in BUDGET_METHODS
-             for c in (half_budget(PRESETS[preset.budget_of].save_freq), "last")}
+    names = {
+        budget_cell(m, c).name
+        for m in BUDGET_METHODS
+        for c in (half_budget(PRESETS[preset.budget_of].save_freq), "last")
+    }
     claims = claim_records(budget_claims(preset))
     texts = {c["text"] for c in claims}
-    return report.relative_to_run({
-        **_run_record(preset_name, preset, out, device), **_training_record(preset, out, device),
-        "margin": PLATEAU_MARGIN, "claims": claims, "rtc_weights": base["tuning"]["rtc_weights"],
-        "validation_cells": run_cells(preset, out, "validation"), "cells": run_cells(preset, out, "test"),
-        "compared_with": {"results": published_results(preset.budget_of),
-                          "commit": base["commit"], "preset_config": base["preset_config"],
-                          "train_loss": base["train_loss"],
-                          "validation_cells": [c for c in base["validation_cells"] if c["name"] in names],
-                          "claims": [{k: row[k] for k in ("text", "verdict", "difference", "rate_a", "rate_b")}
-                                     for row in claim_verdicts(base) if row["text"] in texts]},
-    }, out)
+    return report.relative_to_run(
+        {
+            **_run_record(preset_name, preset, out, device),
+            **_training_record(preset, out, device),
+            "margin": PLATEAU_MARGIN,
+            "claims": claims,
+            "rtc_weights": base["tuning"]["rtc_weights"],
+            "validation_cells": run_cells(preset, out, "validation"),
+            "cells": run_cells(preset, out, "test"),
+            "compared_with": {
+                "results": published_results(preset.budget_of),
+                "commit": base["commit"],
+                "preset_config": base["preset_config"],
+                "train_loss": base["train_loss"],
+                "validation_cells": [c for c in base["validation_cells"] if c["name"] in names],
+                "claims": [
+                    {k: row[k] for k in ("text", "verdict", "difference", "rate_a", "rate_b")}
+                    for row in claim_verdicts(base)
+                    if row["text"] in texts
+                ],
+            },
+        },
+        out,
+    )
 
 
 def plateau_rows(results: dict) -> list[dict]:
@@ -846,7 +1176,9 @@ def plateau_rows(results: dict) -> list[dict]:
     ours = {c["name"]: c["seeds"] for c in results["validation_cells"]}
     base = results["compared_with"]
     theirs = {c["name"]: c["seeds"] for c in base["validation_cells"]}
-    half, base_half = (half_budget(config["save_freq"]) for config in (results["preset_config"], base["preset_config"]))
+    half, base_half = (
+        half_budget(config["save_freq"]) for config in (results["preset_config"], base["preset_config"])
+    )
     rows = []
     for method in BUDGET_METHODS:
         name = budget_cell(method).name
@@ -854,13 +1186,28 @@ def plateau_rows(results: dict) -> list[dict]:
             continue
         longer, league_full = ours[name] or None, theirs.get(name) or None
         longer = _on_episodes_of(longer, league_full)
-        v = stats.verdict("within", longer, _on_episodes_of(league_full, longer), results["margin"],
-                          min_seeds=PLATEAU_MIN_SEEDS, min_episodes=PLATEAU_MIN_SEEDS * TUNING_EPISODES, interval="t")
-        rows.append({"method": method, "league_half": theirs.get(budget_cell(method, base_half).name),
-                     "league": league_full, "half": ours[budget_cell(method, half).name], "all": longer,
-                     "difference": v["difference"], "verdict": v["verdict"],
-                     "excludes_zero": bool(v["difference"]) and not (v["difference"]["ci95"][0] <= 0
-                                                                    <= v["difference"]["ci95"][1])})
+        v = stats.verdict(
+            "within",
+            longer,
+            _on_episodes_of(league_full, longer),
+            results["margin"],
+            min_seeds=PLATEAU_MIN_SEEDS,
+            min_episodes=PLATEAU_MIN_SEEDS * TUNING_EPISODES,
+            interval="t",
+        )
+        rows.append(
+            {
+                "method": method,
+                "league_half": theirs.get(budget_cell(method, base_half).name),
+                "league": league_full,
+                "half": ours[budget_cell(method, half).name],
+                "all": longer,
+                "difference": v["difference"],
+                "verdict": v["verdict"],
+                "excludes_zero": bool(v["difference"])
+                and not (v["difference"]["ci95"][0] <= 0 <= v["difference"]["ci95"][1]),
+            }
+        )
     return rows
 
 
@@ -868,42 +1215,64 @@ def render_plateau(results: dict, dest: Path) -> None:
     """tables.md of a plateau check from its results.json alone."""
     preset, base = results["preset_config"], results["compared_with"]
     steps, half, base_steps = preset["steps"], preset["save_freq"], base["preset_config"]["steps"]
-    lines = [f"# The league's budget check at {steps} updates ({results['preset']})", "",
-             f"Commit {results['commit']}; {results['machine']['cpu']}, {results['machine']['cores']} cores; "
-             f"LeRobot {results['machine']['lerobot']}, torch {results['machine']['torch']}. Training seeds "
-             f"{list(preset['seeds'])}, {steps} updates of 32 (window, stage) samples per model, its model after "
-             f"{half} kept; beside the league's models of {base_steps} updates ({base['results']}, commit "
-             f"{base['commit'][:7]}). Validation episodes (hard), the same in every column; the difference pairs "
-             "them over the training seeds both budgets trained. A cell reads "
-             "`mean [95 % t interval over training seeds] (seeds × episodes per seed)`.", "",
-             f"| method | league, {base['preset_config']['save_freq']} of {base_steps} | league, {base_steps} | "
-             f"{half} of {steps} | {steps} | {steps} − league's {base_steps} [t interval] | "
-             f"within ±{results['margin']:g} (at the plateau) |", "|---|---|---|---|---|---|---|"]
+    lines = [
+        f"# The league's budget check at {steps} updates ({results['preset']})",
+        "",
+        f"Commit {results['commit']}; {results['machine']['cpu']}, {results['machine']['cores']} cores; "
+        f"LeRobot {results['machine']['lerobot']}, torch {results['machine']['torch']}. Training seeds "
+        f"{list(preset['seeds'])}, {steps} updates of 32 (window, stage) samples per model, its model after "
+        f"{half} kept; beside the league's models of {base_steps} updates ({base['results']}, commit "
+        f"{base['commit'][:7]}). Validation episodes (hard), the same in every column; the difference pairs "
+        "them over the training seeds both budgets trained. A cell reads "
+        "`mean [95 % t interval over training seeds] (seeds × episodes per seed)`.",
+        "",
+        f"| method | league, {base['preset_config']['save_freq']} of {base_steps} | league, {base_steps} | "
+        f"{half} of {steps} | {steps} | {steps} − league's {base_steps} [t interval] | "
+        f"within ±{results['margin']:g} (at the plateau) |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for row in plateau_rows(results):
-        lines.append(f"| {budget_label(row['method'])} | {_fmt_rate(row['league_half'])} | {_fmt_rate(row['league'])} "
-                     f"| {_fmt_rate(row['half'])} | {_fmt_rate(row['all'])} | {_fmt_difference(row['difference'])} "
-                     f"| **{row['verdict']}**{'; the longer budget differs' if row['excludes_zero'] else ''} |")
+        lines.append(
+            f"| {budget_label(row['method'])} | {_fmt_rate(row['league_half'])} | {_fmt_rate(row['league'])} "
+            f"| {_fmt_rate(row['half'])} | {_fmt_rate(row['all'])} | {_fmt_difference(row['difference'])} "
+            f"| **{row['verdict']}**{'; the longer budget differs' if row['excludes_zero'] else ''} |"
+        )
     if results.get("claims"):
         theirs = {c["text"]: c for c in base["claims"]}
         tested = {c["name"]: c["seeds"] for c in results["cells"]}
         validated = {row["text"]: row for row in claim_verdicts(results, "validation")}
-        lines += ["", f"## The league's claims across recipes, both at {steps} updates", "",
-                  f"The league's claims whose two sides are models of two recipes this check trains, read again with "
-                  f"both recipes at {steps} updates (RTC at the league's guidance weight), as the league reads its "
-                  f"claims: on this check's test episodes (seeds from {PLATEAU_TEST_BASE:,}, run after every "
-                  f"validation cell above) and on validation episodes; beside, the league's own reading at "
-                  f"{base_steps} updates on its test episodes.", "",
-                  f"| claim | a, {steps} (test) | b, {steps} (test) | a − b [t interval] (test) | verdict at {steps} "
-                  f"(test) | at {steps} (validation) | league at {base_steps} (test) |", "|---|---|---|---|---|---|---|"]
+        lines += [
+            "",
+            f"## The league's claims across recipes, both at {steps} updates",
+            "",
+            "The league's claims whose two sides are models of two recipes this check trains, read again "
+            "with "
+            f"both recipes at {steps} updates (RTC at the league's guidance weight), as the league reads its "
+            f"claims: on this check's test episodes (seeds from {PLATEAU_TEST_BASE:,}, run after every "
+            f"validation cell above) and on validation episodes; beside, the league's own reading at "
+            f"{base_steps} updates on its test episodes.",
+            "",
+            f"| claim | a, {steps} (test) | b, {steps} (test) | a − b [t interval] (test) | verdict at "
+            f"{steps} "
+            f"(test) | at {steps} (validation) | league at {base_steps} (test) |",
+            "|---|---|---|---|---|---|---|",
+        ]
         for row in claim_verdicts(results):
             league_row, val = theirs[row["text"]], validated[row["text"]]
-            lines.append(f"| {row['text']} | {_fmt_rate(tested.get(row['a']))} | {_fmt_rate(tested.get(row['b']))} "
-                         f"| {_fmt_difference(row.get('difference'))} | **{row['verdict']}** "
-                         f"| {_fmt_difference(val.get('difference'))}, {val['verdict']} "
-                         f"| {_fmt_difference(league_row['difference'])}, {league_row['verdict']} |")
+            lines.append(
+                f"| {row['text']} | {_fmt_rate(tested.get(row['a']))} | {_fmt_rate(tested.get(row['b']))} "
+                f"| {_fmt_difference(row.get('difference'))} | **{row['verdict']}** "
+                f"| {_fmt_difference(val.get('difference'))}, {val['verdict']} "
+                f"| {_fmt_difference(league_row['difference'])}, {league_row['verdict']} |"
+            )
     losses = [(key, base["train_loss"].get(key), loss) for key, loss in results["train_loss"].items()]
-    lines += ["", "## Last logged training loss", "", f"| model | {base_steps} updates | {steps} updates |",
-              "|---|---|---|"]
+    lines += [
+        "",
+        "## Last logged training loss",
+        "",
+        f"| model | {base_steps} updates | {steps} updates |",
+        "|---|---|---|",
+    ]
     lines += [f"| {key} | {_fmt_loss(a)} | {_fmt_loss(b)} |" for key, a, b in losses]
     if results.get("stage_times"):
         lines += ["", *_stage_time_lines(results["stage_times"])]
@@ -911,10 +1280,16 @@ def render_plateau(results: dict, dest: Path) -> None:
 
 
 def _stage_time_lines(times: list[dict]) -> list[str]:
-    return ["## Wall time by stage", "", "| stage | minutes |", "|---|---|",
-            *(f"| {t['stage']} | {t['seconds'] / 60:.1f} |" for t in times),
-            f"| total | {sum(t['seconds'] for t in times) / 60:.1f} |", "",
-            f"Sum of {len(times)} stage runs (a resumed stage skips what exists)."]
+    return [
+        "## Wall time by stage",
+        "",
+        "| stage | minutes |",
+        "|---|---|",
+        *(f"| {t['stage']} | {t['seconds'] / 60:.1f} |" for t in times),
+        f"| total | {sum(t['seconds'] for t in times) / 60:.1f} |",
+        "",
+        f"Sum of {len(times)} stage runs (a resumed stage skips what exists).",
+    ]
 
 
 def _fmt_loss(loss: float | None) -> str:

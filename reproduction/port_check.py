@@ -1,22 +1,23 @@
-"""The same recipe on two checkouts of this project (e.g. the last commit on LeRobot 0.6.1 and main on 0.7.1), each
-in its own venv: does a LeRobot port change what a recipe learns or how it is evaluated?
+"""The same recipe on two checkouts of this project (e.g. the last commit on LeRobot 0.6.1 and main on 0.7.1),
+each in its own venv: does a LeRobot port change what a recipe learns or how it is evaluated?
 
-For each training seed, both checkouts collect a recipe's data, train it and evaluate TIDAL paused and non-paused
-on the same episodes. Two recipes (`--recipe`): the demo's (privileged cue, `easy`, 1,500 updates) and the
-learned-cue one (`hard`, φ_motion's decoded estimate from frame differences and the frame, pretrained on the current
-target state over oracle and wandering-start episodes, 1,500 updates). For the demo's recipe the new checkout's models are also
-evaluated with the prompt its env gave before `InterceptEnvConfig.instruction` existed (the tier's name; the
-`prompt` cells), and the old checkout's models through the new checkout's evaluation (`cross`: the same weights,
-both evaluation paths), with either prompt. The same dataset indices also go through both checkouts' training
-windows and preprocessors (`compare_batches`). Every stage is a subprocess of the checkout's own venv and is
-skipped when its output exists, so a stopped run resumes; `summary.json` pairs the cells by (training seed,
-episode seed).
+For each training seed, both checkouts collect a recipe's data, train it and evaluate TIDAL paused and
+non-paused on the same episodes. Two recipes (`--recipe`): the demo's (privileged cue, `easy`, 1,500 updates)
+and the learned-cue one (`hard`, φ_motion's decoded estimate from frame differences and the frame, pretrained
+on the current target state over oracle and wandering-start episodes, 1,500 updates). For the demo's recipe
+the new checkout's models are also evaluated with the prompt its env gave before
+`InterceptEnvConfig.instruction` existed (the tier's name; the `prompt` cells), and the old checkout's models
+through the new checkout's evaluation (`cross`: the same weights, both evaluation paths), with either prompt.
+The same dataset indices also go through both checkouts' training windows and preprocessors
+(`compare_batches`). Every stage is a subprocess of the checkout's own venv and is skipped when its output
+exists, so a stopped run resumes; `summary.json` pairs the cells by (training seed, episode seed).
 
     python -m reproduction.port_check --old ../old --new . --seeds 0 1 2 3 4 --out outputs/port_check
     python -m reproduction.port_check --old ../old --recipe learned_cue --seeds 11 12 13 --eval-episodes 30 \
         --out outputs/port_check_learned_cue
 
-Each checkout needs its venv (`scripts/setup.sh` in it); the two checkouts' stages run side by side, one core each.
+Each checkout needs its venv (`scripts/setup.sh` in it); the two checkouts' stages run side by side, one core
+each.
 """
 
 from __future__ import annotations
@@ -46,7 +47,9 @@ class EvalCell:
     weights: str  # "old" | "new": whose trained model
     evaluator: str  # "old" | "new": whose lerobot-eval and env
     protocol: str  # paused | non_paused
-    prompt_is_tier_name: bool = False  # --env.instruction=<tier name>: the prompt before `instruction` existed
+    prompt_is_tier_name: bool = (
+        False  # --env.instruction=<tier name>: the prompt before `instruction` existed
+    )
 
 
 DEMO_CELLS = (
@@ -65,11 +68,22 @@ DEMO_COMPARISONS = (
     ("new_non_paused", "old_non_paused", "the port, fixed: new checkout against old, TIDAL non-paused"),
     ("new_paused_prompt", "old_paused", "the port as it was: the tier's name as prompt, paused"),
     ("new_non_paused_prompt", "old_non_paused", "the port as it was: the tier's name as prompt, non-paused"),
-    ("new_paused_prompt", "new_paused", "the prompt alone: the same weights, tier name against instruction, paused"),
+    (
+        "new_paused_prompt",
+        "new_paused",
+        "the prompt alone: the same weights, tier name against instruction, paused",
+    ),
     ("new_non_paused_prompt", "new_non_paused", "the prompt alone, non-paused"),
-    ("old_weights_new_eval_paused", "old_paused", "evaluation alone: old weights, new evaluation against old"),
-    ("old_weights_new_eval_paused_prompt", "old_weights_new_eval_paused",
-     "the prompt alone on the old weights: tier name against instruction, new evaluation"),
+    (
+        "old_weights_new_eval_paused",
+        "old_paused",
+        "evaluation alone: old weights, new evaluation against old",
+    ),
+    (
+        "old_weights_new_eval_paused_prompt",
+        "old_weights_new_eval_paused",
+        "the prompt alone on the old weights: tier name against instruction, new evaluation",
+    ),
 )
 
 
@@ -100,15 +114,31 @@ RECIPES = {
     # README's learned cue on `hard`: φ_motion's decoded estimate of the current target state from the frame
     # difference and the frame, pretrained frozen over the oracle and wandering-start episodes.
     "learned_cue": PortRecipe(
-        "hard", 100, 64,
-        ("--policy.motion_source=predicted", "--policy.motion_representation=decoded",
-         "--policy.motion_input=difference_and_frame"),
-        (EvalCell("old_paused", "old", "old", "paused"), EvalCell("new_paused", "new", "new", "paused"),
-         EvalCell("old_non_paused", "old", "old", "non_paused"),
-         EvalCell("new_non_paused", "new", "new", "non_paused")),
-        (("new_paused", "old_paused", "the port, fixed: new checkout against old, TIDAL paused"),
-         ("new_non_paused", "old_non_paused", "the port, fixed: new checkout against old, TIDAL non-paused")),
-        wander_episodes=100, motion_steps=4000),
+        "hard",
+        100,
+        64,
+        (
+            "--policy.motion_source=predicted",
+            "--policy.motion_representation=decoded",
+            "--policy.motion_input=difference_and_frame",
+        ),
+        (
+            EvalCell("old_paused", "old", "old", "paused"),
+            EvalCell("new_paused", "new", "new", "paused"),
+            EvalCell("old_non_paused", "old", "old", "non_paused"),
+            EvalCell("new_non_paused", "new", "new", "non_paused"),
+        ),
+        (
+            ("new_paused", "old_paused", "the port, fixed: new checkout against old, TIDAL paused"),
+            (
+                "new_non_paused",
+                "old_non_paused",
+                "the port, fixed: new checkout against old, TIDAL non-paused",
+            ),
+        ),
+        wander_episodes=100,
+        motion_steps=4000,
+    ),
 }
 WANDER_SEED = 1  # env seeds other than the oracle episodes' (seed 0)
 WANDER_STEPS = 120
@@ -120,10 +150,18 @@ class Checkout:
         self.bin = self.root / ".venv" / "bin"
         if not (self.bin / "python").exists():
             raise FileNotFoundError(f"{self.root} has no .venv: run scripts/setup.sh there first")
-        self.commit = subprocess.run(["git", "-C", str(self.root), "rev-parse", "--short", "HEAD"],
-                                     capture_output=True, text=True, check=True).stdout.strip()
-        self.lerobot = subprocess.run([str(self.bin / "python"), "-c", "import lerobot; print(lerobot.__version__)"],
-                                      capture_output=True, text=True, check=True).stdout.strip()
+        self.commit = subprocess.run(
+            ["git", "-C", str(self.root), "rev-parse", "--short", "HEAD"],
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout.strip()
+        self.lerobot = subprocess.run(
+            [str(self.bin / "python"), "-c", "import lerobot; print(lerobot.__version__)"],
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout.strip()
 
     def run(self, argv: list[str], log: Path) -> None:
         log.parent.mkdir(parents=True, exist_ok=True)
@@ -141,20 +179,64 @@ def collect(side: str, checkout: Checkout, out: Path, recipe: PortRecipe) -> Pat
     python = str(checkout.bin / "python")
     common = ["--task", recipe.task, "--image-size", str(recipe.image_size), "--no-video"]
     if not (data / "meta" / "episodes").is_dir():
-        checkout.run([python, "-m", "gym_intercept.collect", *common, "--episodes", str(recipe.episodes),
-                      "--root", str(data)], out / "logs" / f"{side}_collect.log")
+        checkout.run(
+            [
+                python,
+                "-m",
+                "gym_intercept.collect",
+                *common,
+                "--episodes",
+                str(recipe.episodes),
+                "--root",
+                str(data),
+            ],
+            out / "logs" / f"{side}_collect.log",
+        )
     if recipe.learned_cue:
         wander = out / side / "wander"
         if not (wander / "meta" / "episodes").is_dir():
-            checkout.run([python, "-m", "gym_intercept.collect", *common, "--episodes", str(recipe.wander_episodes),
-                          "--root", str(wander), "--seed", str(WANDER_SEED), "--wander-steps", str(WANDER_STEPS)],
-                         out / "logs" / f"{side}_collect_wander.log")
+            checkout.run(
+                [
+                    python,
+                    "-m",
+                    "gym_intercept.collect",
+                    *common,
+                    "--episodes",
+                    str(recipe.wander_episodes),
+                    "--root",
+                    str(wander),
+                    "--seed",
+                    str(WANDER_SEED),
+                    "--wander-steps",
+                    str(WANDER_STEPS),
+                ],
+                out / "logs" / f"{side}_collect_wander.log",
+            )
         if not (out / side / MOTION_FILE).exists():
-            checkout.run([python, "-m", "lerobot_policy_tidal.cli.pretrain_motion", "--dataset-root", str(data),
-                          "--extra-root", str(wander), "--out", str(out / side / MOTION_FILE), "--horizon", "0",
-                          "--input", "difference_and_frame", "--image-size", str(recipe.image_size),
-                          "--steps", str(recipe.motion_steps), "--batch-size", "128"],
-                         out / "logs" / f"{side}_pretrain_motion.log")
+            checkout.run(
+                [
+                    python,
+                    "-m",
+                    "lerobot_policy_tidal.cli.pretrain_motion",
+                    "--dataset-root",
+                    str(data),
+                    "--extra-root",
+                    str(wander),
+                    "--out",
+                    str(out / side / MOTION_FILE),
+                    "--horizon",
+                    "0",
+                    "--input",
+                    "difference_and_frame",
+                    "--image-size",
+                    str(recipe.image_size),
+                    "--steps",
+                    str(recipe.motion_steps),
+                    "--batch-size",
+                    "128",
+                ],
+                out / "logs" / f"{side}_pretrain_motion.log",
+            )
     return data
 
 
@@ -166,26 +248,55 @@ def train(side: str, checkout: Checkout, out: Path, data: Path, seed: int, recip
     if checkpoint(out, side, seed).exists():
         return
     tracker = "--trackio.enable=false" if checkout.lerobot >= "0.7" else "--wandb.enable=false"
-    motion = ([f"--policy.motion_pretrained_path={out / side / MOTION_FILE}"] if recipe.learned_cue else [])
-    checkout.run([str(checkout.bin / "lerobot-train"), "--policy.type=tidal", *recipe.train_flags, *motion,
-                  *QUICK_MODEL, f"--dataset.repo_id=local/intercept_{recipe.task}", f"--dataset.root={data}",
-                  f"--steps={recipe.steps}", f"--batch_size={recipe.batch_size}", "--num_workers=0",
-                  f"--save_freq={recipe.steps}", "--log_freq=150", f"--seed={seed}", "--policy.device=cpu",
-                  "--policy.push_to_hub=false", tracker, f"--output_dir={out / side / f'train_seed{seed}'}"],
-                 out / "logs" / f"{side}_train_seed{seed}.log")
+    motion = [f"--policy.motion_pretrained_path={out / side / MOTION_FILE}"] if recipe.learned_cue else []
+    checkout.run(
+        [
+            str(checkout.bin / "lerobot-train"),
+            "--policy.type=tidal",
+            *recipe.train_flags,
+            *motion,
+            *QUICK_MODEL,
+            f"--dataset.repo_id=local/intercept_{recipe.task}",
+            f"--dataset.root={data}",
+            f"--steps={recipe.steps}",
+            f"--batch_size={recipe.batch_size}",
+            "--num_workers=0",
+            f"--save_freq={recipe.steps}",
+            "--log_freq=150",
+            f"--seed={seed}",
+            "--policy.device=cpu",
+            "--policy.push_to_hub=false",
+            tracker,
+            f"--output_dir={out / side / f'train_seed{seed}'}",
+        ],
+        out / "logs" / f"{side}_train_seed{seed}.log",
+    )
 
 
-def evaluate(cell: EvalCell, checkouts: dict[str, Checkout], out: Path, seed: int, episodes: int,
-             recipe: PortRecipe) -> None:
+def evaluate(
+    cell: EvalCell, checkouts: dict[str, Checkout], out: Path, seed: int, episodes: int, recipe: PortRecipe
+) -> None:
     target = out / "eval" / cell.name / f"seed{seed}"
     if (target / "eval_info.json").exists():
         return
     checkout = checkouts[cell.evaluator]
-    argv = [str(checkout.bin / "lerobot-eval"), f"--policy.path={checkpoint(out, cell.weights, seed)}",
-            "--policy.device=cpu", "--policy.inference_schedule=tidal", "--env.type=intercept",
-            f"--env.task={recipe.task}", f"--env.image_size={recipe.image_size}", f"--env.protocol={cell.protocol}",
-            "--env.latency_source=declared", "--env.latency_profile=orin", "--env.call_pattern=tidal",
-            f"--eval.n_episodes={episodes}", "--eval.batch_size=1", f"--seed={EVAL_SEED}", f"--output_dir={target}"]
+    argv = [
+        str(checkout.bin / "lerobot-eval"),
+        f"--policy.path={checkpoint(out, cell.weights, seed)}",
+        "--policy.device=cpu",
+        "--policy.inference_schedule=tidal",
+        "--env.type=intercept",
+        f"--env.task={recipe.task}",
+        f"--env.image_size={recipe.image_size}",
+        f"--env.protocol={cell.protocol}",
+        "--env.latency_source=declared",
+        "--env.latency_profile=orin",
+        "--env.call_pattern=tidal",
+        f"--eval.n_episodes={episodes}",
+        "--eval.batch_size=1",
+        f"--seed={EVAL_SEED}",
+        f"--output_dir={target}",
+    ]
     if cell.weights == "old" and cell.evaluator == "new":
         argv.append(f"--rename_map={OLD_CAMERA_RENAME}")
     if cell.prompt_is_tier_name:
@@ -193,8 +304,15 @@ def evaluate(cell: EvalCell, checkouts: dict[str, Checkout], out: Path, seed: in
     checkout.run(argv, out / "logs" / f"eval_{cell.name}_seed{seed}.log")
 
 
-def seed_pipeline(side: str, checkouts: dict[str, Checkout], out: Path, data: Path, seed: int, episodes: int,
-                  recipe: PortRecipe) -> None:
+def seed_pipeline(
+    side: str,
+    checkouts: dict[str, Checkout],
+    out: Path,
+    data: Path,
+    seed: int,
+    episodes: int,
+    recipe: PortRecipe,
+) -> None:
     train(side, checkouts[side], out, data, seed, recipe)
     for cell in recipe.cells:
         if cell.weights == cell.evaluator == side:
@@ -211,8 +329,17 @@ def compare_batches(out: Path, checkouts: dict[str, Checkout], data: dict[str, P
     for side, checkout in checkouts.items():
         target = out / "batches" / f"{side}.safetensors"
         if not target.exists():
-            checkout.run([str(checkout.bin / "python"), str(script), "--dataset-root", str(data[side]),
-                          "--out", str(target)], out / "logs" / f"{side}_batches.log")
+            checkout.run(
+                [
+                    str(checkout.bin / "python"),
+                    str(script),
+                    "--dataset-root",
+                    str(data[side]),
+                    "--out",
+                    str(target),
+                ],
+                out / "logs" / f"{side}_batches.log",
+            )
         with safe_open(str(target), "pt") as f:
             batches[side] = ({k: f.get_tensor(k) for k in f.keys()}, f.metadata())
     (old, old_meta), (new, new_meta) = batches["old"], batches["new"]
@@ -222,9 +349,12 @@ def compare_batches(out: Path, checkouts: dict[str, Checkout], data: dict[str, P
         "same_windows": old_meta["delta_timestamps"] == new_meta["delta_timestamps"],
         "training_step": {"old": json.loads(old_meta["step"]), "new": json.loads(new_meta["step"])},
         "only_in": {"old": sorted(set(old) - set(new)), "new": sorted(set(new) - set(old))},
-        "max_abs_difference": {k: float((old[k].double() - new[k].double()).abs().max())
-                               if old[k].shape == new[k].shape else f"shapes {list(old[k].shape)} {list(new[k].shape)}"
-                               for k in shared},
+        "max_abs_difference": {
+            k: float((old[k].double() - new[k].double()).abs().max())
+            if old[k].shape == new[k].shape
+            else f"shapes {list(old[k].shape)} {list(new[k].shape)}"
+            for k in shared
+        },
     }
 
 
@@ -236,16 +366,31 @@ def summarize(out: Path, seeds: list[int], checkouts: dict[str, Checkout], name:
         for seed in seeds:
             successes = recorded_successes(out / "eval" / cell.name / f"seed{seed}")
             if successes is not None:
-                records.append({"seed": seed, "successes": successes,
-                                "episode_seeds": list(range(EVAL_SEED, EVAL_SEED + len(successes)))})
+                records.append(
+                    {
+                        "seed": seed,
+                        "successes": successes,
+                        "episode_seeds": list(range(EVAL_SEED, EVAL_SEED + len(successes))),
+                    }
+                )
         cells[cell.name] = records
-    summary = {"checkouts": {side: {"commit": c.commit, "lerobot": c.lerobot} for side, c in checkouts.items()},
-               "recipe": {"name": name, "task": recipe.task, "episodes": recipe.episodes,
-                          "wander_episodes": recipe.wander_episodes, "motion_steps": recipe.motion_steps,
-                          "image_size": recipe.image_size, "steps": recipe.steps, "batch_size": recipe.batch_size,
-                          "flags": list(recipe.train_flags), "model": list(QUICK_MODEL)},
-               "rates": {name: t_rate(records) for name, records in cells.items() if records},
-               "comparisons": []}
+    summary = {
+        "checkouts": {side: {"commit": c.commit, "lerobot": c.lerobot} for side, c in checkouts.items()},
+        "recipe": {
+            "name": name,
+            "task": recipe.task,
+            "episodes": recipe.episodes,
+            "wander_episodes": recipe.wander_episodes,
+            "motion_steps": recipe.motion_steps,
+            "image_size": recipe.image_size,
+            "steps": recipe.steps,
+            "batch_size": recipe.batch_size,
+            "flags": list(recipe.train_flags),
+            "model": list(QUICK_MODEL),
+        },
+        "rates": {name: t_rate(records) for name, records in cells.items() if records},
+        "comparisons": [],
+    }
     for a, b, reads in recipe.comparisons:
         shared = sorted({r["seed"] for r in cells[a]} & {r["seed"] for r in cells[b]})
         if len(shared) >= 2:
@@ -255,10 +400,11 @@ def summarize(out: Path, seeds: list[int], checkouts: dict[str, Checkout], name:
     return summary
 
 
-def side_queue(side: str, checkouts: dict[str, Checkout], out: Path, seeds: list[int], episodes: int,
-               recipe: PortRecipe) -> None:
-    """One checkout's data, then its seeds one after another; the new checkout then evaluates each old model once
-    it exists."""
+def side_queue(
+    side: str, checkouts: dict[str, Checkout], out: Path, seeds: list[int], episodes: int, recipe: PortRecipe
+) -> None:
+    """One checkout's data, then its seeds one after another; the new checkout then evaluates each old model
+    once it exists."""
     data = collect(side, checkouts[side], out, recipe)
     for seed in seeds:
         seed_pipeline(side, checkouts, out, data, seed, episodes, recipe)
@@ -273,27 +419,37 @@ def side_queue(side: str, checkouts: dict[str, Checkout], out: Path, seeds: list
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--old", type=Path, required=True, help="the old checkout (with its .venv)")
     parser.add_argument("--new", type=Path, default=Path(__file__).resolve().parents[1])
     parser.add_argument("--recipe", choices=sorted(RECIPES), default="demo")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     parser.add_argument("--eval-episodes", type=int, default=20)
     parser.add_argument("--out", type=Path, default=Path("outputs/port_check"))
-    parser.add_argument("--summarize", action="store_true", help="only write summary.json from the cells run so far")
+    parser.add_argument(
+        "--summarize", action="store_true", help="only write summary.json from the cells run so far"
+    )
     args = parser.parse_args()
     out = args.out.resolve()
     checkouts = {"old": Checkout(args.old), "new": Checkout(args.new)}
     if not args.summarize:
         # One queue a checkout, side by side (one core each).
         with ThreadPoolExecutor(len(checkouts)) as pool:
-            queues = [pool.submit(side_queue, side, checkouts, out, args.seeds, args.eval_episodes,
-                                  RECIPES[args.recipe]) for side in checkouts]
+            queues = [
+                pool.submit(
+                    side_queue, side, checkouts, out, args.seeds, args.eval_episodes, RECIPES[args.recipe]
+                )
+                for side in checkouts
+            ]
             for queue in queues:
                 queue.result()
     summary = summarize(out, args.seeds, checkouts, args.recipe)
     if args.recipe == "demo":  # the batch bisect runs on the demo recipe's data
-        summary["batches"] = compare_batches(out, checkouts, {side: out / side / "data" for side in checkouts})
+        summary["batches"] = compare_batches(
+            out, checkouts, {side: out / side / "data" for side in checkouts}
+        )
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     text = tables(summary)
     (out / "tables.md").write_text(text)
@@ -303,17 +459,24 @@ def main() -> None:
 def tables(summary: dict) -> str:
     """summary.json as two markdown tables: each cell's success per seed, and the paired differences."""
     seeds = sorted({r["seed"] for records in summary["cells"].values() for r in records})
-    lines = ["| cell | " + " | ".join(f"seed {s}" for s in seeds) + " | mean [95 % t interval] |",
-             "|---|" + "---|" * (len(seeds) + 1)]
+    lines = [
+        "| cell | " + " | ".join(f"seed {s}" for s in seeds) + " | mean [95 % t interval] |",
+        "|---|" + "---|" * (len(seeds) + 1),
+    ]
     for name, rate in summary["rates"].items():
         per_seed = {r["seed"]: sum(r["successes"]) / len(r["successes"]) for r in summary["cells"][name]}
         interval = "" if rate["ci95"] is None else f" [{rate['ci95'][0]:.2f}, {rate['ci95'][1]:.2f}]"
-        lines.append(f"| `{name}` | " + " | ".join(f"{per_seed[s]:.2f}" if s in per_seed else "" for s in seeds)
-                     + f" | {rate['mean']:.2f}{interval} |")
+        lines.append(
+            f"| `{name}` | "
+            + " | ".join(f"{per_seed[s]:.2f}" if s in per_seed else "" for s in seeds)
+            + f" | {rate['mean']:.2f}{interval} |"
+        )
     lines += ["", "| a − b | what it reads | seeds | mean [95 % t interval] |", "|---|---|---|---|"]
     for c in summary["comparisons"]:
-        lines.append(f"| `{c['a']}` − `{c['b']}` | {c['reads']} | {c['seeds']} | {c['mean']:+.2f} "
-                     f"[{c['ci95'][0]:+.2f}, {c['ci95'][1]:+.2f}] |")
+        lines.append(
+            f"| `{c['a']}` − `{c['b']}` | {c['reads']} | {c['seeds']} | {c['mean']:+.2f} "
+            f"[{c['ci95'][0]:+.2f}, {c['ci95'][1]:+.2f}] |"
+        )
     return "\n".join(lines) + "\n"
 
 

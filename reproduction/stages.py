@@ -47,9 +47,11 @@ def check(proc: subprocess.Popen, cmd: list[str], log: Path) -> None:
         raise RuntimeError(f"{' '.join(cmd[:3])} ... exited {proc.returncode}; log {log}:\n{tail}")
 
 
-def run_side_by_side(jobs: list[tuple[list[str], Path]], width: int, threads: int | None = None,
-                     desc: str | None = None) -> None:
-    """Run (command, log) `jobs`, `width` at a time, each as `run` does; raises once all have ended if one failed."""
+def run_side_by_side(
+    jobs: list[tuple[list[str], Path]], width: int, threads: int | None = None, desc: str | None = None
+) -> None:
+    """Run (command, log) `jobs`, `width` at a time, each as `run` does; raises once all have ended if one
+    failed."""
     with ThreadPoolExecutor(max(1, width)) as pool:
         futures = [pool.submit(run, cmd, log, threads) for cmd, log in jobs]
         for future in tqdm(as_completed(futures), total=len(futures), desc=desc, disable=desc is None):
@@ -80,15 +82,48 @@ WANDER_SEED = 1  # the wandering episodes' base seed: env seeds other than the p
 
 
 def collect(preset: Preset, out: Path) -> None:
-    common = ["--task", ",".join(preset.tiers), "--image-size", str(preset.image_size),
-              "--video" if preset.video else "--no-video"]
-    jobs = [([sys.executable, "-m", "gym_intercept.collect", *common, "--episodes", str(preset.episodes),
-              "--root", str(dataset_root(out))], out / "logs" / "collect.log")]
+    common = [
+        "--task",
+        ",".join(preset.tiers),
+        "--image-size",
+        str(preset.image_size),
+        "--video" if preset.video else "--no-video",
+    ]
+    jobs = [
+        (
+            [
+                sys.executable,
+                "-m",
+                "gym_intercept.collect",
+                *common,
+                "--episodes",
+                str(preset.episodes),
+                "--root",
+                str(dataset_root(out)),
+            ],
+            out / "logs" / "collect.log",
+        )
+    ]
     if preset.motion_episodes:
-        jobs.append(([sys.executable, "-m", "gym_intercept.collect", *common, "--episodes", str(preset.motion_episodes),
-                      "--root", str(wander_root(out)), "--seed", str(WANDER_SEED),
-                      "--wander-steps", str(preset.wander_steps)],
-                     out / "logs" / "collect-wander.log"))
+        jobs.append(
+            (
+                [
+                    sys.executable,
+                    "-m",
+                    "gym_intercept.collect",
+                    *common,
+                    "--episodes",
+                    str(preset.motion_episodes),
+                    "--root",
+                    str(wander_root(out)),
+                    "--seed",
+                    str(WANDER_SEED),
+                    "--wander-steps",
+                    str(preset.wander_steps),
+                ],
+                out / "logs" / "collect-wander.log",
+            )
+        )
     run_side_by_side(jobs, preset.side_by_side)
 
 
@@ -97,12 +132,15 @@ ROLLOUT_SHARD = 50  # policy episodes per process and dataset: an interrupted ro
 
 def policy_shards(preset: Preset, out: Path) -> list[tuple[Path, int, int]]:
     """(dataset root, first episode, episodes) of the preset's policy episodes, ROLLOUT_SHARD to a dataset."""
-    return [(out / "data" / f"policy{k}", first, min(ROLLOUT_SHARD, preset.policy_episodes - first))
-            for k, first in enumerate(range(0, preset.policy_episodes, ROLLOUT_SHARD))]
+    return [
+        (out / "data" / f"policy{k}", first, min(ROLLOUT_SHARD, preset.policy_episodes - first))
+        for k, first in enumerate(range(0, preset.policy_episodes, ROLLOUT_SHARD))
+    ]
 
 
 def rollout_model(preset: Preset) -> tuple[str, int]:
-    """The model whose episodes φ_motion pretrains on, trained even where the preset's recipes leave it out."""
+    """The model whose episodes φ_motion pretrains on, trained even where the preset's recipes leave it
+    out."""
     return ROLLOUT_RECIPE, preset.seeds[0]
 
 
@@ -115,13 +153,32 @@ def rollout(preset: Preset, out: Path, device: str) -> None:
         return
     model = rollout_model(preset)
     no_motion = [job for job in train_jobs(preset) if preset.motion_of(job[0]) is None and job != model]
-    train(preset, out, device, jobs=[model, *no_motion][:preset.side_by_side])
-    jobs = [([sys.executable, "-m", "reproduction.policy_frames", "--policy-path", str(checkpoint(out, *model)),
-              "--root", str(root), "--tiers", ",".join(preset.tiers), "--episodes", str(episodes),
-              "--first", str(first), "--image-size", str(preset.image_size),
-              *(["--episode-length", str(preset.episode_length)] if preset.episode_length else [])],
-             out / "logs" / f"rollout-{root.name}.log")
-            for root, first, episodes in policy_shards(preset, out) if not complete(root, episodes)]
+    train(preset, out, device, jobs=[model, *no_motion][: preset.side_by_side])
+    jobs = [
+        (
+            [
+                sys.executable,
+                "-m",
+                "reproduction.policy_frames",
+                "--policy-path",
+                str(checkpoint(out, *model)),
+                "--root",
+                str(root),
+                "--tiers",
+                ",".join(preset.tiers),
+                "--episodes",
+                str(episodes),
+                "--first",
+                str(first),
+                "--image-size",
+                str(preset.image_size),
+                *(["--episode-length", str(preset.episode_length)] if preset.episode_length else []),
+            ],
+            out / "logs" / f"rollout-{root.name}.log",
+        )
+        for root, first, episodes in policy_shards(preset, out)
+        if not complete(root, episodes)
+    ]
     run_side_by_side(jobs, preset.side_by_side, threads=1)
 
 
@@ -141,16 +198,39 @@ def pretrain_motion(preset: Preset, out: Path) -> None:
     extra_roots = ([wander_root(out)] if preset.motion_episodes else []) + [root for root, _, _ in shards]
     missing = [root.name for root, _, episodes in shards if not complete(root, episodes)]
     if missing and not all(motion_weights(out, i).exists() for i in preset.motion_inputs()):
-        raise RuntimeError(f"motion: the policy episodes {missing} under {out / 'data'} are not recorded yet; run "
-                           "the rollout stage first (--stages rollout,motion,...).")
-    jobs = [([sys.executable, "-m", "lerobot_policy_tidal.cli.pretrain_motion",
-              "--dataset-root", str(dataset_root(out)), "--out", str(motion_weights(out, motion_input)),
-              "--input", motion_input, "--steps", str(preset.motion_steps), "--batch-size", str(preset.motion_batch),
-              "--image-size", str(preset.image_size), "--num-workers", str(preset.num_workers),
-              "--horizon", str(preset.horizon_of(motion_input)),
-              *(["--extra-root", *map(str, extra_roots)] if extra_roots else [])],
-             out / "logs" / f"motion-{motion_input}.log")
-            for motion_input in preset.motion_inputs() if not motion_weights(out, motion_input).exists()]
+        raise RuntimeError(
+            f"motion: the policy episodes {missing} under {out / 'data'} are not recorded yet; run "
+            "the rollout stage first (--stages rollout,motion,...)."
+        )
+    jobs = [
+        (
+            [
+                sys.executable,
+                "-m",
+                "lerobot_policy_tidal.cli.pretrain_motion",
+                "--dataset-root",
+                str(dataset_root(out)),
+                "--out",
+                str(motion_weights(out, motion_input)),
+                "--input",
+                motion_input,
+                "--steps",
+                str(preset.motion_steps),
+                "--batch-size",
+                str(preset.motion_batch),
+                "--image-size",
+                str(preset.image_size),
+                "--num-workers",
+                str(preset.num_workers),
+                "--horizon",
+                str(preset.horizon_of(motion_input)),
+                *(["--extra-root", *map(str, extra_roots)] if extra_roots else []),
+            ],
+            out / "logs" / f"motion-{motion_input}.log",
+        )
+        for motion_input in preset.motion_inputs()
+        if not motion_weights(out, motion_input).exists()
+    ]
     run_side_by_side(jobs, preset.side_by_side, threads=job_threads(preset))
 
 
@@ -159,14 +239,17 @@ def checkpoint(out: Path, recipe: str, seed: int) -> Path:
 
 
 def finished(preset: Preset, out: Path, recipe: str, seed: int) -> bool:
-    """Whether the model of (recipe, seed) has all of `preset.steps` updates. lerobot-train points checkpoints/last
-    at each checkpoint it saves, so with a save_freq below the steps a run stopped midway leaves `last` at an earlier
-    step; a `last` that is a directory, not lerobot's link (a derived checkpoint, `derive`), is complete or absent."""
+    """Whether the model of (recipe, seed) has all of `preset.steps` updates. lerobot-train points
+    checkpoints/last at each checkpoint it saves, so with a save_freq below the steps a run stopped midway
+    leaves `last` at an earlier step; a `last` that is a directory, not lerobot's link (a derived checkpoint,
+    `derive`), is complete or absent."""
     from lerobot.common.train_utils import get_step_identifier
 
     ckpt = checkpoint(out, recipe, seed)
-    return ckpt.exists() and (not ckpt.parent.is_symlink()
-                              or ckpt.parent.resolve().name == get_step_identifier(preset.steps, preset.steps))
+    return ckpt.exists() and (
+        not ckpt.parent.is_symlink()
+        or ckpt.parent.resolve().name == get_step_identifier(preset.steps, preset.steps)
+    )
 
 
 def train_argv(preset: Preset, out: Path, recipe: str, seed: int, device: str) -> list[str]:
@@ -176,23 +259,41 @@ def train_argv(preset: Preset, out: Path, recipe: str, seed: int, device: str) -
         flags.append("--policy.motion_source=privileged")
     elif (motion := preset.motion_of(recipe)) is not None:
         representation, motion_input = motion
-        flags += ["--policy.motion_source=predicted", f"--policy.motion_representation={representation}",
-                  f"--policy.motion_input={motion_input}",
-                  f"--policy.motion_pretrained_path={motion_weights(out, motion_input)}",
-                  f"--policy.motion_image_size={preset.image_size}"]
+        flags += [
+            "--policy.motion_source=predicted",
+            f"--policy.motion_representation={representation}",
+            f"--policy.motion_input={motion_input}",
+            f"--policy.motion_pretrained_path={motion_weights(out, motion_input)}",
+            f"--policy.motion_image_size={preset.image_size}",
+        ]
     if spec.matched_latency:
-        flags += [f"--policy.deployment_latency={spec.matched_latency}", "--policy.latency_matched_training=true"]
+        flags += [
+            f"--policy.deployment_latency={spec.matched_latency}",
+            "--policy.latency_matched_training=true",
+        ]
     batch_size, stages = preset.batch_of(recipe)
     if stages > 1:
         flags.append(f"--policy.stages_per_window={stages}")
     run_dir = checkpoint(out, recipe, seed).parents[2]
-    return ["lerobot-train", "--policy.type=tidal", *preset.model, *spec.flags, *flags,
-            f"--dataset.repo_id=local/intercept_{DATASET}", f"--dataset.root={dataset_root(out)}",
-            f"--steps={preset.steps}", f"--batch_size={batch_size}", f"--num_workers={preset.num_workers}",
-            f"--save_freq={preset.save_freq or preset.steps}", f"--log_freq={max(1, preset.steps // 10)}",
-            f"--seed={seed}",
-            f"--policy.device={device}", "--policy.push_to_hub=false", "--trackio.enable=false",
-            f"--output_dir={run_dir}"]
+    return [
+        "lerobot-train",
+        "--policy.type=tidal",
+        *preset.model,
+        *spec.flags,
+        *flags,
+        f"--dataset.repo_id=local/intercept_{DATASET}",
+        f"--dataset.root={dataset_root(out)}",
+        f"--steps={preset.steps}",
+        f"--batch_size={batch_size}",
+        f"--num_workers={preset.num_workers}",
+        f"--save_freq={preset.save_freq or preset.steps}",
+        f"--log_freq={max(1, preset.steps // 10)}",
+        f"--seed={seed}",
+        f"--policy.device={device}",
+        "--policy.push_to_hub=false",
+        "--trackio.enable=false",
+        f"--output_dir={run_dir}",
+    ]
 
 
 def launched_argv_file(out: Path, recipe: str, seed: int) -> Path:
@@ -217,8 +318,9 @@ def trained(job: tuple[str, int]) -> tuple[str, int]:
 
 
 def train(preset: Preset, out: Path, device: str, jobs: list[tuple[str, int]] | None = None) -> None:
-    """Trains `jobs` ((recipe, seed) pairs; default: all the preset's) that have not `finished`, each from the first
-    update (a run stopped midway starts again), then derives the checkpoints of those trained as another recipe."""
+    """Trains `jobs` ((recipe, seed) pairs; default: all the preset's) that have not `finished`, each from the
+    first update (a run stopped midway starts again), then derives the checkpoints of those trained as another
+    recipe."""
     jobs = recipe_jobs(preset) if jobs is None else jobs
     commands = []
     for recipe, seed in dict.fromkeys(map(trained, jobs)):
@@ -242,7 +344,9 @@ def derive(preset: Preset, out: Path, recipe: str, seed: int) -> Path:
     motion = preset.deployed_motion_of(recipe)
     weights = motion_weights(out, motion[1])
     if not weights.exists():
-        raise FileNotFoundError(f"{weights}: {recipe} is deployed with this φ_motion; run the motion stage first")
+        raise FileNotFoundError(
+            f"{weights}: {recipe} is deployed with this φ_motion; run the motion stage first"
+        )
     ckpt = checkpoint(out, recipe, seed)
     cue_checkpoint(checkpoint(out, *trained((recipe, seed))), "decoded", weights, ckpt.with_name("deriving"))
     ckpt.parent.mkdir(parents=True, exist_ok=True)
@@ -251,8 +355,9 @@ def derive(preset: Preset, out: Path, recipe: str, seed: int) -> Path:
 
 
 def cue_checkpoint(source: Path, cue: str, motion: Path, target: Path) -> Path:
-    """`source` with the motion slot fed by `cue` (privileged | decoded, φ_motion's weights from `motion`): its
-    config names the other motion source and its weights gain (or lose) φ_motion's, so stock lerobot-eval runs it."""
+    """`source` with the motion slot fed by `cue` (privileged | decoded, φ_motion's weights from `motion`):
+    its config names the other motion source and its weights gain (or lose) φ_motion's, so stock lerobot-eval
+    runs it."""
     shutil.rmtree(target, ignore_errors=True)
     shutil.copytree(source, target)
     config = json.loads((target / "config.json").read_text())
@@ -262,9 +367,14 @@ def cue_checkpoint(source: Path, cue: str, motion: Path, target: Path) -> Path:
         weights = {k: v for k, v in weights.items() if not k.startswith("motion.")}
     elif cue == "decoded":
         pretrained = pretraining_report(motion)["args"]
-        config.update(motion_source="predicted", motion_representation="decoded", motion_input=pretrained["input"],
-                      motion_dim=pretrained["motion_dim"], motion_image_size=pretrained["image_size"],
-                      motion_trainable=False)
+        config.update(
+            motion_source="predicted",
+            motion_representation="decoded",
+            motion_input=pretrained["input"],
+            motion_dim=pretrained["motion_dim"],
+            motion_image_size=pretrained["image_size"],
+            motion_trainable=False,
+        )
         weights |= {f"motion.{k}": v for k, v in load_file(motion).items()}
     else:
         raise ValueError(f"cue must be 'privileged' or 'decoded', got {cue!r}")
@@ -283,31 +393,50 @@ def eval_dir(out: Path, cell: Cell, seed: int, split: str = "test") -> Path:
 
 
 def recorded_successes(cell_dir: Path) -> list[int] | None:
-    """Per-episode successes (0/1, in episode order) of a lerobot-eval output directory; None before it ran."""
+    """Per-episode successes (0/1, in episode order) of a lerobot-eval output directory; None before it
+    ran."""
     info = cell_dir / "eval_info.json"
     if not info.exists():
         return None
-    return [int(bool(ok)) for task in json.loads(info.read_text())["per_task"] for ok in task["metrics"]["successes"]]
+    return [
+        int(bool(ok))
+        for task in json.loads(info.read_text())["per_task"]
+        for ok in task["metrics"]["successes"]
+    ]
 
 
 def call_pattern(cell: Cell) -> str:
     """What the evaluated policy computes per call, from the policy's own definition of its schedule."""
     from lerobot_policy_tidal import TidalConfig
 
-    cfg = TidalConfig(device="cpu", inference_schedule=cell.schedule, intent_refresh_steps=cell.refresh,
-                      num_flow_steps=cell.flow_steps, deployment_latency=cell.profile if cell.skip else None,
-                      skip_elapsed_actions=cell.skip)
+    cfg = TidalConfig(
+        device="cpu",
+        inference_schedule=cell.schedule,
+        intent_refresh_steps=cell.refresh,
+        num_flow_steps=cell.flow_steps,
+        deployment_latency=cell.profile if cell.skip else None,
+        skip_elapsed_actions=cell.skip,
+    )
     return cfg.call_pattern
 
 
-def eval_argv(preset: Preset, out: Path, cell: Cell, seed: int, device: str, split: str = "test") -> list[str]:
+def eval_argv(
+    preset: Preset, out: Path, cell: Cell, seed: int, device: str, split: str = "test"
+) -> list[str]:
     argv = [
-        f"--policy.path={checkpoint(out, cell.recipe, seed)}", f"--policy.device={device}",
-        f"--policy.inference_schedule={cell.schedule}", f"--policy.intent_refresh_steps={cell.refresh}",
-        "--env.type=intercept", f"--env.task={cell.tier}", f"--env.image_size={preset.image_size}",
-        f"--env.protocol={cell.protocol}", f"--env.latency_source={cell.source}",
-        f"--env.latency_profile={cell.profile}", f"--env.call_pattern={call_pattern(cell)}",
-        f"--eval.n_episodes={cell.episodes(preset)}", f"--eval.batch_size={preset.eval_batch}",
+        f"--policy.path={checkpoint(out, cell.recipe, seed)}",
+        f"--policy.device={device}",
+        f"--policy.inference_schedule={cell.schedule}",
+        f"--policy.intent_refresh_steps={cell.refresh}",
+        "--env.type=intercept",
+        f"--env.task={cell.tier}",
+        f"--env.image_size={preset.image_size}",
+        f"--env.protocol={cell.protocol}",
+        f"--env.latency_source={cell.source}",
+        f"--env.latency_profile={cell.profile}",
+        f"--env.call_pattern={call_pattern(cell)}",
+        f"--eval.n_episodes={cell.episodes(preset)}",
+        f"--eval.batch_size={preset.eval_batch}",
         f"--seed={seed_base(split, seed)}",  # the same episodes in every cell: paired comparisons
         f"--output_dir={eval_dir(out, cell, seed, split)}",
     ]
@@ -334,8 +463,12 @@ def held_log_file(out: Path, cell: Cell, seed: int, split: str = "test") -> Path
 def pending(preset: Preset, out: Path, split: str = "test") -> list[tuple[Cell, int]]:
     """(cell, training seed) pairs to evaluate: not run yet, or run on another number of episodes than the
     preset asks (the preset changed since)."""
-    return [(c, s) for c in cells_for(preset) for s in c.seeds(preset)
-            if len(recorded_successes(eval_dir(out, c, s, split)) or ()) != c.episodes(preset)]
+    return [
+        (c, s)
+        for c in cells_for(preset)
+        for s in c.seeds(preset)
+        if len(recorded_successes(eval_dir(out, c, s, split)) or ()) != c.episodes(preset)
+    ]
 
 
 def evaluate(preset: Preset, out: Path, device: str, split: str = "test") -> None:
@@ -361,8 +494,11 @@ def evaluate(preset: Preset, out: Path, device: str, split: str = "test") -> Non
             owner.append((cell, seed))
         else:
             queues[i % len(queues)].append((cell, seed))
-    run_eval_workers([[eval_argv(preset, out, c, s, device, split) for c, s in queue] for queue in queues],
-                     out / "logs", f"eval_{split}_todo")
+    run_eval_workers(
+        [[eval_argv(preset, out, c, s, device, split) for c, s in queue] for queue in queues],
+        out / "logs",
+        f"eval_{split}_todo",
+    )
 
 
 def run_eval_workers(queues: list[list[list[str]]], directory: Path, spec_name: str) -> None:
@@ -386,7 +522,18 @@ def run_eval_workers(queues: list[list[list[str]]], directory: Path, spec_name: 
 def latency(preset: Preset, out: Path) -> None:
     target = out / "latency.md"
     if not target.exists():
-        run([sys.executable, str(REPO / "examples" / "bench_latency.py"), "--image-size", str(preset.image_size),
-             "--repeats", "50", "--episodes", "5"], out / "logs" / "latency.log")
+        run(
+            [
+                sys.executable,
+                str(REPO / "examples" / "bench_latency.py"),
+                "--image-size",
+                str(preset.image_size),
+                "--repeats",
+                "50",
+                "--episodes",
+                "5",
+            ],
+            out / "logs" / "latency.log",
+        )
         text = (out / "logs" / "latency.log").read_text()
-        target.write_text(text[text.rindex("TIDAL default model"):])  # this run's table, no import warnings
+        target.write_text(text[text.rindex("TIDAL default model") :])  # this run's table, no import warnings

@@ -1,11 +1,11 @@
 """Statistics for the reproduction report, with training seeds as the unit of replication.
 
 Success rates and paired claims (a vs b) get 95 % intervals from a two-level bootstrap (seeds, then episodes
-within each seed), so seed-to-seed variance is part of every interval; a claim's verdict is read off its interval.
-With few training seeds the percentile bootstrap covers less than it says (about 86 % at 3 seeds, checked by
-simulation in tests/test_stats.py); `t_paired` is a Student t interval on the per-seed mean differences, whose
-coverage holds at any seed count the claims read (`verdict(..., interval="t")`), and `t_rate` the same interval on
-a cell's per-seed success rates.
+within each seed), so seed-to-seed variance is part of every interval; a claim's verdict is read off its
+interval. With few training seeds the percentile bootstrap covers less than it says (about 86 % at 3 seeds,
+checked by simulation in tests/test_stats.py); `t_paired` is a Student t interval on the per-seed mean
+differences, whose coverage holds at any seed count the claims read (`verdict(..., interval="t")`), and
+`t_rate` the same interval on a cell's per-seed success rates.
 """
 
 from __future__ import annotations
@@ -22,8 +22,10 @@ def _successes(record, position: int) -> np.ndarray:
         raise ValueError(f"training seed {record.get('seed', position)!r} has no episodes")
     episode_seeds = record.get("episode_seeds")
     if episode_seeds is not None and len(episode_seeds) != successes.size:
-        raise ValueError(f"training seed {record.get('seed', position)!r}: {len(episode_seeds)} episode seeds "
-                         f"but {successes.size} successes")
+        raise ValueError(
+            f"training seed {record.get('seed', position)!r}: {len(episode_seeds)} episode seeds "
+            f"but {successes.size} successes"
+        )
     return successes
 
 
@@ -50,7 +52,9 @@ def _two_level(values: list[np.ndarray], resamples: int, seed: int) -> tuple[flo
     rng = np.random.default_rng(seed)
     distinct = np.unique(np.concatenate(values))
     counts = np.array([v.size for v in values])
-    freqs = np.stack([np.bincount(np.searchsorted(distinct, v), minlength=distinct.size) / v.size for v in values])
+    freqs = np.stack(
+        [np.bincount(np.searchsorted(distinct, v), minlength=distinct.size) / v.size for v in values]
+    )
     drawn = rng.integers(0, len(values), size=(resamples, len(values)))
     tallies = rng.multinomial(counts[drawn], freqs[drawn])
     stats = ((tallies @ distinct) / counts[drawn]).mean(axis=1)
@@ -63,8 +67,13 @@ def bootstrap_rate(cell, *, resamples: int = 10_000, seed: int = 0) -> dict:
     values = [_successes(record, i) for i, record in enumerate(cell)]
     rates = [float(v.mean()) for v in values]
     lo, hi = _two_level(values, resamples, seed)
-    return {"mean": _mean(rates), "ci95": [lo, hi], "per_seed": rates,
-            "episodes": int(sum(v.size for v in values)), "seeds": len(values)}
+    return {
+        "mean": _mean(rates),
+        "ci95": [lo, hi],
+        "per_seed": rates,
+        "episodes": int(sum(v.size for v in values)),
+        "seeds": len(values),
+    }
 
 
 def _index(cell, name: str) -> dict:
@@ -84,17 +93,22 @@ def _index(cell, name: str) -> dict:
 
 
 def _differences(a, b, scale_b: float) -> list[np.ndarray]:
-    """Per training seed (in a's order), a - scale_b * b over episodes matched by episode seed (in a's order)."""
+    """Per training seed (in a's order), a - scale_b * b over episodes matched by episode seed (in a's
+    order)."""
     ia, ib = _index(a, "a"), _index(b, "b")
     if ia.keys() != ib.keys():
-        raise ValueError(f"training seeds differ: only in a {sorted(ia.keys() - ib.keys())}, "
-                         f"only in b {sorted(ib.keys() - ia.keys())}")
+        raise ValueError(
+            f"training seeds differ: only in a {sorted(ia.keys() - ib.keys())}, "
+            f"only in b {sorted(ib.keys() - ia.keys())}"
+        )
     out = []
     for s, ea in ia.items():
         eb = ib[s]
         if ea.keys() != eb.keys():
-            raise ValueError(f"training seed {s!r}: episode seeds differ: only in a {sorted(ea.keys() - eb.keys())}, "
-                             f"only in b {sorted(eb.keys() - ea.keys())}")
+            raise ValueError(
+                f"training seed {s!r}: episode seeds differ: only in a {sorted(ea.keys() - eb.keys())}, "
+                f"only in b {sorted(eb.keys() - ea.keys())}"
+            )
         out.append(np.array([ea[e] - scale_b * eb[e] for e in ea]))
     return out
 
@@ -104,18 +118,27 @@ def bootstrap_paired(a, b, *, scale_b: float = 1.0, resamples: int = 10_000, see
     95 % interval that draws the same seeds and episodes from both cells."""
     diffs = _differences(a, b, float(scale_b))
     lo, hi = _two_level(diffs, resamples, seed)
-    return {"mean": float(np.mean([d.mean() for d in diffs])), "ci95": [lo, hi],
-            "pairs": int(sum(d.size for d in diffs))}
+    return {
+        "mean": float(np.mean([d.mean() for d in diffs])),
+        "ci95": [lo, hi],
+        "pairs": int(sum(d.size for d in diffs)),
+    }
 
 
 def t_paired(a, b, *, scale_b: float = 1.0, level: float = 0.95) -> dict:
-    """Paired difference a - scale_b * b, matched by (training seed, episode seed): the mean over training seeds of
-    the per-seed mean differences, with a Student t interval over seeds (n - 1 degrees of freedom)."""
+    """Paired difference a - scale_b * b, matched by (training seed, episode seed): the mean over training
+    seeds of the per-seed mean differences, with a Student t interval over seeds (n - 1 degrees of
+    freedom)."""
     per_seed = np.array([d.mean() for d in _differences(a, b, float(scale_b))])
     if per_seed.size < 2:
         raise ValueError(f"a t interval needs at least 2 training seeds, got {per_seed.size}")
-    return {"mean": float(per_seed.mean()), "ci95": _t_interval(per_seed, level), "per_seed": per_seed.tolist(),
-            "seeds": int(per_seed.size), "interval": "t"}
+    return {
+        "mean": float(per_seed.mean()),
+        "ci95": _t_interval(per_seed, level),
+        "per_seed": per_seed.tolist(),
+        "seeds": int(per_seed.size),
+        "interval": "t",
+    }
 
 
 def _t_interval(values: np.ndarray, level: float) -> list[float]:
@@ -128,9 +151,13 @@ def _t_interval(values: np.ndarray, level: float) -> list[float]:
 def t_rate(cell, *, level: float = 0.95) -> dict:
     """Mean over training seeds of their success rates, with a Student t interval over seeds."""
     rates = np.array(seed_rates(cell))
-    return {"mean": float(rates.mean()), "ci95": _t_interval(rates, level) if rates.size >= 2 else None,
-            "per_seed": rates.tolist(), "seeds": int(rates.size),
-            "episodes": int(sum(len(r["successes"]) for r in cell))}
+    return {
+        "mean": float(rates.mean()),
+        "ci95": _t_interval(rates, level) if rates.size >= 2 else None,
+        "per_seed": rates.tolist(),
+        "seeds": int(rates.size),
+        "episodes": int(sum(len(r["successes"]) for r in cell)),
+    }
 
 
 CLAIM_EPISODES = 100  # the fewest episodes, over all training seeds, of a cell a claim reads
@@ -146,17 +173,28 @@ def _too_few(cell, name: str, min_seeds: int, min_episodes: int) -> list[str]:
     return reasons
 
 
-def verdict(kind: str, a, b, threshold: float, *, min_seeds: int = 3, min_episodes: int = CLAIM_EPISODES,
-            resamples: int = 10_000, seed: int = 0, interval: str = "bootstrap") -> dict:
+def verdict(
+    kind: str,
+    a,
+    b,
+    threshold: float,
+    *,
+    min_seeds: int = 3,
+    min_episodes: int = CLAIM_EPISODES,
+    resamples: int = 10_000,
+    seed: int = 0,
+    interval: str = "bootstrap",
+) -> dict:
     """Verdict on a paired claim about cells a and b, read off the 95 % interval [lo, hi] of the difference.
 
     greater:         claim a - b > threshold
-    ratio_at_least:  claim a >= threshold * b, tested as a - threshold * b >= 0; "not defined" when b's rate is 0
-    within:          claim |a - b| <= threshold
+    ratio_at_least:  claim a >= threshold * b, tested as a - threshold * b >= 0; "not defined" when b's rate
+    is 0 within:          claim |a - b| <= threshold
 
     "holds" when every point of the interval satisfies the claim, "fails" when none does, else "not shown".
     "missing" when a cell is None; then "too few episodes" when a cell has fewer than min_seeds training seeds
-    or min_episodes episodes in total. `interval`: bootstrap (two-level, `bootstrap_paired`) or t (`t_paired`).
+    or min_episodes episodes in total. `interval`: bootstrap (two-level, `bootstrap_paired`) or t
+    (`t_paired`).
     """
     if interval not in ("bootstrap", "t"):
         raise ValueError(f"interval must be 'bootstrap' or 't', got {interval!r}")
@@ -177,8 +215,11 @@ def verdict(kind: str, a, b, threshold: float, *, min_seeds: int = 3, min_episod
         result.update(verdict="not defined", reason="b's success rate is 0")
         return result
     scale_b = threshold if kind == "ratio_at_least" else 1.0
-    difference = (t_paired(a, b, scale_b=scale_b) if interval == "t"
-                  else bootstrap_paired(a, b, scale_b=scale_b, resamples=resamples, seed=seed))
+    difference = (
+        t_paired(a, b, scale_b=scale_b)
+        if interval == "t"
+        else bootstrap_paired(a, b, scale_b=scale_b, resamples=resamples, seed=seed)
+    )
     lo, hi = difference["ci95"]
     if kind == "greater":
         holds, fails = lo > threshold, hi <= threshold

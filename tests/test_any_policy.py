@@ -1,6 +1,7 @@
-"""The benchmark serves any LeRobot policy: LeRobot's own ACT trains on collected intercept data and runs paused and
-non-paused through `lerobot-train` / `lerobot-eval`, in processes where `lerobot_policy_tidal` cannot be imported
-(the env distribution `lerobot_env_intercept` registers `--env.type=intercept` through plugin discovery)."""
+"""The benchmark serves any LeRobot policy: LeRobot's own ACT trains on collected intercept data and runs
+paused and non-paused through `lerobot-train` / `lerobot-eval`, in processes where `lerobot_policy_tidal`
+cannot be imported (the env distribution `lerobot_env_intercept` registers `--env.type=intercept` through
+plugin discovery)."""
 
 import json
 import subprocess
@@ -11,35 +12,64 @@ from chunk_timing import LATENCY_PROFILES, held_pattern, parse_call_pattern
 from helpers.cli import BLOCK_TIDAL
 
 # Runs a lerobot CLI module with lerobot_policy_tidal blocked: plugin discovery then logs its failed import.
-WITHOUT_TIDAL = BLOCK_TIDAL + """
+WITHOUT_TIDAL = (
+    BLOCK_TIDAL
+    + """
 import runpy
 
 module = sys.argv.pop(1)
 sys.argv[0] = module
 runpy.run_module(module, run_name="__main__")
 """
+)
 
-# A small ACT: one encoder and decoder layer, no VAE, a randomly initialised ResNet-18 (no weights to download).
-ACT = ["--policy.type=act", "--policy.chunk_size=16", "--policy.n_action_steps=16", "--policy.dim_model=64",
-       "--policy.n_heads=2", "--policy.dim_feedforward=128", "--policy.n_encoder_layers=1",
-       "--policy.n_decoder_layers=1", "--policy.use_vae=false", "--policy.pretrained_backbone_weights=null",
-       "--policy.device=cpu", "--policy.push_to_hub=false"]
+# A small ACT: one encoder and decoder layer, no VAE, a randomly initialised ResNet-18 (no weights to
+# download).
+ACT = [
+    "--policy.type=act",
+    "--policy.chunk_size=16",
+    "--policy.n_action_steps=16",
+    "--policy.dim_model=64",
+    "--policy.n_heads=2",
+    "--policy.dim_feedforward=128",
+    "--policy.n_encoder_layers=1",
+    "--policy.n_decoder_layers=1",
+    "--policy.use_vae=false",
+    "--policy.pretrained_backbone_weights=null",
+    "--policy.device=cpu",
+    "--policy.push_to_hub=false",
+]
 
 
 def _run_without_tidal(module: str, *args: str, timeout: float = 900) -> subprocess.CompletedProcess:
-    proc = subprocess.run([sys.executable, "-c", WITHOUT_TIDAL, module, *args], capture_output=True, text=True,
-                          timeout=timeout)
-    assert proc.returncode == 0, f"{module} exited {proc.returncode}\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}"
-    assert "lerobot_policy_tidal is blocked in this test" in proc.stderr  # discovery tried it, and it stayed out
+    proc = subprocess.run(
+        [sys.executable, "-c", WITHOUT_TIDAL, module, *args], capture_output=True, text=True, timeout=timeout
+    )
+    assert proc.returncode == 0, (
+        f"{module} exited {proc.returncode}\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}"
+    )
+    assert (
+        "lerobot_policy_tidal is blocked in this test" in proc.stderr
+    )  # discovery tried it, and it stayed out
     return proc
 
 
 @pytest.fixture(scope="module")
 def act_checkpoint(tmp_path_factory, intercept_dataset):
     out = tmp_path_factory.mktemp("act") / "train"
-    _run_without_tidal("lerobot.scripts.lerobot_train", *ACT, "--dataset.repo_id=local/intercept_easy",
-                       f"--dataset.root={intercept_dataset}", "--steps=4", "--batch_size=2", "--save_freq=4",
-                       "--log_freq=2", "--num_workers=0", "--trackio.enable=false", f"--output_dir={out}")
+    _run_without_tidal(
+        "lerobot.scripts.lerobot_train",
+        *ACT,
+        "--dataset.repo_id=local/intercept_easy",
+        f"--dataset.root={intercept_dataset}",
+        "--steps=4",
+        "--batch_size=2",
+        "--save_freq=4",
+        "--log_freq=2",
+        "--num_workers=0",
+        "--trackio.enable=false",
+        f"--output_dir={out}",
+    )
     return out / "checkpoints" / "last" / "pretrained_model"
 
 
@@ -48,18 +78,32 @@ def test_lerobots_act_runs_on_the_benchmark_without_the_tidal_plugin(tmp_path, a
     config = json.loads((act_checkpoint / "config.json").read_text())
     assert config["type"] == "act" and "observation.images.workspace" in config["input_features"]
     held_log, out = tmp_path / "held.jsonl", tmp_path / "eval"
-    env = ["--env.type=intercept", "--env.task=easy", "--env.image_size=32", "--env.episode_length=40",
-           f"--env.protocol={protocol}", f"--env.held_log_path={held_log}"]
+    env = [
+        "--env.type=intercept",
+        "--env.task=easy",
+        "--env.image_size=32",
+        "--env.episode_length=40",
+        f"--env.protocol={protocol}",
+        f"--env.held_log_path={held_log}",
+    ]
     if protocol == "non_paused":  # no --env.call_pattern: the env takes it from ACT's chunk_inference_spec()
         env += ["--env.latency_profile=orin"]
-    _run_without_tidal("lerobot.scripts.lerobot_eval", f"--policy.path={act_checkpoint}", "--policy.device=cpu",
-                       *env, "--eval.n_episodes=1", "--eval.batch_size=1", f"--output_dir={out}")
+    _run_without_tidal(
+        "lerobot.scripts.lerobot_eval",
+        f"--policy.path={act_checkpoint}",
+        "--policy.device=cpu",
+        *env,
+        "--eval.n_episodes=1",
+        "--eval.batch_size=1",
+        f"--output_dir={out}",
+    )
     assert json.loads((out / "eval_info.json").read_text())["overall"]["n_episodes"] == 1
     (episode,) = [json.loads(line) for line in held_log.read_text().splitlines()]
     if protocol == "paused":
         assert set(episode["held"]) == {0} and len(episode["held"]) == 40
-    else:  # ACT runs a full inference, then plays the other 15 actions of its chunk: each full call holds the arm
-        # for the profile's full-inference time, queued calls hold nothing
+    else:
+        # ACT runs a full inference, then plays the other 15 actions of its chunk: each full call holds the
+        # arm for the profile's full-inference time, queued calls hold nothing
         expected = held_pattern(parse_call_pattern("full,queued*15"), LATENCY_PROFILES["orin"])
         assert expected[0] > 0 and set(expected[1:]) == {0}
         assert episode["held"] == [expected[i % 16] for i in range(len(episode["held"]))]
@@ -67,30 +111,55 @@ def test_lerobots_act_runs_on_the_benchmark_without_the_tidal_plugin(tmp_path, a
 
 
 def test_a_call_pattern_other_than_acts_own_is_refused_before_the_first_episode(tmp_path, act_checkpoint):
-    """`tidal` is a registered pattern (TIDAL's plugin is importable here), but not what ACT computes per call."""
+    """`tidal` is a registered pattern (TIDAL's plugin is importable here), but not what ACT computes per
+    call."""
     from helpers.cli import run_cli
 
     with pytest.raises(AssertionError) as err:
-        run_cli("lerobot-eval", f"--policy.path={act_checkpoint}", "--policy.device=cpu", "--env.type=intercept",
-                "--env.task=easy", "--env.image_size=32", "--env.protocol=non_paused", "--env.call_pattern=tidal",
-                "--eval.n_episodes=1", f"--output_dir={tmp_path / 'eval'}")
+        run_cli(
+            "lerobot-eval",
+            f"--policy.path={act_checkpoint}",
+            "--policy.device=cpu",
+            "--env.type=intercept",
+            "--env.task=easy",
+            "--env.image_size=32",
+            "--env.protocol=non_paused",
+            "--env.call_pattern=tidal",
+            "--eval.n_episodes=1",
+            f"--output_dir={tmp_path / 'eval'}",
+        )
     last = str(err.value).strip().splitlines()[-1]
     assert last.startswith("error: --env.call_pattern=macro,queued*3,micro"), last
-    assert "full,queued*15 (from act's chunk_inference_spec(): prediction_steps=16, execution_steps=16)" in last
+    assert (
+        "full,queued*15 (from act's chunk_inference_spec(): prediction_steps=16, execution_steps=16)" in last
+    )
     assert not (tmp_path / "eval").exists() or not (tmp_path / "eval" / "eval_info.json").exists()
 
 
-@pytest.mark.parametrize("overrides,pattern,source", [
-    ({}, "full,queued*15", "chunk_inference_spec(): prediction_steps=16, execution_steps=16"),
-    ({"n_action_steps": 4}, "full,queued*3", "chunk_inference_spec(): prediction_steps=16, execution_steps=4"),
-    # ACT's chunk contract refuses temporal ensembling; its select_action then computes a chunk every call.
-    ({"n_action_steps": 1, "temporal_ensemble_coeff": 0.01}, "full", "n_action_steps=1 (its chunk_inference_spec()"),
-])
-def test_the_env_reads_a_lerobot_policys_calls_from_its_chunk_contract(act_checkpoint, overrides, pattern, source):
+@pytest.mark.parametrize(
+    "overrides,pattern,source",
+    [
+        ({}, "full,queued*15", "chunk_inference_spec(): prediction_steps=16, execution_steps=16"),
+        (
+            {"n_action_steps": 4},
+            "full,queued*3",
+            "chunk_inference_spec(): prediction_steps=16, execution_steps=4",
+        ),
+        # ACT's chunk contract refuses temporal ensembling; its select_action then computes a chunk every
+        # call.
+        (
+            {"n_action_steps": 1, "temporal_ensemble_coeff": 0.01},
+            "full",
+            "n_action_steps=1 (its chunk_inference_spec()",
+        ),
+    ],
+)
+def test_the_env_reads_a_lerobot_policys_calls_from_its_chunk_contract(
+    act_checkpoint, overrides, pattern, source
+):
+    from gym_intercept.eval_hooks import policy_calls
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.policies.factory import get_policy_class
-
-    from gym_intercept.eval_hooks import policy_calls
 
     config = PreTrainedConfig.from_pretrained(act_checkpoint)
     for field, value in overrides.items():

@@ -1,6 +1,8 @@
-"""Asynchronous intent refresh: the backbone runs in a background thread while micro steps use the previous intent.
+"""Asynchronous intent refresh: the backbone runs in a background thread while micro steps use the previous
+intent.
 
-Fake callables pin down which intent every micro step uses; a tiny real TidalPolicy checks the option end to end.
+Fake callables pin down which intent every micro step uses; a tiny real TidalPolicy checks the option end to
+end.
 """
 
 import concurrent.futures
@@ -53,8 +55,16 @@ class Fakes:
 
 
 def inference_loop(fakes: Fakes, **kwargs) -> InferenceLoop:
-    return InferenceLoop(fakes.encode, fakes.generate, schedule="tidal", chunk_size=H, n_action_steps=N,
-                                intent_refresh_steps=R, flow_steps=1, **kwargs)
+    return InferenceLoop(
+        fakes.encode,
+        fakes.generate,
+        schedule="tidal",
+        chunk_size=H,
+        n_action_steps=N,
+        intent_refresh_steps=R,
+        flow_steps=1,
+        **kwargs,
+    )
 
 
 def run(sched: InferenceLoop, frames) -> list[int]:
@@ -94,8 +104,24 @@ def test_launch_at_16_swap_at_20_micro_steps_16_to_19_use_frame_0():
     executed += run(sched, range(20, 64))
     assert executed == [0] * 20 + [16] * 16 + [32] * 16 + [48] * 12
     # call -> intent frame for every micro step: the swap is exactly 4 calls after each launch
-    assert fakes.intent_of_call == {0: 0, 4: 0, 8: 0, 12: 0, 16: 0, 20: 16, 24: 16, 28: 16,
-                                    32: 16, 36: 32, 40: 32, 44: 32, 48: 32, 52: 48, 56: 48, 60: 48}
+    assert fakes.intent_of_call == {
+        0: 0,
+        4: 0,
+        8: 0,
+        12: 0,
+        16: 0,
+        20: 16,
+        24: 16,
+        28: 16,
+        32: 16,
+        36: 32,
+        40: 32,
+        44: 32,
+        48: 32,
+        52: 48,
+        56: 48,
+        60: 48,
+    }
     assert sched.intent_step == 48
     # the first intent on the caller's thread, every refresh on the worker
     assert fakes.encodes[0][1] == threading.current_thread().name
@@ -153,8 +179,17 @@ def test_an_error_of_the_background_backbone_reaches_the_caller_at_the_swap():
             raise RuntimeError("backbone failed")
         return {"frame": 0}
 
-    sched = InferenceLoop(encode, Fakes().generate, schedule="tidal", chunk_size=H, n_action_steps=N,
-                                 intent_refresh_steps=R, flow_steps=1, async_refresh=True, async_swap_calls=4)
+    sched = InferenceLoop(
+        encode,
+        Fakes().generate,
+        schedule="tidal",
+        chunk_size=H,
+        n_action_steps=N,
+        intent_refresh_steps=R,
+        flow_steps=1,
+        async_refresh=True,
+        async_swap_calls=4,
+    )
     run(sched, range(20))
     with pytest.raises(RuntimeError, match="backbone failed"):
         sched.step({"frame": 20})
@@ -211,19 +246,38 @@ def test_reset_discards_a_finished_intent_that_was_not_adopted_yet():
 # -- validation ---------------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize(("kwargs", "message"), [
-    (dict(async_intent_refresh=True, inference_schedule="replan"),
-     r"TidalConfig\.async_intent_refresh is only meaningful for inference_schedule='tidal' \(got "
-     r"inference_schedule='replan'.*set async_intent_refresh=false or inference_schedule='tidal'"),
-    (dict(async_intent_refresh=True, inference_schedule="open_loop"),
-     r"only meaningful for inference_schedule='tidal'"),
-    (dict(async_intent_swap_calls=4), r"TidalConfig\.async_intent_swap_calls needs async_intent_refresh=true"),
-    (dict(async_intent_refresh=True, async_intent_swap_calls=6),
-     r"TidalConfig\.async_intent_swap_calls \(6\) must be a positive multiple of n_action_steps \(4\) below "
-     r"intent_refresh_steps \(16\)"),
-    (dict(async_intent_refresh=True, async_intent_swap_calls=16), r"async_intent_swap_calls \(16\) must be"),
-    (dict(async_intent_refresh=True, async_intent_swap_calls=0), r"async_intent_swap_calls \(0\) must be"),
-])
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        (
+            dict(async_intent_refresh=True, inference_schedule="replan"),
+            r"TidalConfig\.async_intent_refresh is only meaningful for inference_schedule='tidal' \(got "
+            r"inference_schedule='replan'.*set async_intent_refresh=false or inference_schedule='tidal'",
+        ),
+        (
+            dict(async_intent_refresh=True, inference_schedule="open_loop"),
+            r"only meaningful for inference_schedule='tidal'",
+        ),
+        (
+            dict(async_intent_swap_calls=4),
+            r"TidalConfig\.async_intent_swap_calls needs async_intent_refresh=true",
+        ),
+        (
+            dict(async_intent_refresh=True, async_intent_swap_calls=6),
+            r"TidalConfig\.async_intent_swap_calls \(6\) must be a positive multiple of n_action_steps \(4\) "
+            r"below "
+            r"intent_refresh_steps \(16\)",
+        ),
+        (
+            dict(async_intent_refresh=True, async_intent_swap_calls=16),
+            r"async_intent_swap_calls \(16\) must be",
+        ),
+        (
+            dict(async_intent_refresh=True, async_intent_swap_calls=0),
+            r"async_intent_swap_calls \(0\) must be",
+        ),
+    ],
+)
 def test_config_validation_names_the_field_and_the_fix(kwargs, message):
     with pytest.raises(ValueError, match=message):
         TidalConfig(device="cpu", **kwargs)
@@ -232,25 +286,37 @@ def test_config_validation_names_the_field_and_the_fix(kwargs, message):
 def test_config_accepts_the_options_for_tidal():
     cfg = TidalConfig(device="cpu", async_intent_refresh=True, async_intent_swap_calls=12)
     assert cfg.async_intent_swap_calls == 12
-    assert TidalConfig(device="cpu", intent_refresh_steps=32, async_intent_refresh=True,
-                       async_intent_swap_calls=28).async_intent_swap_calls == 28
+    assert (
+        TidalConfig(
+            device="cpu", intent_refresh_steps=32, async_intent_refresh=True, async_intent_swap_calls=28
+        ).async_intent_swap_calls
+        == 28
+    )
 
 
-@pytest.mark.parametrize("kwargs", [dict(schedule="replan", async_refresh=True),
-                                    dict(schedule="tidal", async_swap_calls=4),
-                                    dict(schedule="tidal", async_refresh=True, async_swap_calls=2)])
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        dict(schedule="replan", async_refresh=True),
+        dict(schedule="tidal", async_swap_calls=4),
+        dict(schedule="tidal", async_refresh=True, async_swap_calls=2),
+    ],
+)
 def test_scheduler_refuses_what_the_config_refuses(kwargs):
     with pytest.raises(ValueError):
-        InferenceLoop(None, None, chunk_size=H, n_action_steps=N, intent_refresh_steps=R, flow_steps=1,
-                             **kwargs)
+        InferenceLoop(
+            None, None, chunk_size=H, n_action_steps=N, intent_refresh_steps=R, flow_steps=1, **kwargs
+        )
 
 
-# -- a real tiny TidalPolicy -----------------------------------------------------------------------------------
+# -- a real tiny TidalPolicy ---------------------------------------------------------------------------------
 
 TINY = dict(backbone_dim=32, backbone_layers=1, dim_model=32, n_head_layers=1, dim_feedforward=64)
 FEATURES = dict(
-    input_features={"observation.image": PolicyFeature(FeatureType.VISUAL, (3, 32, 32)),
-                    "observation.state": PolicyFeature(FeatureType.STATE, (7,))},
+    input_features={
+        "observation.image": PolicyFeature(FeatureType.VISUAL, (3, 32, 32)),
+        "observation.state": PolicyFeature(FeatureType.STATE, (7,)),
+    },
     output_features={"action": PolicyFeature(FeatureType.ACTION, (4,))},
 )
 
@@ -268,8 +334,13 @@ def tiny_policy(**kwargs) -> TidalPolicy:
 
 def observations(steps: int) -> list[dict]:
     g = torch.Generator().manual_seed(3)
-    return [{"observation.image": torch.rand(1, 3, 32, 32, generator=g),
-             "observation.state": torch.randn(1, 7, generator=g)} for _ in range(steps)]
+    return [
+        {
+            "observation.image": torch.rand(1, 3, 32, 32, generator=g),
+            "observation.state": torch.randn(1, 7, generator=g),
+        }
+        for _ in range(steps)
+    ]
 
 
 def rollout(policy: TidalPolicy, steps: int = 64) -> torch.Tensor:
@@ -306,7 +377,7 @@ def test_tiny_policy_deterministic_swap_uses_the_previous_intent_for_exactly_swa
     assert torch.equal(on, rollout(tiny_policy(async_intent_refresh=True, async_intent_swap_calls=4)))
     stale = torch.zeros(64, dtype=torch.bool)
     for launch in (16, 32, 48):
-        stale[launch:launch + 4] = True  # frame launch - 16's intent instead of frame launch's
+        stale[launch : launch + 4] = True  # frame launch - 16's intent instead of frame launch's
     assert torch.equal(on[~stale], sync[~stale])  # the same intents, the same noise: the same actions
     for launch in (16, 32, 48):
-        assert not torch.allclose(on[launch:launch + 4], sync[launch:launch + 4])
+        assert not torch.allclose(on[launch : launch + 4], sync[launch : launch + 4])

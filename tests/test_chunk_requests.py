@@ -13,10 +13,21 @@ from lerobot_policy_tidal import TidalConfig, TidalPolicy
 
 def _policy(schedule: str = "tidal") -> TidalPolicy:
     cfg = TidalConfig(
-        device="cpu", inference_schedule=schedule, chunk_size=16, n_action_steps=4, dim_model=32, n_heads=2, n_head_layers=1,
-        dim_feedforward=64, backbone_dim=32, backbone_layers=1, backbone_heads=2,
-        input_features={"observation.image": PolicyFeature(FeatureType.VISUAL, (3, 32, 32)),
-                        "observation.state": PolicyFeature(FeatureType.STATE, (2,))},
+        device="cpu",
+        inference_schedule=schedule,
+        chunk_size=16,
+        n_action_steps=4,
+        dim_model=32,
+        n_heads=2,
+        n_head_layers=1,
+        dim_feedforward=64,
+        backbone_dim=32,
+        backbone_layers=1,
+        backbone_heads=2,
+        input_features={
+            "observation.image": PolicyFeature(FeatureType.VISUAL, (3, 32, 32)),
+            "observation.state": PolicyFeature(FeatureType.STATE, (2,)),
+        },
         output_features={"action": PolicyFeature(FeatureType.ACTION, (2,))},
     )
     return TidalPolicy(cfg).eval()
@@ -24,8 +35,11 @@ def _policy(schedule: str = "tidal") -> TidalPolicy:
 
 def _obs(seed: int) -> dict:
     g = torch.Generator().manual_seed(seed)
-    return {"observation.image": torch.rand(1, 3, 32, 32, generator=g),
-            "observation.state": torch.randn(1, 2, generator=g), "task": ["a"]}
+    return {
+        "observation.image": torch.rand(1, 3, 32, 32, generator=g),
+        "observation.state": torch.randn(1, 2, generator=g),
+        "task": ["a"],
+    }
 
 
 def test_a_chunk_request_is_the_next_micro_cycle_on_the_cached_intent():
@@ -38,8 +52,10 @@ def test_a_chunk_request_is_the_next_micro_cycle_on_the_cached_intent():
     counts = policy.call_counts
     # H = 16 = intent_refresh_steps, N = 4: the backbone runs on calls 0 and 4, on those calls' observations.
     assert (counts.backbone_calls, counts.chunks, counts.head_evals, counts.steps) == (2, 8, 8, 32)
-    assert [s.tolist() for s in encoded] == [_obs(0)["observation.state"].tolist(),
-                                            _obs(4)["observation.state"].tolist()]
+    assert [s.tolist() for s in encoded] == [
+        _obs(0)["observation.state"].tolist(),
+        _obs(4)["observation.state"].tolist(),
+    ]
     # Call 5 used call 4's intent and call 5's state.
     intent = encode(_obs(4))
     policy.reset()
@@ -62,7 +78,8 @@ def test_a_chunk_request_pairs_its_frame_with_the_previous_requests():
     policy = TidalPolicy(cfg).eval()
     pairs = []
     policy.motion.register_forward_pre_hook(
-        lambda mod, args: pairs.append(tuple(round(frame[0, 0, 0, 0].item(), 3) for frame in args)))
+        lambda mod, args: pairs.append(tuple(round(frame[0, 0, 0, 0].item(), 3) for frame in args))
+    )
     for k in range(4):  # each request stands for N = 4 control steps: its partner is the request before it
         policy.predict_action_chunk({**_obs(k), "observation.image": torch.full((1, 3, 32, 32), k / 10)})
     assert pairs == [(0.0, 0.0), (0.0, 0.1), (0.1, 0.2), (0.2, 0.3)]
@@ -85,30 +102,49 @@ def test_the_chunk_contract_is_one_current_observation_and_the_executed_prefix(s
     policy.config.latency_stages = 4  # a training window of four stages: observation_delta_indices is not [0]
     assert policy.config.observation_delta_indices not in (None, [0])
     spec = policy.chunk_inference_spec()
-    assert (spec.prediction_steps, spec.execution_steps, spec.current_observation_only) == (16, executed, True)
+    assert (spec.prediction_steps, spec.execution_steps, spec.current_observation_only) == (
+        16,
+        executed,
+        True,
+    )
     assert set(spec.modes) == {ExecutionMode.CHUNK, ExecutionMode.RTC_GUIDED} and spec.training_max_delay == 0
     policy.predict_action_chunk(_obs(0))
     assert policy.call_counts.steps == executed
 
 
 def _features(**shapes) -> tuple[FeatureSpec, ...]:
-    return tuple(FeatureSpec(name, shape, "uint8" if kind == "rgb" else "float32", kind, (), "s")
-                 for name, (kind, shape) in shapes.items())
+    return tuple(
+        FeatureSpec(name, shape, "uint8" if kind == "rgb" else "float32", kind, (), "s")
+        for name, (kind, shape) in shapes.items()
+    )
 
 
 def test_a_server_supplies_exactly_the_features_the_policy_reads():
     policy = _policy()
     policy.config.input_features["observation.contact"] = PolicyFeature(FeatureType.STATE, (1,))
     image, state = ("rgb", (32, 32, 3)), ("tensor", (2,))
-    policy.validate_chunk_input_features(_features(**{"observation.image": image, "observation.state": state}))
+    policy.validate_chunk_input_features(
+        _features(**{"observation.image": image, "observation.state": state})
+    )
     # motion_source='none' reads no contact: a server need not (and must not) supply it.
     with pytest.raises(ValueError, match=r"missing \[\], not read \['observation.contact'\]"):
-        policy.validate_chunk_input_features(_features(**{"observation.image": image, "observation.state": state,
-                                                          "observation.contact": ("tensor", (1,))}))
-    with pytest.raises(ValueError, match=r"'observation.image' is rgb \[32, 32, 3\].*trained on rgb \[32, 32, 3\]|"
-                                         r"'observation.image' is rgb \[48, 48, 3\]"):
-        policy.validate_chunk_input_features(_features(**{"observation.image": ("rgb", (48, 48, 3)),
-                                                          "observation.state": state}))
+        policy.validate_chunk_input_features(
+            _features(
+                **{
+                    "observation.image": image,
+                    "observation.state": state,
+                    "observation.contact": ("tensor", (1,)),
+                }
+            )
+        )
+    with pytest.raises(
+        ValueError,
+        match=r"'observation.image' is rgb \[32, 32, 3\].*trained on rgb \[32, 32, 3\]|"
+        r"'observation.image' is rgb \[48, 48, 3\]",
+    ):
+        policy.validate_chunk_input_features(
+            _features(**{"observation.image": ("rgb", (48, 48, 3)), "observation.state": state})
+        )
 
 
 def _rtc_policy(schedule: str, max_guidance_weight: float) -> TidalPolicy:
@@ -121,10 +157,10 @@ def _rtc_policy(schedule: str, max_guidance_weight: float) -> TidalPolicy:
 
 
 def test_rtc_guidance_on_the_one_step_micro_loop_is_a_blend_towards_the_previous_chunk():
-    """One Euler step from noise x0: x1 = x̂ + w_g · W ⊙ (prev − x̂), x̂ the unguided one-step chunk, W LeRobot's
-    prefix weights (1 up to the delay, a linear ramp to the execution horizon, 0 after) and w_g the guidance
-    weight at τ = 0, which RTC clamps to max_guidance_weight. With max_guidance_weight = 1 the actions within the
-    delay are exactly the previous chunk's and the ramp blends the two."""
+    """One Euler step from noise x0: x1 = x̂ + w_g · W ⊙ (prev − x̂), x̂ the unguided one-step chunk, W
+    LeRobot's prefix weights (1 up to the delay, a linear ramp to the execution horizon, 0 after) and w_g the
+    guidance weight at τ = 0, which RTC clamps to max_guidance_weight. With max_guidance_weight = 1 the
+    actions within the delay are exactly the previous chunk's and the ramp blends the two."""
     policy = _rtc_policy("tidal", max_guidance_weight=1.0)
     obs, noise = _obs(1), torch.randn(1, 16, 2, generator=torch.Generator().manual_seed(0))
     intent = policy.encode_intent(obs)
@@ -147,13 +183,15 @@ def test_rtc_guidance_default_weight_extrapolates_one_step_past_the_previous_chu
     obs, noise = _obs(1), torch.randn(1, 16, 2, generator=torch.Generator().manual_seed(0))
     free = policy.predict_action_chunk(obs, continue_schedule=False, noise=noise)  # no prefix: unguided
     prev = torch.randn(8, 2, generator=torch.Generator().manual_seed(1))
-    guided = policy.predict_action_chunk(obs, continue_schedule=False, noise=noise, inference_delay=3,
-                                         prev_chunk_left_over=prev)
+    guided = policy.predict_action_chunk(
+        obs, continue_schedule=False, noise=noise, inference_delay=3, prev_chunk_left_over=prev
+    )
     torch.testing.assert_close(guided[0, :3], free[0, :3] + 10 * (prev[:3] - free[0, :3]))
 
 
-@pytest.mark.parametrize("schedule,weight,warned", [("tidal", 10.0, True), ("tidal", 1.0, False),
-                                                     ("replan", 10.0, False)])
+@pytest.mark.parametrize(
+    "schedule,weight,warned", [("tidal", 10.0, True), ("tidal", 1.0, False), ("replan", 10.0, False)]
+)
 def test_a_guidance_weight_above_one_on_a_one_step_head_is_warned_about(caplog, schedule, weight, warned):
     """The default weight (10) on TIDAL's one Euler step lands ten times past the previous chunk (above); the
     baselines' four-step integration is what LeRobot's default is made for."""
@@ -171,7 +209,9 @@ def test_an_execution_horizon_beyond_the_chunk_is_refused_when_rtc_is_set_up(hor
     """lerobot-rollout and lerobot-eval both set RTC up through init_rtc_processor, before the first chunk."""
     policy = _policy("tidal")
     policy.config.rtc_config = RTCConfig(execution_horizon=horizon, max_guidance_weight=1.0)
-    with pytest.raises(ValueError, match=rf"execution_horizon={horizon} .*chunk_size=16; give a value from 1 to 16"):
+    with pytest.raises(
+        ValueError, match=rf"execution_horizon={horizon} .*chunk_size=16; give a value from 1 to 16"
+    ):
         policy.init_rtc_processor()
     policy.config.rtc_config = RTCConfig(execution_horizon=16, max_guidance_weight=1.0)
     policy.init_rtc_processor()  # the whole chunk is allowed
@@ -182,17 +222,18 @@ def test_rtc_guides_the_baselines_multi_step_integration():
     obs, noise = _obs(2), torch.randn(1, 16, 2, generator=torch.Generator().manual_seed(0))
     prev = torch.randn(8, 2, generator=torch.Generator().manual_seed(1))
     free = policy.predict_action_chunk(obs, continue_schedule=False, noise=noise)
-    guided = policy.predict_action_chunk(obs, continue_schedule=False, noise=noise, inference_delay=3,
-                                         prev_chunk_left_over=prev)
+    guided = policy.predict_action_chunk(
+        obs, continue_schedule=False, noise=noise, inference_delay=3, prev_chunk_left_over=prev
+    )
     # Four guided steps pull the frozen prefix towards the previous chunk; the unweighted tail is not guided.
     assert (guided[0, :3] - prev[:3]).abs().mean() < 0.5 * (free[0, :3] - prev[:3]).abs().mean()
     assert policy.call_counts.head_evals == 0
 
 
 def test_rtc_requests_follow_each_other_by_their_delay_and_refresh_the_intent_by_elapsed_steps():
-    """LeRobot's RTC runner requests the next chunk as soon as one lands: the steps between two requests are the
-    measured delay. With delay 3 the first intent is encoded at step 0, the next once 16 steps have passed (the
-    request at step 18)."""
+    """LeRobot's RTC runner requests the next chunk as soon as one lands: the steps between two requests are
+    the measured delay. With delay 3 the first intent is encoded at step 0, the next once 16 steps have passed
+    (the request at step 18)."""
     policy = _policy()
     for k in range(8):
         policy.predict_action_chunk(_obs(k), inference_delay=0 if k == 0 else 3)

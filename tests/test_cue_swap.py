@@ -5,31 +5,44 @@ import json
 
 import pytest
 import torch
+from helpers.weights import perturb_weights
 from lerobot.configs.types import FeatureType, PolicyFeature
 from safetensors.torch import save_file
 
-from helpers.weights import perturb_weights
 from lerobot_policy_tidal import TidalConfig, TidalPolicy
 from lerobot_policy_tidal.motion import MotionPredictor
 from reproduction.stages import cue_checkpoint
 
-FEATURES = {"observation.image": PolicyFeature(FeatureType.VISUAL, (3, 32, 32)),
-            "observation.state": PolicyFeature(FeatureType.STATE, (7,)),
-            "observation.contact": PolicyFeature(FeatureType.STATE, (1,)),
-            "observation.environment_state": PolicyFeature(FeatureType.ENV, (7,))}
+FEATURES = {
+    "observation.image": PolicyFeature(FeatureType.VISUAL, (3, 32, 32)),
+    "observation.state": PolicyFeature(FeatureType.STATE, (7,)),
+    "observation.contact": PolicyFeature(FeatureType.STATE, (1,)),
+    "observation.environment_state": PolicyFeature(FeatureType.ENV, (7,)),
+}
 
 
 def observation(env_state: torch.Tensor, frame: torch.Tensor) -> dict:
-    return {"observation.image": frame, "observation.state": torch.zeros(1, 7), "observation.contact": torch.zeros(1, 1),
-            "observation.environment_state": env_state, "motion.previous_frame": torch.zeros(1, 3, 32, 32)}
+    return {
+        "observation.image": frame,
+        "observation.state": torch.zeros(1, 7),
+        "observation.contact": torch.zeros(1, 1),
+        "observation.environment_state": env_state,
+        "motion.previous_frame": torch.zeros(1, 3, 32, 32),
+    }
 
 
 def privileged_model_and_motion(tmp_path) -> tuple[TidalPolicy, MotionPredictor]:
-    """A privileged-cue policy saved to tmp_path/privileged and a φ_motion saved to tmp_path/motion.safetensors,
-    both with perturbed weights."""
-    config = TidalConfig(device="cpu", input_features=FEATURES,
-                         output_features={"action": PolicyFeature(FeatureType.ACTION, (4,))},
-                         motion_source="privileged", motion_image_size=32, backbone_dim=32, dim_model=32)
+    """A privileged-cue policy saved to tmp_path/privileged and a φ_motion saved to
+    tmp_path/motion.safetensors, both with perturbed weights."""
+    config = TidalConfig(
+        device="cpu",
+        input_features=FEATURES,
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (4,))},
+        motion_source="privileged",
+        motion_image_size=32,
+        backbone_dim=32,
+        dim_model=32,
+    )
     privileged = perturb_weights(TidalPolicy(config), seed=0)
     privileged.save_pretrained(tmp_path / "privileged")
     motion = perturb_weights(MotionPredictor(64, 32, 6, with_frame=True), seed=1)
@@ -39,11 +52,15 @@ def privileged_model_and_motion(tmp_path) -> tuple[TidalPolicy, MotionPredictor]
 
 def test_a_swapped_model_keeps_its_weights_and_reads_the_other_cue(tmp_path):
     privileged, motion = privileged_model_and_motion(tmp_path)
-    (tmp_path / "motion.json").write_text(json.dumps({"args": {"input": "difference_and_frame", "motion_dim": 64,
-                                                               "image_size": 32}}))
+    (tmp_path / "motion.json").write_text(
+        json.dumps({"args": {"input": "difference_and_frame", "motion_dim": 64, "image_size": 32}})
+    )
 
-    decoded = TidalPolicy.from_pretrained(cue_checkpoint(
-        tmp_path / "privileged", "decoded", tmp_path / "motion.safetensors", tmp_path / "decoded"))
+    decoded = TidalPolicy.from_pretrained(
+        cue_checkpoint(
+            tmp_path / "privileged", "decoded", tmp_path / "motion.safetensors", tmp_path / "decoded"
+        )
+    )
     assert decoded.config.motion_source == "predicted" and decoded.config.motion_representation == "decoded"
     own = {k: v for k, v in decoded.state_dict().items() if not k.startswith("motion.")}
     assert own.keys() == privileged.state_dict().keys()
@@ -55,8 +72,9 @@ def test_a_swapped_model_keeps_its_weights_and_reads_the_other_cue(tmp_path):
         assert torch.allclose(decoded.fuse_state(observation(env_state, frame))[:, 7:], want)
         assert torch.allclose(decoded.fuse_state(observation(-env_state, frame))[:, 7:], want)
 
-    back = TidalPolicy.from_pretrained(cue_checkpoint(
-        tmp_path / "decoded", "privileged", tmp_path / "motion.safetensors", tmp_path / "back"))
+    back = TidalPolicy.from_pretrained(
+        cue_checkpoint(tmp_path / "decoded", "privileged", tmp_path / "motion.safetensors", tmp_path / "back")
+    )
     assert back.motion is None and back.config.motion_source == "privileged"
     assert back.state_dict().keys() == privileged.state_dict().keys()
     with torch.no_grad():
@@ -72,8 +90,12 @@ def test_a_checkpoint_without_motion_weights_loads_with_a_pretrained_motion_pred
 
     def load(**overrides) -> TidalPolicy:
         loaded = PreTrainedConfig.from_pretrained(tmp_path / "privileged")
-        for name, value in {"motion_source": "predicted", "motion_representation": "decoded",
-                            "motion_input": "difference_and_frame", **overrides}.items():
+        for name, value in {
+            "motion_source": "predicted",
+            "motion_representation": "decoded",
+            "motion_input": "difference_and_frame",
+            **overrides,
+        }.items():
             setattr(loaded, name, value)
         return TidalPolicy.from_pretrained(tmp_path / "privileged", config=loaded)
 
@@ -85,6 +107,9 @@ def test_a_checkpoint_without_motion_weights_loads_with_a_pretrained_motion_pred
         want = motion.pretrain_head(motion(torch.zeros(1, 3, 32, 32), frame))
         assert torch.allclose(decoded.fuse_state(observation(torch.randn(1, 7), frame))[:, 7:], want)
     decoded.save_pretrained(tmp_path / "saved")  # self-contained: φ_motion's weights in model.safetensors
-    assert TidalPolicy.from_pretrained(tmp_path / "saved").motion.state_dict().keys() == motion.state_dict().keys()
+    assert (
+        TidalPolicy.from_pretrained(tmp_path / "saved").motion.state_dict().keys()
+        == motion.state_dict().keys()
+    )
     with pytest.raises(RuntimeError, match=r"missing: \['motion\."):  # no φ_motion anywhere: refused
         load()

@@ -1,6 +1,7 @@
-"""`make demo`'s console: its own stage lines, one progress bar and time per stage, each stage's output in the log
-file it names, the table last; a failing stage shows its log's last lines and the log's path. Run on a tiny
-budget (2 episodes, 4 steps, 1 episode a row): what is checked is the output, not what the model learns."""
+"""`make demo`'s console: its own stage lines, one progress bar and time per stage, each stage's output in the
+log file it names, the table last; a failing stage shows its log's last lines and the log's path. Run on a
+tiny budget (2 episodes, 4 steps, 1 episode a row): what is checked is the output, not what the model
+learns."""
 
 import subprocess
 import sys
@@ -12,8 +13,9 @@ DEMO = Path(__file__).resolve().parents[1] / "examples" / "demo.py"
 
 
 def demo(out: Path, *args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, str(DEMO), "--out", str(out), *args], capture_output=True, text=True,
-                          timeout=900)
+    return subprocess.run(
+        [sys.executable, str(DEMO), "--out", str(out), *args], capture_output=True, text=True, timeout=900
+    )
 
 
 @pytest.fixture(scope="module")
@@ -32,16 +34,24 @@ def test_the_console_shows_the_demos_stages_and_the_table_last(tiny_run):
     assert sum("done in" in line for line in lines) == 5
     assert len(lines) < 25 and not any("INFO" in line or "{'" in line for line in lines)  # no LeRobot dump
     assert lines[-5:-3] == ["| schedule | physics | success | episodes |", "|---|---|---|---|"]
-    assert [line.split(" | ")[:2] for line in lines[-3:]] == [["| TIDAL", "paused"], ["| TIDAL", "non-paused"],
-                                                              ["| open-loop", "non-paused"]]
+    assert [line.split(" | ")[:2] for line in lines[-3:]] == [
+        ["| TIDAL", "paused"],
+        ["| TIDAL", "non-paused"],
+        ["| open-loop", "non-paused"],
+    ]
     assert any(line.startswith(f"logs: {out / 'logs'}") for line in lines)
 
 
 def test_each_stage_writes_its_own_log(tiny_run):
     out, _ = tiny_run
     logs = {p.name: p.read_text() for p in (out / "logs").iterdir()}
-    assert set(logs) == {"collect.log", "train.log", "eval_tidal_paused.log", "eval_tidal_non_paused.log",
-                         "eval_open_loop_non_paused.log"}
+    assert set(logs) == {
+        "collect.log",
+        "train.log",
+        "eval_tidal_paused.log",
+        "eval_tidal_non_paused.log",
+        "eval_open_loop_non_paused.log",
+    }
     assert "collect easy" in logs["collect.log"]
     assert "Training" in logs["train.log"] and "End of training" in logs["train.log"]
     assert all("End of eval" in text for name, text in logs.items() if name.startswith("eval_"))
@@ -52,6 +62,8 @@ def test_a_failing_stage_names_its_log_and_shows_its_end(tmp_path):
     assert proc.returncode == 1
     log = tmp_path / "logs" / "collect.log"
     assert proc.stderr.strip().splitlines()[-1] == (
-        f"[1/5] collect 0 `easy` oracle episodes failed (exit {proc.stderr.split('(exit ')[1].split(')')[0]}); "
-        f"its whole output is in {log}")
+        "[1/5] collect 0 `easy` oracle episodes failed (exit "
+        f"{proc.stderr.split('(exit ')[1].split(')')[0]}); "
+        f"its whole output is in {log}"
+    )
     assert log.read_text().strip().splitlines()[-1] in proc.stderr  # the log's end is on the console

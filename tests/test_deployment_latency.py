@@ -12,21 +12,31 @@ import sys
 import numpy as np
 import pytest
 import torch
-from lerobot.configs.types import FeatureType, PolicyFeature
-
-from helpers.cli import run_cli
 from gym_intercept.env import InterceptEnv
 from gym_intercept.lerobot_config import InterceptEnvConfig
+from helpers.cli import run_cli
+from lerobot.configs.types import FeatureType, PolicyFeature
+
 from lerobot_policy_tidal import TidalConfig, TidalPolicy
 
 PARK = np.array([0.40, 0.0, 0.25, -1.0])
 CALLS = 48  # three macro cycles of 16 calls
 TIDAL_PATTERN = "macro,queued*3,micro,queued*3,micro,queued*3,micro,queued*3"
-TINY = dict(backbone_dim=32, backbone_layers=1, dim_model=32, n_head_layers=1, dim_feedforward=64,
-            motion_dim=16, motion_image_size=32, contact_key=None)
+TINY = dict(
+    backbone_dim=32,
+    backbone_layers=1,
+    dim_model=32,
+    n_head_layers=1,
+    dim_feedforward=64,
+    motion_dim=16,
+    motion_image_size=32,
+    contact_key=None,
+)
 FEATURES = dict(
-    input_features={"observation.image": PolicyFeature(FeatureType.VISUAL, (3, 32, 32)),
-                    "observation.state": PolicyFeature(FeatureType.STATE, (7,))},
+    input_features={
+        "observation.image": PolicyFeature(FeatureType.VISUAL, (3, 32, 32)),
+        "observation.state": PolicyFeature(FeatureType.STATE, (7,)),
+    },
     output_features={"action": PolicyFeature(FeatureType.ACTION, (4,))},
 )
 PINNED = {  # (state offsets o_k, motion-partner offsets p_k), frames after the macro call's
@@ -38,8 +48,13 @@ PINNED = {  # (state offsets o_k, motion-partner offsets p_k), frames after the 
 def matched(profile: str | None, **kwargs) -> TidalConfig:
     if profile is None:
         return TidalConfig(device="cpu", motion_source="predicted", **kwargs)
-    return TidalConfig(device="cpu", deployment_latency=profile, latency_matched_training=True,
-                       motion_source="predicted", **kwargs)
+    return TidalConfig(
+        device="cpu",
+        deployment_latency=profile,
+        latency_matched_training=True,
+        motion_source="predicted",
+        **kwargs,
+    )
 
 
 def tiny_policy(**kwargs) -> TidalPolicy:
@@ -51,7 +66,10 @@ def tiny_policy(**kwargs) -> TidalPolicy:
 def traced(S: list[int], cfg: TidalConfig, start: int) -> tuple[list[int], list[int]]:
     """(S[start + kN] - S[start], S[start + kN - N] - S[start]) for every stage k."""
     N, K = cfg.n_action_steps, cfg.sampled_stages
-    return ([S[start + k * N] - S[start] for k in range(K)], [S[start + k * N - N] - S[start] for k in range(K)])
+    return (
+        [S[start + k * N] - S[start] for k in range(K)],
+        [S[start + k * N - N] - S[start] for k in range(K)],
+    )
 
 
 @pytest.fixture(scope="module")
@@ -62,8 +80,14 @@ def episodes() -> dict:
         if profile is None:
             env = InterceptEnv(task="easy", pixels=False, protocol="paused")
         else:
-            env = InterceptEnv(task="easy", pixels=False, protocol="non_paused", latency_source="declared",
-                               latency_profile=profile, call_pattern=matched(profile).call_pattern)
+            env = InterceptEnv(
+                task="easy",
+                pixels=False,
+                protocol="non_paused",
+                latency_source="declared",
+                latency_profile=profile,
+                call_pattern=matched(profile).call_pattern,
+            )
         obs, info = env.reset(seed=0)
         S, states = [info["sim_steps"]], [obs["agent_pos"]]
         for _ in range(CALLS - 1):
@@ -138,8 +162,10 @@ def test_micro_cam_pair_at_deployment_is_the_training_pair(episodes, monkeypatch
     policy.reset()
     for i in range(CALLS):
         before = len(seen)
-        obs = {"observation.image": torch.full((1, 3, 32, 32), S[i] / 1000.0),
-               "observation.state": torch.as_tensor(agent_pos[i])[None]}
+        obs = {
+            "observation.image": torch.full((1, 3, 32, 32), S[i] / 1000.0),
+            "observation.state": torch.as_tensor(agent_pos[i])[None],
+        }
         policy.select_action(obs)
         if len(seen) > before:
             calls.append(i)
@@ -150,7 +176,8 @@ def test_micro_cam_pair_at_deployment_is_the_training_pair(episodes, monkeypatch
         prev, curr = pairs[R + k * N]
         assert (prev - S[R], curr - S[R]) == (partners[k], states[k])
 
-    # Training: the pair forward() hands φ_motion for a window whose frame at offset j was observed at 100 + j.
+    # Training: the pair forward() hands φ_motion for a window whose frame at offset j was observed at 100 +
+    # j.
     seen.clear()
     B, start = 64, 100
     frames = torch.tensor([start + j for j in cfg.observation_offsets], dtype=torch.float32)
@@ -162,7 +189,7 @@ def test_micro_cam_pair_at_deployment_is_the_training_pair(episodes, monkeypatch
     }
     torch.manual_seed(1)
     policy.forward(batch)
-    (prev, curr), = seen
+    ((prev, curr),) = seen
     trained = {(p - start, c - start) for p, c in zip(prev, curr, strict=True)}
     assert trained == set(zip(partners, states, strict=True))  # 64 samples draw every stage
 
@@ -181,8 +208,10 @@ def _executed(policy: TidalPolicy, calls: int) -> tuple[list[int], list[int]]:
 
     policy._loop.generate = generate
     policy.reset()
-    obs = {"observation.image": torch.rand(1, 3, 32, 32, generator=torch.Generator().manual_seed(0)),
-           "observation.state": torch.zeros(1, 7)}
+    obs = {
+        "observation.image": torch.rand(1, 3, 32, 32, generator=torch.Generator().manual_seed(0)),
+        "observation.state": torch.zeros(1, 7),
+    }
     return [int(policy.select_action(obs)[0, 0]) for _ in range(calls)], made
 
 
@@ -199,7 +228,9 @@ def test_tidal_skips_3_actions_on_the_macro_call_and_1_on_micro_calls():
 
 
 def test_replan_skips_5_actions():
-    actions, made = _executed(tiny_policy(inference_schedule="replan", deployment_latency="orin", skip_elapsed_actions=True), 24)
+    actions, made = _executed(
+        tiny_policy(inference_schedule="replan", deployment_latency="orin", skip_elapsed_actions=True), 24
+    )
     assert made == list(range(0, 24, 4))
     assert actions == [5, 6, 7, 8] * 6
 
@@ -214,8 +245,13 @@ def test_open_loop_executes_5_to_15_and_replans_every_11_calls():
 
 def test_skip_needs_room_in_the_chunk():
     # heavy: a macro call takes 9 steps, so a chunk of 13 holds 9 + N = 13 actions and one of 12 does not.
-    TidalConfig(device="cpu", deployment_latency="heavy", skip_elapsed_actions=True, chunk_size=13,
-                intent_refresh_steps=16)
+    TidalConfig(
+        device="cpu",
+        deployment_latency="heavy",
+        skip_elapsed_actions=True,
+        chunk_size=13,
+        intent_refresh_steps=16,
+    )
     with pytest.raises(ValueError) as err:
         TidalConfig(device="cpu", deployment_latency="heavy", skip_elapsed_actions=True, chunk_size=12)
     for name in ("skip_elapsed_actions", "deployment_latency", "chunk_size"):
@@ -230,10 +266,15 @@ def test_latency_options_need_a_deployment_latency(field):
 
 @pytest.mark.parametrize("schedule", ["tidal", "open_loop", "replan"])
 def test_zero_latency_options_change_nothing(schedule):
-    obs = {"observation.image": torch.rand(1, 3, 32, 32, generator=torch.Generator().manual_seed(0)),
-           "observation.state": torch.randn(1, 7, generator=torch.Generator().manual_seed(1))}
+    obs = {
+        "observation.image": torch.rand(1, 3, 32, 32, generator=torch.Generator().manual_seed(0)),
+        "observation.state": torch.randn(1, 7, generator=torch.Generator().manual_seed(1)),
+    }
     runs = []
-    for kwargs in ({}, dict(deployment_latency="zero", skip_elapsed_actions=True, latency_matched_training=True)):
+    for kwargs in (
+        {},
+        dict(deployment_latency="zero", skip_elapsed_actions=True, latency_matched_training=True),
+    ):
         torch.manual_seed(0)
         policy = tiny_policy(inference_schedule=schedule, motion_source="predicted", **kwargs)
         torch.manual_seed(1)
@@ -265,24 +306,67 @@ def test_env_config_call_pattern():
 def trained_and_evaluated(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("deployment_latency")
     data = tmp / "easy"
-    proc = subprocess.run([sys.executable, "-m", "gym_intercept.collect", "--task", "easy", "--episodes", "2",
-                           "--root", str(data), "--image-size", "32", "--no-video"],
-                          capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "gym_intercept.collect",
+            "--task",
+            "easy",
+            "--episodes",
+            "2",
+            "--root",
+            str(data),
+            "--image-size",
+            "32",
+            "--no-video",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 0, proc.stderr[-4000:]
     train = tmp / "train"
-    run_cli("lerobot-train", "--policy.type=tidal", "--dataset.repo_id=local/intercept_easy", f"--dataset.root={data}",
-            "--policy.backbone_dim=32", "--policy.backbone_layers=1", "--policy.dim_model=32",
-            "--policy.n_head_layers=1", "--policy.dim_feedforward=64", "--policy.motion_source=predicted",
-            "--policy.motion_representation=decoded", "--policy.deployment_latency=orin",
-            "--policy.latency_matched_training=true", "--steps=3", "--batch_size=4", "--num_workers=0",
-            "--save_freq=3", "--policy.push_to_hub=false", "--trackio.enable=false", "--policy.device=cpu",
-            f"--output_dir={train}")
+    run_cli(
+        "lerobot-train",
+        "--policy.type=tidal",
+        "--dataset.repo_id=local/intercept_easy",
+        f"--dataset.root={data}",
+        "--policy.backbone_dim=32",
+        "--policy.backbone_layers=1",
+        "--policy.dim_model=32",
+        "--policy.n_head_layers=1",
+        "--policy.dim_feedforward=64",
+        "--policy.motion_source=predicted",
+        "--policy.motion_representation=decoded",
+        "--policy.deployment_latency=orin",
+        "--policy.latency_matched_training=true",
+        "--steps=3",
+        "--batch_size=4",
+        "--num_workers=0",
+        "--save_freq=3",
+        "--policy.push_to_hub=false",
+        "--trackio.enable=false",
+        "--policy.device=cpu",
+        f"--output_dir={train}",
+    )
     checkpoint = train / "checkpoints" / "last" / "pretrained_model"
     out = tmp / "eval"
-    run_cli("lerobot-eval", f"--policy.path={checkpoint}", "--policy.device=cpu", "--policy.skip_elapsed_actions=true",
-            "--env.type=intercept", "--env.task=easy", "--env.image_size=32", "--env.protocol=non_paused",
-            "--env.call_pattern=tidal", "--env.episode_length=20", "--eval.n_episodes=1", "--eval.batch_size=1",
-            f"--output_dir={out}")
+    run_cli(
+        "lerobot-eval",
+        f"--policy.path={checkpoint}",
+        "--policy.device=cpu",
+        "--policy.skip_elapsed_actions=true",
+        "--env.type=intercept",
+        "--env.task=easy",
+        "--env.image_size=32",
+        "--env.protocol=non_paused",
+        "--env.call_pattern=tidal",
+        "--env.episode_length=20",
+        "--eval.n_episodes=1",
+        "--eval.batch_size=1",
+        f"--output_dir={out}",
+    )
     return checkpoint, out
 
 

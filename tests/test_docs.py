@@ -65,7 +65,8 @@ def default_of(f):
 
 
 def assert_documented(doc: Path, defaults: dict) -> None:
-    """The field tables of `doc` name exactly the fields in `defaults` ({name: default}), with those defaults."""
+    """The field tables of `doc` name exactly the fields in `defaults` ({name: default}), with those
+    defaults."""
     documented = field_table(doc)
     assert set(documented) == set(defaults), (
         f"missing from {doc.name}: {sorted(set(defaults) - set(documented))}; "
@@ -73,7 +74,9 @@ def assert_documented(doc: Path, defaults: dict) -> None:
     )
     for name, text in documented.items():
         value, want = comparable(ast.literal_eval(text)), comparable(defaults[name])
-        assert (type(value), value) == (type(want), want), f"{name}: documented {text}, dataclass default {want!r}"
+        assert (type(value), value) == (type(want), want), (
+            f"{name}: documented {text}, dataclass default {want!r}"
+        )
 
 
 def test_configuration_md_lists_every_own_field_of_tidal_config_with_its_default():
@@ -82,14 +85,15 @@ def test_configuration_md_lists_every_own_field_of_tidal_config_with_its_default
     from lerobot_policy_tidal import TidalConfig
 
     inherited = {f.name for f in fields(PreTrainedConfig)}
-    assert_documented(DOCS / "configuration.md",
-                      {f.name: default_of(f) for f in fields(TidalConfig) if f.name not in inherited})
+    assert_documented(
+        DOCS / "configuration.md",
+        {f.name: default_of(f) for f in fields(TidalConfig) if f.name not in inherited},
+    )
 
 
 def test_env_md_lists_the_env_config_fields_with_their_defaults():
-    from lerobot.envs.configs import EnvConfig
-
     from gym_intercept import InterceptEnvConfig
+    from lerobot.envs.configs import EnvConfig
 
     base = {f.name: f for f in fields(EnvConfig)}
     expected = {}
@@ -110,19 +114,25 @@ def test_readme_timeline_is_what_the_inference_schedule_plans():
     assert (f"H = {default.chunk_size}, N = {default.n_action_steps}, K = {default.latency_stages}") in text
     symbols = {"M": "macro", "m": "micro", "F": "full", ".": "queued"}
     block = next(b for b in re.findall(r"```text\n(.*?)```", text, flags=re.S) if "control step" in b)
-    rows = {words[0]: words[1:] for words in map(str.split, block.splitlines()) if words and words[0] in SCHEDULES}
+    rows = {
+        words[0]: words[1:] for words in map(str.split, block.splitlines()) if words and words[0] in SCHEDULES
+    }
     assert set(rows) == set(SCHEDULES)
     for schedule, cells in rows.items():
         drawn = [symbols[c] for c in cells if c != "|"]
         cfg = TidalConfig(device="cpu", inference_schedule=schedule)
         planned = [plan_step(schedule, step, **cfg.plan_kwargs).kind.value for step in range(len(drawn))]
         assert drawn == planned, schedule
-    assert f"({TidalConfig(device='cpu', inference_schedule='open_loop').resolved_flow_steps} Euler steps)" in block
+    assert (
+        f"({TidalConfig(device='cpu', inference_schedule='open_loop').resolved_flow_steps} Euler steps)"
+        in block
+    )
 
 
 def test_env_md_held_steps_example_follows_the_orin_profile():
-    import lerobot_policy_tidal  # noqa: F401  (registers the call patterns)
     from chunk_timing import LATENCY_PROFILES, held_pattern, parse_call_pattern
+
+    import lerobot_policy_tidal  # noqa: F401  (registers the call patterns)
 
     def held(pattern):
         return held_pattern(parse_call_pattern(pattern), LATENCY_PROFILES["orin"])
@@ -130,7 +140,10 @@ def test_env_md_held_steps_example_follows_the_orin_profile():
     tidal, replan, open_loop = held("tidal"), held("replan"), held("open_loop")
     text = " ".join((DOCS / "env.md").read_text().split())
     assert f"`tidal` holds {', '.join(map(str, tidal[:9]))}, …" in text
-    assert replan[1:] == [0] * (len(replan) - 1) and f"`replan` holds {replan[0]} every {len(replan)} calls" in text
+    assert (
+        replan[1:] == [0] * (len(replan) - 1)
+        and f"`replan` holds {replan[0]} every {len(replan)} calls" in text
+    )
     assert open_loop[1:] == [0] * (len(open_loop) - 1)
     assert f"`open_loop` {open_loop[0]} every {len(open_loop)}" in text
 
@@ -145,14 +158,23 @@ def test_reproduction_md_preset_table_matches_the_presets():
             table[cells[0].strip("`")] = cells[1:]
     assert set(table) == set(PRESETS)
     for name, preset in PRESETS.items():
-        batch = str(preset.batch_size) + (f" × {preset.stages_per_window}" if preset.stages_per_window > 1 else "")
+        batch = str(preset.batch_size) + (
+            f" × {preset.stages_per_window}" if preset.stages_per_window > 1 else ""
+        )
         batch += f", aligned {preset.aligned_batch_size}" if preset.aligned_batch_size is not None else ""
         episodes = str(preset.eval_episodes)
         episodes += f", claim cells {preset.claim_episodes}" if preset.claim_episodes is not None else ""
         episodes += f", margin cells {preset.margin_episodes}" if preset.margin_episodes is not None else ""
-        want = [preset.episodes, preset.image_size, "video" if preset.video else "PNG", preset.steps,
-                int(batch) if batch.isdigit() else batch, len(preset.seeds), int(episodes) if episodes.isdigit()
-                else episodes, f"`{preset.learned_motion}`, `{preset.motion_input}`"]
+        want = [
+            preset.episodes,
+            preset.image_size,
+            "video" if preset.video else "PNG",
+            preset.steps,
+            int(batch) if batch.isdigit() else batch,
+            len(preset.seeds),
+            int(episodes) if episodes.isdigit() else episodes,
+            f"`{preset.learned_motion}`, `{preset.motion_input}`",
+        ]
         got = [int(c) if c.isdigit() else c for c in table[name]]
         assert got == want, name
 

@@ -1,25 +1,26 @@
 """What a policy is handed at evaluation is what it was trained on.
 
-Each demonstration's first frame is read from the collected LeRobotDataset, as lerobot-train's dataset reads it,
-and the same state is produced by the env as lerobot-eval builds and converts it (LeRobot's `make_env`, its
-vector env, `prepare_canonical_observation`, the prompt from `env.call("task_description")`), reset with the
-seed the collector used for that episode. Every key a TIDAL policy reads, and the prompt, must be equal: a
+Each demonstration's first frame is read from the collected LeRobotDataset, as lerobot-train's dataset reads
+it, and the same state is produced by the env as lerobot-eval builds and converts it (LeRobot's `make_env`,
+its vector env, `prepare_canonical_observation`, the prompt from `env.call("task_description")`), reset with
+the seed the collector used for that episode. Every key a TIDAL policy reads, and the prompt, must be equal: a
 mismatch here trains a policy on one input and evaluates it on another, which costs success silently.
 """
 
 import pytest
 import torch
-from torch.utils.data import default_collate
-
 from gym_intercept.collect import collect, episode_origins
 from gym_intercept.lerobot_config import InterceptEnvConfig
 from gym_intercept.tiers import TIERS
+from torch.utils.data import default_collate
+
 
 @pytest.fixture(scope="module")
 def demonstrations(tmp_path_factory):
     """Two PNG-frame demonstrations, one of `static` and one of `easy` (two different prompts)."""
-    root = collect("static,easy", 2, tmp_path_factory.mktemp("inputs") / "data", seed=0, image_size=32,
-                   video=False)
+    root = collect(
+        "static,easy", 2, tmp_path_factory.mktemp("inputs") / "data", seed=0, image_size=32, video=False
+    )
     return root
 
 
@@ -49,7 +50,9 @@ def _eval_observation(tier: str, seed: int, use_async_envs: bool) -> dict:
 
 def _policy_inputs(observation: dict) -> dict:
     """The observation entries and the prompt: what any policy on this env can read."""
-    return {k: v for k, v in observation.items() if k.startswith("observation.")} | {"task": observation["task"]}
+    return {k: v for k, v in observation.items() if k.startswith("observation.")} | {
+        "task": observation["task"]
+    }
 
 
 @pytest.mark.parametrize("use_async_envs", [False, True], ids=["sync", "async"])
@@ -59,7 +62,9 @@ def test_the_env_prompts_the_policy_with_the_demonstrations_task(demonstrations,
     for start, (tier, seed) in episodes:
         trained = dataset[start]["task"]
         evaluated = _eval_observation(tier, seed, use_async_envs)["task"]
-        assert evaluated == [trained], f"{tier}: the policy was trained on {trained!r}, evaluated on {evaluated}"
+        assert evaluated == [trained], (
+            f"{tier}: the policy was trained on {trained!r}, evaluated on {evaluated}"
+        )
         prompts.add(trained)
     assert len(prompts) == 2  # both tiers' prompts were checked
 
@@ -70,8 +75,17 @@ def test_a_demonstrations_first_frame_reaches_the_policy_as_in_training(demonstr
         trained = default_collate([dataset[start]])
         evaluated = _eval_observation(tier, seed, use_async_envs=False)
         trained, evaluated = _policy_inputs(trained), _policy_inputs(evaluated)
-        assert set(evaluated) == set(trained) >= {"observation.images.workspace", "observation.state",
-                                                  "observation.contact", "observation.environment_state", "task"}
+        assert (
+            set(evaluated)
+            == set(trained)
+            >= {
+                "observation.images.workspace",
+                "observation.state",
+                "observation.contact",
+                "observation.environment_state",
+                "task",
+            }
+        )
         assert evaluated.pop("task") == trained.pop("task")
         for key, value in trained.items():
             got = evaluated[key]
@@ -103,9 +117,16 @@ def test_a_policy_records_its_training_prompts_and_warns_once_on_another(demonst
 
     meta = LeRobotDatasetMetadata("local/inputs", root=demonstrations)
     features = dataset_to_policy_features(meta.features)
-    cfg = TidalConfig(device="cpu", backbone_dim=32, backbone_layers=1, dim_model=32, n_head_layers=1,
-                      dim_feedforward=64, input_features={k: f for k, f in features.items() if k != "action"},
-                      output_features={"action": features["action"]})
+    cfg = TidalConfig(
+        device="cpu",
+        backbone_dim=32,
+        backbone_layers=1,
+        dim_model=32,
+        n_head_layers=1,
+        dim_feedforward=64,
+        input_features={k: f for k, f in features.items() if k != "action"},
+        output_features={"action": features["action"]},
+    )
     policy = TidalPolicy(cfg, dataset_stats=meta.stats, dataset_meta=meta).eval()
     trained = sorted(t.description for t in (TIERS["static"], TIERS["easy"]))
     assert cfg.training_tasks == trained

@@ -1,11 +1,13 @@
-"""Each method's execution timeline, step by step, on a scripted policy in the real env: which chunk and which of
-its actions runs in every control step, when a chunk becomes executable, and what real-time chunking is given as
-the frozen prefix. The env is the referee of time (its `sim_steps`, `held_steps` and `observation_delay`); the
-scripted chunks carry their own number and action index, so the log says exactly what was executed.
+"""Each method's execution timeline, step by step, on a scripted policy in the real env: which chunk and which
+of its actions runs in every control step, when a chunk becomes executable, and what real-time chunking is
+given as the frozen prefix. The env is the referee of time (its `sim_steps`, `held_steps` and
+`observation_delay`); the scripted chunks carry their own number and action index, so the log says exactly
+what was executed.
 
-The rule every method must keep: a chunk computed from the observation after control step t runs its action j in
-control step t + 1 + j. Under `non_paused` the arm holds while a call computes; under `async_delay` it plays the
-previous chunk while the next one computes, and the new chunk takes over d steps after its observation.
+The rule every method must keep: a chunk computed from the observation after control step t runs its action j
+in control step t + 1 + j. Under `non_paused` the arm holds while a call computes; under `async_delay` it
+plays the previous chunk while the next one computes, and the new chunk takes over d steps after its
+observation.
 """
 
 import json
@@ -14,8 +16,8 @@ import math
 import numpy as np
 import pytest
 import torch
-
 from gym_intercept.env import InterceptEnv
+
 from lerobot_policy_tidal import TidalConfig
 from lerobot_policy_tidal.inference_schedule import InferenceLoop
 
@@ -24,20 +26,44 @@ PARK = np.array([0.40, 0.0, 0.25, -1.0])
 
 
 class ScriptedPolicy:
-    """The inference loop over chunks whose action j of chunk c is (c, j): what ran is read off the actions."""
+    """The inference loop over chunks whose action j of chunk c is (c, j): what ran is read off the
+    actions."""
 
-    def __init__(self, schedule: str, guided: bool = False, n_action_steps: int = 4, blend_steps: int = 0,
-                 blend_weight: float = 0.5, async_swap: int | None = None):
-        config = TidalConfig(device="cpu", inference_schedule=schedule, deployment_latency=PROFILE,
-                             skip_elapsed_actions=True, n_action_steps=n_action_steps, chunk_blend_steps=blend_steps,
-                             chunk_blend_weight=blend_weight, async_intent_refresh=async_swap is not None,
-                             async_intent_swap_calls=async_swap)
-        self.loop = InferenceLoop(self.encode, self.generate, schedule=schedule, **config.plan_kwargs,
-                                  async_swap_calls=config.async_intent_swap_calls,
-                                  blend_steps=config.chunk_blend_steps, blend_weight=config.chunk_blend_weight)
+    def __init__(
+        self,
+        schedule: str,
+        guided: bool = False,
+        n_action_steps: int = 4,
+        blend_steps: int = 0,
+        blend_weight: float = 0.5,
+        async_swap: int | None = None,
+    ):
+        config = TidalConfig(
+            device="cpu",
+            inference_schedule=schedule,
+            deployment_latency=PROFILE,
+            skip_elapsed_actions=True,
+            n_action_steps=n_action_steps,
+            chunk_blend_steps=blend_steps,
+            chunk_blend_weight=blend_weight,
+            async_intent_refresh=async_swap is not None,
+            async_intent_swap_calls=async_swap,
+        )
+        self.loop = InferenceLoop(
+            self.encode,
+            self.generate,
+            schedule=schedule,
+            **config.plan_kwargs,
+            async_swap_calls=config.async_intent_swap_calls,
+            blend_steps=config.chunk_blend_steps,
+            blend_weight=config.chunk_blend_weight,
+        )
         self.loop.guided = guided
         self.config, self.chunks, self.guidance = config, [], []
-        self.encoded, self.intents = [], []  # the observation step each intent read; the intent each chunk used
+        self.encoded, self.intents = (
+            [],
+            [],
+        )  # the observation step each intent read; the intent each chunk used
 
     def encode(self, obs):
         self.encoded.append(obs)
@@ -56,17 +82,34 @@ class ScriptedPolicy:
         return c, j
 
 
-def run(schedule: str, protocol: str, calls: int = 40, guided: bool = False, n_action_steps: int = 4,
-        blend_steps: int = 0, blend_weight: float = 0.5, async_swap: int | None = None):
-    """Per call: (chunk, action index, control step its action ran in, observation step of that chunk). A blended
-    action carries the blend of both chunks' (chunk, index): its chunk is the newer one, its ceiling."""
+def run(
+    schedule: str,
+    protocol: str,
+    calls: int = 40,
+    guided: bool = False,
+    n_action_steps: int = 4,
+    blend_steps: int = 0,
+    blend_weight: float = 0.5,
+    async_swap: int | None = None,
+):
+    """Per call: (chunk, action index, control step its action ran in, observation step of that chunk). A
+    blended action carries the blend of both chunks' (chunk, index): its chunk is the newer one, its
+    ceiling."""
     policy = ScriptedPolicy(schedule, guided, n_action_steps, blend_steps, blend_weight, async_swap)
-    env = InterceptEnv(task="easy", pixels=False, protocol=protocol, latency_profile=PROFILE,
-                       call_pattern=policy.config.call_pattern, episode_steps=400)
+    env = InterceptEnv(
+        task="easy",
+        pixels=False,
+        protocol=protocol,
+        latency_profile=PROFILE,
+        call_pattern=policy.config.call_pattern,
+        episode_steps=400,
+    )
     env.reset(seed=0)
     timeline, observed_at, delay, steps = [], {}, None, 0  # steps: control steps done before this call
     for _ in range(calls):
-        c, j = policy.act(steps if protocol == "non_paused" or delay is None else steps - delay)  # obs: its step
+        c, j = policy.act(
+            steps if protocol == "non_paused" or delay is None else steps - delay
+        )  # obs: its step
         _, _, _, _, info = env.step(PARK)
         ran_in = info["sim_steps"]  # the call's own action is the last control step of its env.step
         chunk = math.ceil(c)
@@ -90,21 +133,27 @@ def test_every_executed_action_is_the_one_for_its_control_step(schedule, protoco
 
 
 def test_under_async_delay_a_chunk_takes_over_d_steps_after_its_observation_and_the_arm_never_holds():
-    """tidal under `async_delay` with macro 3 / micro 1 steps: the first chunk after the first call's 3-step hold,
-    then chunk c's first action (index d) runs d steps after its observation, while the previous chunk played."""
+    """tidal under `async_delay` with macro 3 / micro 1 steps: the first chunk after the first call's 3-step
+    hold, then chunk c's first action (index d) runs d steps after its observation, while the previous chunk
+    played."""
     policy, timeline = run("tidal", "async_delay", calls=32)
-    starts = {c: (j, ran_in, t) for c, j, ran_in, t in reversed(timeline)}  # each chunk's first executed action
+    starts = {
+        c: (j, ran_in, t) for c, j, ran_in, t in reversed(timeline)
+    }  # each chunk's first executed action
     assert starts[0] == (3, 4, 0)  # held 3 steps, then action 3 in control step 4
     for c in range(1, 8):
         j, ran_in, t = starts[c]
         d = 3 if c % 4 == 0 else 1  # a macro call every 4 chunks (H = 16, N = 4)
         assert (j, ran_in - 1 - t) == (d, d)
-    assert [ran for *_, ran, _ in timeline] == list(range(4, 4 + 32))  # one control step per call after the first
+    assert [ran for *_, ran, _ in timeline] == list(
+        range(4, 4 + 32)
+    )  # one control step per call after the first
 
 
 def test_async_chunking_with_an_execution_horizon_of_8_plays_each_chunk_from_d_for_8_steps():
     """The league's asynchronous chunking: replan with N = s = 8 under `async_delay`, a full call taking d = 5
-    steps. Every chunk after the first takes over 5 steps after its observation at action 5 and plays 8 actions."""
+    steps. Every chunk after the first takes over 5 steps after its observation at action 5 and plays 8
+    actions."""
     policy, timeline = run("replan", "async_delay", calls=40, n_action_steps=8)
     assert policy.config.call_pattern == "full,queued*7"
     for c in range(1, 5):
@@ -116,10 +165,12 @@ def test_async_chunking_with_an_execution_horizon_of_8_plays_each_chunk_from_d_f
 
 def test_async_chunking_with_blending_merges_the_overlap_with_the_previous_chunks_action_for_that_step():
     """Blending (LeRobot's aligned merge, incoming weight w = 0.75) under `async_delay`, replan with s = 8 and
-    d = 5: of each new chunk's 8 executed actions, the 3 for control steps the previous chunk also predicted are
-    (1 - w) previous + w new for that step (the previous chunk's action k ran, or would run, in step
+    d = 5: of each new chunk's 8 executed actions, the 3 for control steps the previous chunk also predicted
+    are (1 - w) previous + w new for that step (the previous chunk's action k ran, or would run, in step
     obs + 1 + k); the other 5 are the new chunk's own."""
-    policy, timeline = run("replan", "async_delay", calls=48, n_action_steps=8, blend_steps=8, blend_weight=0.75)
+    policy, timeline = run(
+        "replan", "async_delay", calls=48, n_action_steps=8, blend_steps=8, blend_weight=0.75
+    )
     observed = {}
     for c, _, _, t in timeline:
         observed.setdefault(math.ceil(c), t)
@@ -136,10 +187,11 @@ def test_async_chunking_with_blending_merges_the_overlap_with_the_previous_chunk
 
 
 def test_async_intent_refresh_is_a_micro_call_and_its_intent_is_used_once_the_backbone_time_has_passed():
-    """TIDAL with asynchronous intent refresh under `async_delay` (macro 3 / micro 1 steps, swap 4 calls after the
-    launch): the first call computes the first intent itself and holds 3 steps; every later refresh call is a micro
-    call (its chunk takes over 1 step after its observation) that starts the backbone on its own observation, and
-    each intent is used from the first chunk observed at least the backbone's 3 steps after that observation."""
+    """TIDAL with asynchronous intent refresh under `async_delay` (macro 3 / micro 1 steps, swap 4 calls after
+    the launch): the first call computes the first intent itself and holds 3 steps; every later refresh call
+    is a micro call (its chunk takes over 1 step after its observation) that starts the backbone on its own
+    observation, and each intent is used from the first chunk observed at least the backbone's 3 steps after
+    that observation."""
     policy, timeline = run("tidal", "async_delay", calls=56, async_swap=4)
     assert policy.config.call_pattern.startswith("macro|micro,queued*3")
     starts = {c: (j, ran_in, t) for c, j, ran_in, t in reversed(timeline)}
@@ -148,7 +200,12 @@ def test_async_intent_refresh_is_a_micro_call_and_its_intent_is_used_once_the_ba
         j, ran_in, t = starts[c]
         assert (j, ran_in - 1 - t) == (1, 1), c  # refresh calls (chunks 4, 8, 12) included
     observed = {c: t for c, (_, _, t) in starts.items()}
-    assert policy.encoded == [0, observed[4], observed[8], observed[12]]  # launched on the refresh call's observation
+    assert policy.encoded == [
+        0,
+        observed[4],
+        observed[8],
+        observed[12],
+    ]  # launched on the refresh call's observation
     assert policy.intents[:13] == [0] * 5 + [1] * 4 + [2] * 4
     for c, k in enumerate(policy.intents[:13]):
         if k:
@@ -157,9 +214,9 @@ def test_async_intent_refresh_is_a_micro_call_and_its_intent_is_used_once_the_ba
 
 @pytest.mark.parametrize("schedule,n_action_steps", [("tidal", 4), ("replan", 8)])
 def test_rtc_is_given_the_previous_chunks_actions_from_the_new_observation_on(schedule, n_action_steps):
-    """The frozen prefix of chunk c+1 is what ran while it computed: chunk c's actions in the d control steps after
-    c+1's observation; the rest of chunk c is what the guidance blends towards (TIDAL, and the league's RTC:
-    replan with an execution horizon of 8)."""
+    """The frozen prefix of chunk c+1 is what ran while it computed: chunk c's actions in the d control steps
+    after c+1's observation; the rest of chunk c is what the guidance blends towards (TIDAL, and the league's
+    RTC: replan with an execution horizon of 8)."""
     policy, timeline = run(schedule, "async_delay", calls=40, guided=True, n_action_steps=n_action_steps)
     ran = {ran_in: (c, j) for c, j, ran_in, _ in timeline}
     observed = {c: t for c, _, _, t in timeline}
@@ -171,25 +228,39 @@ def test_rtc_is_given_the_previous_chunks_actions_from_the_new_observation_on(sc
         executed = [ran[t + 1 + k] for k in range(d)]  # what ran between c's observation and its first action
         assert [tuple(int(v) for v in a) for a in prefix[:d].tolist()] == executed
         assert all(prev == c - 1 for prev, _ in executed)
-        torch.testing.assert_close(prefix[d:], policy.chunks[c - 1][0, int(prefix[d - 1, 1]) + 1:])
+        torch.testing.assert_close(prefix[d:], policy.chunks[c - 1][0, int(prefix[d - 1, 1]) + 1 :])
 
 
 def test_lerobot_eval_runs_a_tidal_checkpoint_under_async_delay_with_rtc(tmp_path):
     from pathlib import Path
 
     from chunk_timing import LATENCY_PROFILES, held_pattern, parse_call_pattern
-
     from helpers.cli import run_cli
 
     checkpoint = Path(__file__).parent / "fixtures" / "replay" / "checkpoint"
     held_log = tmp_path / "held.jsonl"
-    run_cli("lerobot-eval", f"--policy.path={checkpoint}", "--policy.device=cpu", "--policy.deployment_latency=orin",
-            "--policy.skip_elapsed_actions=true", "--policy.rtc_config.execution_horizon=8",
-            "--policy.rtc_config.max_guidance_weight=1", "--env.type=intercept", "--env.task=easy",
-            "--env.image_size=32", "--env.episode_length=40", "--env.protocol=async_delay",
-            "--env.latency_profile=orin", f"--env.held_log_path={held_log}", "--eval.n_episodes=1",
-            "--eval.batch_size=1", f"--output_dir={tmp_path / 'eval'}")
+    run_cli(
+        "lerobot-eval",
+        f"--policy.path={checkpoint}",
+        "--policy.device=cpu",
+        "--policy.deployment_latency=orin",
+        "--policy.skip_elapsed_actions=true",
+        "--policy.rtc_config.execution_horizon=8",
+        "--policy.rtc_config.max_guidance_weight=1",
+        "--env.type=intercept",
+        "--env.task=easy",
+        "--env.image_size=32",
+        "--env.episode_length=40",
+        "--env.protocol=async_delay",
+        "--env.latency_profile=orin",
+        f"--env.held_log_path={held_log}",
+        "--eval.n_episodes=1",
+        "--eval.batch_size=1",
+        f"--output_dir={tmp_path / 'eval'}",
+    )
     (episode,) = [json.loads(line) for line in held_log.read_text().splitlines()]
     delays = held_pattern(parse_call_pattern("tidal"), LATENCY_PROFILES["orin"])
     assert episode["held"] == [delays[i % len(delays)] for i in range(len(episode["held"]))]
-    assert episode["held"][0] + len(episode["held"]) == 40  # only the first call held; one step per call after it
+    assert (
+        episode["held"][0] + len(episode["held"]) == 40
+    )  # only the first call held; one step per call after it

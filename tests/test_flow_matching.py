@@ -31,7 +31,8 @@ def test_path_endpoints_noise_at_zero():
 
 
 def test_loss_target_points_from_noise_to_data():
-    # Asymmetric endpoints (x1 - x0 > 0 everywhere, no symmetry between them): a reversed target cannot score 0.
+    # Asymmetric endpoints (x1 - x0 > 0 everywhere, no symmetry between them): a reversed target cannot score
+    # 0.
     x0 = torch.arange(48, dtype=torch.float32).view(2, 8, 3) / 10 - 1.0  # noise side, tau = 0
     x1 = torch.linspace(2.0, 5.0, 48).view(2, 8, 3) ** 2  # data side, tau = 1
     w = torch.ones(2, 8)
@@ -40,7 +41,8 @@ def test_loss_target_points_from_noise_to_data():
     reversed_target = flow_matching_loss(x0 - x1, x0, x1, w).item()
     assert reversed_target > 0
     assert math.isclose(reversed_target, (2 * (x1 - x0)).pow(2).mean().item(), rel_tol=1e-6)
-    # The zero-loss velocity is the path's own: psi_tau moves by (x1 - x0) dtau, one Euler step lands on the data.
+    # The zero-loss velocity is the path's own: psi_tau moves by (x1 - x0) dtau, one Euler step lands on the
+    # data.
     tau, dtau = torch.full((2,), 0.3), 1e-2
     step = (interpolate(x0, x1, tau + dtau) - interpolate(x0, x1, tau)) / dtau
     torch.testing.assert_close(step, x1 - x0, rtol=1e-3, atol=1e-3)
@@ -67,7 +69,9 @@ def test_n_step_euler_matches_closed_form_on_linear_field():
         out = euler_integrate(lambda x, tau: a * x, x0, n)
         torch.testing.assert_close(out, x0 * (1 + a / n) ** n, rtol=1e-12, atol=1e-12)
     # dx/dtau = tau: Euler sums the left Riemann sum (n - 1) / (2 n).
-    out = euler_integrate(lambda x, tau: tau.view(-1, 1, 1).expand_as(x), torch.zeros(1, 1, 1, dtype=torch.float64), 4)
+    out = euler_integrate(
+        lambda x, tau: tau.view(-1, 1, 1).expand_as(x), torch.zeros(1, 1, 1, dtype=torch.float64), 4
+    )
     assert math.isclose(out.item(), 3 / 8)
 
 

@@ -12,16 +12,37 @@ from lerobot_policy_tidal import cli_hooks
 # (installer, module holding the wrapped function, attribute path, wrapper's name in the message)
 HOOKS = [
     ("_surface_config_errors", "draccus.parsers.decoding", "decode_dataclass", "parser hook"),
-    ("_check_checkpoints_before_loading", "lerobot.configs.policies", "PreTrainedConfig.from_pretrained",
-     "checkpoint hook"),
-    ("_check_the_server_checkpoint_path", "lerobot.remote_inference.deployment", "resolve_artifact",
-     "server checkpoint hook"),
-    ("_check_features_when_building_the_policy", "lerobot.policies.factory", "validate_visual_features_consistency",
-     "feature hook"),
-    ("_check_training_inputs_before_the_first_step", "lerobot.configs.train", "TrainPipelineConfig.validate",
-     "training-input hook"),
+    (
+        "_check_checkpoints_before_loading",
+        "lerobot.configs.policies",
+        "PreTrainedConfig.from_pretrained",
+        "checkpoint hook",
+    ),
+    (
+        "_check_the_server_checkpoint_path",
+        "lerobot.remote_inference.deployment",
+        "resolve_artifact",
+        "server checkpoint hook",
+    ),
+    (
+        "_check_features_when_building_the_policy",
+        "lerobot.policies.factory",
+        "validate_visual_features_consistency",
+        "feature hook",
+    ),
+    (
+        "_check_training_inputs_before_the_first_step",
+        "lerobot.configs.train",
+        "TrainPipelineConfig.validate",
+        "training-input hook",
+    ),
     ("_render_the_tidal_model_card", "lerobot.common.train_utils", "generate_model_card", "model-card hook"),
-    ("_check_the_rollout_rate", "lerobot.rollout.configs", "RolloutConfig.__post_init__", "rollout-rate hook"),
+    (
+        "_check_the_rollout_rate",
+        "lerobot.rollout.configs",
+        "RolloutConfig.__post_init__",
+        "rollout-rate hook",
+    ),
 ]
 
 
@@ -37,8 +58,11 @@ def test_each_wrapper_refuses_a_changed_signature(monkeypatch, installer, module
         owner = getattr(owner, part)
     changed = classmethod(_changed) if name == "from_pretrained" else _changed
     monkeypatch.setattr(owner, name, changed)
-    with pytest.raises(cli_hooks.HookSignatureError, match=rf"{hook} wraps .*{name}\(.*installed LeRobot \S+ has "
-                                                          r"\(args, renamed, kwargs\)"):
+    with pytest.raises(
+        cli_hooks.HookSignatureError,
+        match=rf"{hook} wraps .*{name}\(.*installed LeRobot \S+ has "
+        r"\(args, renamed, kwargs\)",
+    ):
         getattr(cli_hooks, installer)()
 
 
@@ -48,15 +72,16 @@ def test_each_wrapper_is_installed_once_on_the_lerobot_it_is_written_for(install
     *path, name = attribute.split(".")
     for part in path:
         owner = getattr(owner, part)
-    getattr(cli_hooks, installer)()  # already installed by the plugin's import: a second install changes nothing
+    getattr(
+        cli_hooks, installer
+    )()  # already installed by the plugin's import: a second install changes nothing
     wrapped = owner.__dict__[name] if isinstance(owner, type) else getattr(owner, name)
     assert getattr(getattr(wrapped, "__func__", wrapped), "_tidal_hook", False), (module, attribute)
 
 
 def test_the_envs_call_pattern_hook_refuses_a_changed_signature(monkeypatch):
-    from lerobot.configs.eval import EvalPipelineConfig
-
     from gym_intercept import eval_hooks
+    from lerobot.configs.eval import EvalPipelineConfig
 
     monkeypatch.setattr(EvalPipelineConfig, "__post_init__", lambda self, strict=True: None)
     with pytest.raises(RuntimeError, match=r"written for LeRobot .* has __post_init__\(self, strict=True\)"):

@@ -14,24 +14,30 @@ import urllib.request
 
 import pytest
 import torch
-
-from helpers.cli import BIN
 from helpers import MockHub
+from helpers.cli import BIN
 
 REPO_ID = "alice/tidal-intercept"
 DATASET_ID = "local/intercept_shaped"
 PUSHED = {
-    "config.json", "model.safetensors", "train_config.json", "README.md",
-    "policy_preprocessor.json", "policy_preprocessor_step_3_normalizer_processor.safetensors",
-    "policy_postprocessor.json", "policy_postprocessor_step_0_unnormalizer_processor.safetensors",
+    "config.json",
+    "model.safetensors",
+    "train_config.json",
+    "README.md",
+    "policy_preprocessor.json",
+    "policy_preprocessor_step_3_normalizer_processor.safetensors",
+    "policy_postprocessor.json",
+    "policy_postprocessor_step_0_unnormalizer_processor.safetensors",
 }
 
 
 def run(cmd: list[str], env: dict, timeout: float = 600) -> subprocess.CompletedProcess:
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout)
     if proc.returncode != 0:
-        raise AssertionError(f"{cmd[:2]} exited {proc.returncode}\n--- stdout\n{proc.stdout[-4000:]}"
-                             f"\n--- stderr\n{proc.stderr[-8000:]}")
+        raise AssertionError(
+            f"{cmd[:2]} exited {proc.returncode}\n--- stdout\n{proc.stdout[-4000:]}"
+            f"\n--- stderr\n{proc.stderr[-8000:]}"
+        )
     return proc
 
 
@@ -68,7 +74,8 @@ def test_stand_in_serves_what_huggingface_hub_uploads_and_downloads(hub, hub_env
         out["w"] = pathlib.Path(hf_hub_download("bob/files", "sub/w.safetensors")).read_bytes().hex()
         snap = pathlib.Path(snapshot_download("bob/files"))
         out["snapshot"] = sorted(str(p.relative_to(snap)) for p in snap.rglob("*") if p.is_file())
-        for name, repo, fname in (("missing_file", "bob/files", "nope.json"), ("missing_repo", "bob/nope", "config.json")):
+        for name, repo, fname in (("missing_file", "bob/files", "nope.json"),
+                                  ("missing_repo", "bob/nope", "config.json")):
             try:
                 hf_hub_download(repo, fname)
             except (RemoteEntryNotFoundError, RepositoryNotFoundError) as err:
@@ -80,15 +87,20 @@ def test_stand_in_serves_what_huggingface_hub_uploads_and_downloads(hub, hub_env
     assert out["first"] == out["second"] == out["sha"]
     assert out["files"] == out["snapshot"] == ["config.json", "sub/w.safetensors"]
     assert bytes.fromhex(out["w"]) == (folder / "sub" / "w.safetensors").read_bytes()
-    assert out["missing_file"] == "RemoteEntryNotFoundError" and out["missing_repo"] == "RepositoryNotFoundError"
+    assert (
+        out["missing_file"] == "RemoteEntryNotFoundError" and out["missing_repo"] == "RepositoryNotFoundError"
+    )
     assert hub.commits("bob/files") == ["first"]
 
 
 def test_stand_in_rejects_a_card_without_valid_yaml_metadata(hub):
     def post(content: str) -> int:
-        req = urllib.request.Request(f"{hub.url}/api/validate-yaml", method="POST",
-                                     data=json.dumps({"repoType": "model", "content": content}).encode(),
-                                     headers={"Content-Type": "application/json"})
+        req = urllib.request.Request(
+            f"{hub.url}/api/validate-yaml",
+            method="POST",
+            data=json.dumps({"repoType": "model", "content": content}).encode(),
+            headers={"Content-Type": "application/json"},
+        )
         try:
             with urllib.request.urlopen(req, timeout=10) as resp:
                 return resp.status
@@ -103,13 +115,17 @@ def test_stand_in_rejects_a_card_without_valid_yaml_metadata(hub):
 @pytest.fixture(scope="module")
 def intercept_shaped_dataset(tmp_path_factory):
     """Random frames with the `intercept` env's shapes (32 px camera, 7-d state, 4-d action): a policy trained
-    on it can be evaluated on that env. 2 episodes x 40 frames; nothing here needs the env's data collector."""
+    on it can be evaluated on that env. 2 episodes x 40 frames; nothing here needs the env's data
+    collector."""
     import numpy as np
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     features = {
-        "observation.images.workspace": {"dtype": "image", "shape": (32, 32, 3),
-                                         "names": ["height", "width", "channels"]},
+        "observation.images.workspace": {
+            "dtype": "image",
+            "shape": (32, 32, 3),
+            "names": ["height", "width", "channels"],
+        },
         "observation.state": {"dtype": "float32", "shape": (7,), "names": None},
         "action": {"dtype": "float32", "shape": (4,), "names": None},
     }
@@ -118,9 +134,14 @@ def intercept_shaped_dataset(tmp_path_factory):
     rng = np.random.default_rng(0)
     for _ in range(2):
         for _ in range(40):
-            ds.add_frame({"observation.images.workspace": rng.integers(0, 256, (32, 32, 3), dtype=np.uint8),
-                          "observation.state": rng.normal(size=7).astype(np.float32),
-                          "action": rng.normal(size=4).astype(np.float32), "task": "put the cube in the drawer"})
+            ds.add_frame(
+                {
+                    "observation.images.workspace": rng.integers(0, 256, (32, 32, 3), dtype=np.uint8),
+                    "observation.state": rng.normal(size=7).astype(np.float32),
+                    "action": rng.normal(size=4).astype(np.float32),
+                    "task": "put the cube in the drawer",
+                }
+            )
         ds.save_episode()
     ds.finalize()
     return root
@@ -134,15 +155,31 @@ def pushed(hub, intercept_shaped_dataset, tmp_path_factory):
     import lerobot_policy_tidal  # noqa: F401  (routes TIDAL's card through LeRobot's generate_model_card)
 
     assert getattr(train_utils.generate_model_card, "_tidal_hook", False), (
-        "the plugin must route lerobot.common.train_utils.generate_model_card to lerobot_policy_tidal.hub for a "
+        "the plugin must route lerobot.common.train_utils.generate_model_card to lerobot_policy_tidal.hub "
+        "for "
+        "a "
         "TIDAL config; lerobot's default card is validated against a hard-coded https://huggingface.co"
     )
     tmp = tmp_path_factory.mktemp("push")
     env = {**os.environ, **hub.env(), "HF_HOME": str(tmp / "hf_home")}
-    proc = run([str(BIN / "lerobot-train"), "--policy.type=tidal", f"--dataset.repo_id={DATASET_ID}",
-                f"--dataset.root={intercept_shaped_dataset}", "--steps=2", "--batch_size=4", "--num_workers=0",
-                "--log_freq=1", "--policy.device=cpu", "--trackio.enable=false", "--policy.push_to_hub=true",
-                f"--policy.repo_id={REPO_ID}", f"--output_dir={tmp / 'out'}"], env)
+    proc = run(
+        [
+            str(BIN / "lerobot-train"),
+            "--policy.type=tidal",
+            f"--dataset.repo_id={DATASET_ID}",
+            f"--dataset.root={intercept_shaped_dataset}",
+            "--steps=2",
+            "--batch_size=4",
+            "--num_workers=0",
+            "--log_freq=1",
+            "--policy.device=cpu",
+            "--trackio.enable=false",
+            "--policy.push_to_hub=true",
+            f"--policy.repo_id={REPO_ID}",
+            f"--output_dir={tmp / 'out'}",
+        ],
+        env,
+    )
     return proc.stdout + proc.stderr, tmp / "out" / "checkpoints" / "last" / "pretrained_model"
 
 
@@ -151,9 +188,14 @@ def test_push_uploads_config_weights_processors_and_model_card(hub, pushed):
     assert f"Model pushed to {hub.url}/{REPO_ID}" in log
     files = hub.files(REPO_ID)
     assert set(files) == PUSHED
-    # LeRobot 0.7's publish_trained_model: the policy, the preprocessor, the postprocessor, then card and train config
-    assert hub.commits(REPO_ID) == ["Upload policy", "Upload DataProcessorPipeline", "Upload DataProcessorPipeline",
-                                    "Upload model card and train config"]
+    # LeRobot 0.7's publish_trained_model: the policy, the preprocessor, the postprocessor, then card and
+    # train config
+    assert hub.commits(REPO_ID) == [
+        "Upload policy",
+        "Upload DataProcessorPipeline",
+        "Upload DataProcessorPipeline",
+        "Upload model card and train config",
+    ]
     assert files["model.safetensors"] == (checkpoint / "model.safetensors").read_bytes()
     assert json.loads(files["config.json"]) == json.loads((checkpoint / "config.json").read_text())
     for name in PUSHED - {"README.md", "train_config.json"}:
@@ -161,7 +203,9 @@ def test_push_uploads_config_weights_processors_and_model_card(hub, pushed):
 
     card = files["README.md"].decode()
     meta = card.split("---")[1]
-    assert "model_name: tidal" in meta and f"datasets: {DATASET_ID}" in meta and "library_name: lerobot" in meta
+    assert (
+        "model_name: tidal" in meta and f"datasets: {DATASET_ID}" in meta and "library_name: lerobot" in meta
+    )
     assert f"# TIDAL policy: `{REPO_ID}`" in card
     assert "| Inference schedule | `tidal` |" in card
     assert "| H: actions per chunk (`chunk_size`) | 16 |" in card
@@ -171,7 +215,9 @@ def test_push_uploads_config_weights_processors_and_model_card(hub, pushed):
     assert ("POST", "/api/validate-yaml") in hub.requests
 
 
-def test_load_from_the_hub_gives_bit_identical_actions_to_the_local_checkpoint(hub, hub_env, pushed, tmp_path):
+def test_load_from_the_hub_gives_bit_identical_actions_to_the_local_checkpoint(
+    hub, hub_env, pushed, tmp_path
+):
     _, checkpoint = pushed
     result = tmp_path / "actions.pt"
     script = textwrap.dedent(f"""
@@ -193,8 +239,10 @@ def test_load_from_the_hub_gives_bit_identical_actions_to_the_local_checkpoint(h
         for name, source in (("local", "{checkpoint}"), ("hub", "{REPO_ID}"), ("perturbed", "{REPO_ID}")):
             policy = TidalPolicy.from_pretrained(source)
             state = policy.state_dict()
-            same_weights[name] = sorted(state) == sorted(saved) and all(torch.equal(state[k], saved[k]) for k in saved)
-            if name == "perturbed":  # 2 training steps leave the head near zero: other weights must act otherwise
+            same_weights[name] = sorted(state) == sorted(saved) and all(torch.equal(state[k], saved[k])
+                                                                        for k in saved)
+            if name == "perturbed":
+                # 2 training steps leave the head near zero: other weights must act otherwise
                 perturb_weights(policy, seed=0)
             pre, post = make_pre_post_processors(policy.config, pretrained_path=source)
             policy.reset()
@@ -204,23 +252,50 @@ def test_load_from_the_hub_gives_bit_identical_actions_to_the_local_checkpoint(h
     """)
     run([sys.executable, "-c", script], hub_env, timeout=300)
     runs, same_weights = torch.load(result)
-    assert same_weights == {"local": True, "hub": True, "perturbed": True}  # loaded: the pushed weights, exactly
+    assert same_weights == {
+        "local": True,
+        "hub": True,
+        "perturbed": True,
+    }  # loaded: the pushed weights, exactly
     assert runs["hub"].shape == (24, 1, 4)
     assert torch.equal(runs["local"], runs["hub"])
-    assert (runs["perturbed"] - runs["hub"]).abs().max() > 0.05  # the same noise, other weights: other actions
-    downloaded = {path.rsplit("/", 1)[-1] for method, path in hub.requests
-                  if method == "GET" and path.startswith(f"/{REPO_ID}/resolve/")}
-    assert {"config.json", "model.safetensors", "policy_preprocessor.json", "policy_postprocessor.json",
-            "policy_preprocessor_step_3_normalizer_processor.safetensors",
-            "policy_postprocessor_step_0_unnormalizer_processor.safetensors"} <= downloaded
+    assert (
+        runs["perturbed"] - runs["hub"]
+    ).abs().max() > 0.05  # the same noise, other weights: other actions
+    downloaded = {
+        path.rsplit("/", 1)[-1]
+        for method, path in hub.requests
+        if method == "GET" and path.startswith(f"/{REPO_ID}/resolve/")
+    }
+    assert {
+        "config.json",
+        "model.safetensors",
+        "policy_preprocessor.json",
+        "policy_postprocessor.json",
+        "policy_preprocessor_step_3_normalizer_processor.safetensors",
+        "policy_postprocessor_step_0_unnormalizer_processor.safetensors",
+    } <= downloaded
 
 
 def test_lerobot_eval_runs_the_policy_by_repo_id_on_the_intercept_env(hub, hub_env, pushed, tmp_path):
     out = tmp_path / "eval"
-    run([str(BIN / "lerobot-eval"), f"--policy.path={REPO_ID}", "--policy.device=cpu", "--env.type=intercept",
-         "--env.task=static", "--env.image_size=32", "--eval.n_episodes=1", "--eval.batch_size=1",
-         f"--output_dir={out}"], hub_env)
+    run(
+        [
+            str(BIN / "lerobot-eval"),
+            f"--policy.path={REPO_ID}",
+            "--policy.device=cpu",
+            "--env.type=intercept",
+            "--env.task=static",
+            "--env.image_size=32",
+            "--eval.n_episodes=1",
+            "--eval.batch_size=1",
+            f"--output_dir={out}",
+        ],
+        hub_env,
+    )
     info = json.loads((out / "eval_info.json").read_text())
     assert info["overall"]["n_episodes"] == 1
-    fetched = [path for method, path in hub.requests if method == "GET" and path.startswith(f"/{REPO_ID}/resolve/")]
+    fetched = [
+        path for method, path in hub.requests if method == "GET" and path.startswith(f"/{REPO_ID}/resolve/")
+    ]
     assert f"/{REPO_ID}/resolve/main/config.json" in fetched

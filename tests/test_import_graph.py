@@ -1,10 +1,14 @@
-"""The import graph of the policy and env packages, read from source (AST, function-level imports included)."""
+"""The import graph of the policy and env packages, read from source (AST, function-level imports
+included)."""
 
 import ast
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = {"lerobot_policy_tidal": ROOT / "lerobot_policy_tidal", "gym_intercept": ROOT / "envs" / "gym_intercept"}
+PACKAGES = {
+    "lerobot_policy_tidal": ROOT / "lerobot_policy_tidal",
+    "gym_intercept": ROOT / "envs" / "gym_intercept",
+}
 
 
 def _modules() -> dict[str, Path]:
@@ -19,7 +23,8 @@ def _modules() -> dict[str, Path]:
 
 
 def _imported_names(name: str, path: Path) -> set[str]:
-    """Every absolute dotted name that `name` imports anywhere in its source (`from m import x` gives m and m.x)."""
+    """Every absolute dotted name that `name` imports anywhere in its source (`from m import x` gives m and
+    m.x)."""
     package = name if path.name == "__init__.py" else name.rpartition(".")[0]
     names = set()
     for node in ast.walk(ast.parse(path.read_text(), str(path))):
@@ -99,8 +104,11 @@ def test_no_import_cycles_between_modules():
 
 def test_the_env_package_imports_nothing_from_the_policy_package():
     graph = _graph()
-    offenders = {name: sorted(t for t in targets if t.startswith("lerobot_policy_tidal"))
-                 for name, targets in graph.items() if name.startswith("gym_intercept")}
+    offenders = {
+        name: sorted(t for t in targets if t.startswith("lerobot_policy_tidal"))
+        for name, targets in graph.items()
+        if name.startswith("gym_intercept")
+    }
     assert {name: t for name, t in offenders.items() if t} == {}
 
 
@@ -108,7 +116,9 @@ def test_the_policy_package_ships_and_imports_no_test_helpers():
     assert not (PACKAGES["lerobot_policy_tidal"] / "testing").exists()
     offenders = {}
     for name, path in _modules().items():
-        found = sorted(n for n in _imported_names(name, path) if n.split(".")[0] in ("tests", "helpers", "conftest"))
+        found = sorted(
+            n for n in _imported_names(name, path) if n.split(".")[0] in ("tests", "helpers", "conftest")
+        )
         if name.startswith("lerobot_policy_tidal") and found:
             offenders[name] = found
     assert offenders == {}
@@ -118,8 +128,11 @@ def test_the_env_distributions_own_tests_import_nothing_from_the_policy_or_its_t
     """envs/tests runs with LeRobot and the env installed, and without this repository's tests/."""
     offenders = {}
     for path in sorted((ROOT / "envs" / "tests").glob("*.py")):
-        found = sorted(n for n in _imported_names(path.stem, path)
-                       if n.split(".")[0] in ("lerobot_policy_tidal", "reproduction", "helpers", "tests"))
+        found = sorted(
+            n
+            for n in _imported_names(path.stem, path)
+            if n.split(".")[0] in ("lerobot_policy_tidal", "reproduction", "helpers", "tests")
+        )
         if found:
             offenders[path.name] = found
     assert list((ROOT / "envs" / "tests").glob("test_*.py")) and offenders == {}

@@ -25,8 +25,15 @@ class Recorder:
 
 def run(schedule, flow_steps, refresh=H, steps=48):
     rec = Recorder()
-    sched = InferenceLoop(rec.encode, rec.generate, schedule=schedule, chunk_size=H,
-                                 n_action_steps=N, intent_refresh_steps=refresh, flow_steps=flow_steps)
+    sched = InferenceLoop(
+        rec.encode,
+        rec.generate,
+        schedule=schedule,
+        chunk_size=H,
+        n_action_steps=N,
+        intent_refresh_steps=refresh,
+        flow_steps=flow_steps,
+    )
     actions = []
     for t in range(steps):
         rec.step = t
@@ -77,13 +84,18 @@ def test_reset_clears_cache_queue_and_counts():
     assert rec.encodes[-1] == 100 and sched.counts.backbone_calls == 1
 
 
-@pytest.mark.parametrize("schedule, kinds", [
-    ("tidal", {0: CallKind.MACRO, 4: CallKind.MICRO, 5: CallKind.QUEUED, 16: CallKind.MACRO}),
-    ("open_loop", {0: CallKind.FULL, 4: CallKind.QUEUED, 16: CallKind.FULL}),
-    ("replan", {0: CallKind.FULL, 4: CallKind.FULL, 5: CallKind.QUEUED}),
-])
+@pytest.mark.parametrize(
+    "schedule, kinds",
+    [
+        ("tidal", {0: CallKind.MACRO, 4: CallKind.MICRO, 5: CallKind.QUEUED, 16: CallKind.MACRO}),
+        ("open_loop", {0: CallKind.FULL, 4: CallKind.QUEUED, 16: CallKind.FULL}),
+        ("replan", {0: CallKind.FULL, 4: CallKind.FULL, 5: CallKind.QUEUED}),
+    ],
+)
 def test_call_kinds(schedule, kinds):
     steps = 1 if schedule == "tidal" else 4
     for t, kind in kinds.items():
-        plan = plan_step(schedule, t, chunk_size=H, n_action_steps=N, intent_refresh_steps=H, flow_steps=steps)
+        plan = plan_step(
+            schedule, t, chunk_size=H, n_action_steps=N, intent_refresh_steps=H, flow_steps=steps
+        )
         assert plan.kind is kind

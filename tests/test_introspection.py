@@ -10,14 +10,20 @@ import typing
 
 import draccus
 import pytest
+from gym_intercept.lerobot_config import InterceptEnvConfig
+from gym_intercept.sim_robot import InterceptSim, InterceptSimConfig
 from lerobot.configs import PreTrainedConfig
 from lerobot.envs.configs import EnvConfig
 from lerobot.robots.config import RobotConfig
 
-from gym_intercept.lerobot_config import InterceptEnvConfig
-from gym_intercept.sim_robot import InterceptSim, InterceptSimConfig
-from lerobot_policy_tidal import TidalConfig, TidalPolicy, make_tidal_pre_post_processors
-from lerobot_policy_tidal import configuration_tidal, modeling_tidal, processor_tidal
+from lerobot_policy_tidal import (
+    TidalConfig,
+    TidalPolicy,
+    configuration_tidal,
+    make_tidal_pre_post_processors,
+    modeling_tidal,
+    processor_tidal,
+)
 
 
 def test_policy_init_annotates_config_with_the_config_class():
@@ -34,9 +40,17 @@ def test_processor_factory_signature_holds_real_types():
     assert list(params) == ["config", "dataset_stats"]
 
 
-@pytest.mark.parametrize("module", [modeling_tidal, configuration_tidal, processor_tidal,
-                                    inspect.getmodule(InterceptEnvConfig), inspect.getmodule(InterceptSimConfig)],
-                         ids=lambda m: m.__name__)
+@pytest.mark.parametrize(
+    "module",
+    [
+        modeling_tidal,
+        configuration_tidal,
+        processor_tidal,
+        inspect.getmodule(InterceptEnvConfig),
+        inspect.getmodule(InterceptSimConfig),
+    ],
+    ids=lambda m: m.__name__,
+)
 def test_introspected_modules_keep_annotations_evaluated(module):
     assert "annotations" not in vars(module), f"{module.__name__} has `from __future__ import annotations`"
 
@@ -47,10 +61,14 @@ def test_policy_methods_lerobot_calls_have_real_annotations():
         strings = {k: p.annotation for k, p in params.items() if isinstance(p.annotation, str)}
         assert not strings, (name, strings)
     # lerobot's RTC check binds predict_action_chunk(batch, inference_delay=..., prev_chunk_left_over=...).
-    inspect.signature(TidalPolicy.predict_action_chunk).bind(None, {}, inference_delay=0, prev_chunk_left_over=None)
+    inspect.signature(TidalPolicy.predict_action_chunk).bind(
+        None, {}, inference_delay=0, prev_chunk_left_over=None
+    )
 
 
-@pytest.mark.parametrize("cls", [TidalConfig, InterceptEnvConfig, InterceptSimConfig], ids=lambda c: c.__name__)
+@pytest.mark.parametrize(
+    "cls", [TidalConfig, InterceptEnvConfig, InterceptSimConfig], ids=lambda c: c.__name__
+)
 def test_config_fields_have_real_types_that_resolve(cls):
     own = vars(cls)["__annotations__"]  # fields declared by this class (lerobot's base classes are not ours)
     fields = {f.name: f for f in dataclasses.fields(cls) if f.name in own}
@@ -66,8 +84,15 @@ def test_tidal_config_types_hold_what_draccus_decodes():
     hints = typing.get_type_hints(TidalConfig)
     assert hints["chunk_size"] is int and hints["optimizer_betas"] == tuple[float, float]
     assert hints["intent_refresh_steps"] == int | None and hints["privileged_motion_indices"] == list[int]
-    cfg = draccus.decode(TidalConfig, {"chunk_size": 8, "n_action_steps": 2, "optimizer_betas": [0.8, 0.9],
-                                       "privileged_motion_indices": [0, 2]})
+    cfg = draccus.decode(
+        TidalConfig,
+        {
+            "chunk_size": 8,
+            "n_action_steps": 2,
+            "optimizer_betas": [0.8, 0.9],
+            "privileged_motion_indices": [0, 2],
+        },
+    )
     assert cfg.optimizer_betas == (0.8, 0.9) and isinstance(cfg.optimizer_betas, tuple)
     assert draccus.encode(cfg)["optimizer_betas"] == [0.8, 0.9]
 
@@ -84,9 +109,14 @@ def test_sim_robot_init_and_config_types_are_real():
     assert InterceptSim.config_class is InterceptSimConfig
     hints = typing.get_type_hints(InterceptSimConfig)
     assert hints["episode_steps"] == int | None and hints["wait_for_first_command"] is bool
-    robot = draccus.decode(RobotConfig, {"type": "intercept_sim", "task": "hard", "image_size": 32,
-                                         "episode_steps": 50})
-    assert type(robot) is InterceptSimConfig and (robot.task, robot.image_size, robot.episode_steps) == ("hard", 32, 50)
+    robot = draccus.decode(
+        RobotConfig, {"type": "intercept_sim", "task": "hard", "image_size": 32, "episode_steps": 50}
+    )
+    assert type(robot) is InterceptSimConfig and (robot.task, robot.image_size, robot.episode_steps) == (
+        "hard",
+        32,
+        50,
+    )
 
 
 def test_cli_choices_parse_through_draccus_like_lerobot_train_and_eval():
@@ -95,13 +125,27 @@ def test_cli_choices_parse_through_draccus_like_lerobot_train_and_eval():
         policy: PreTrainedConfig | None = None
         env: EnvConfig | None = None
 
-    cli = draccus.parse(config_class=Cli, args=[
-        "--policy.type=tidal", "--policy.device=cpu", "--policy.chunk_size=8", "--policy.n_action_steps=2",
-        "--policy.intent_refresh_steps=8", "--policy.optimizer_betas=[0.8,0.9]",
-        "--env.type=intercept", "--env.task=hard", "--env.image_size=32", "--env.render_size=48",
-    ])
+    cli = draccus.parse(
+        config_class=Cli,
+        args=[
+            "--policy.type=tidal",
+            "--policy.device=cpu",
+            "--policy.chunk_size=8",
+            "--policy.n_action_steps=2",
+            "--policy.intent_refresh_steps=8",
+            "--policy.optimizer_betas=[0.8,0.9]",
+            "--env.type=intercept",
+            "--env.task=hard",
+            "--env.image_size=32",
+            "--env.render_size=48",
+        ],
+    )
     assert type(cli.policy) is TidalConfig and type(cli.env) is InterceptEnvConfig
-    assert (cli.policy.chunk_size, cli.policy.intent_refresh_steps, cli.policy.optimizer_betas) == (8, 8, (0.8, 0.9))
+    assert (cli.policy.chunk_size, cli.policy.intent_refresh_steps, cli.policy.optimizer_betas) == (
+        8,
+        8,
+        (0.8, 0.9),
+    )
     assert (cli.env.task, cli.env.image_size, cli.env.render_size) == ("hard", 32, 48)
 
 

@@ -1,7 +1,12 @@
 import pytest
 import torch
 
-from lerobot_policy_tidal.latency_sampler import deployment_offsets, observation_offsets, pick_misaligned, sample_stages
+from lerobot_policy_tidal.latency_sampler import (
+    deployment_offsets,
+    observation_offsets,
+    pick_misaligned,
+    sample_stages,
+)
 
 H, N, K = 16, 4, 4
 L = H + (K - 1) * N
@@ -37,10 +42,17 @@ def frame_index_batch(batch_size: int, offsets: list[int], start: int = 0, episo
 
 def pick(batch, stage, offsets, motion=False, stages=K):
     state_offsets, partner_offsets = paused(stages)
-    return pick_misaligned(batch, stage=stage, offsets=offsets, chunk_size=H, state_offsets=state_offsets,
-                           partner_offsets=partner_offsets,
-                           intent_keys=["observation.image"], state_keys=["observation.state"],
-                           motion_keys=("observation.image",) if motion else ())
+    return pick_misaligned(
+        batch,
+        stage=stage,
+        offsets=offsets,
+        chunk_size=H,
+        state_offsets=state_offsets,
+        partner_offsets=partner_offsets,
+        intent_keys=["observation.image"],
+        state_keys=["observation.state"],
+        motion_keys=("observation.image",) if motion else (),
+    )
 
 
 def test_offsets():
@@ -102,7 +114,7 @@ def test_several_stages_per_window_are_distinct_stages_of_that_window():
         assert s.actions[m, :, 0].tolist() == list(range(start + k * N, start + k * N + H))
         assert torch.all(previous[m] == start + k * N - N) and torch.all(current[m] == start + k * N)
     for b in range(len(starts)):
-        assert len(set(stage[3 * b:3 * b + 3].tolist())) == 3  # drawn without replacement
+        assert len(set(stage[3 * b : 3 * b + 3].tolist())) == 3  # drawn without replacement
 
 
 def test_every_stage_per_window_is_each_stage_once():

@@ -1,6 +1,7 @@
-"""reproduction/league.py: its cells, seeds and claims, a few cells run through the real lerobot-eval on the replay
-fixture's checkpoint and read back into results.json, the claims' verdicts rendered from synthetic outcomes, and the
-committed run (docs/results/league) checked against the cells it claims to have run and rebuilt byte for byte."""
+"""reproduction/league.py: its cells, seeds and claims, a few cells run through the real lerobot-eval on the
+replay fixture's checkpoint and read back into results.json, the claims' verdicts rendered from synthetic
+outcomes, and the committed run (docs/results/league) checked against the cells it claims to have run and
+rebuilt byte for byte."""
 
 import dataclasses
 import json
@@ -30,8 +31,12 @@ def test_every_claim_reads_cells_of_the_test_run_with_five_seeds_and_100_episode
 def test_the_league_test_episodes_are_a_range_no_earlier_split_uses():
     league_range = {league.league_seed_base("test", s) + i for s in PRESET.seeds for i in range(MAX_EPISODES)}
     first_league = 3_000_000 + MAX_EPISODES * len(PRESET.seeds)  # the league's first run, at 1,000 updates
-    earlier = [TEST_BASE, VALIDATION_BASE + MAX_EPISODES * max(PRESET.seeds) + MAX_EPISODES, POLICY_BASE + 10_000,
-               first_league]
+    earlier = [
+        TEST_BASE,
+        VALIDATION_BASE + MAX_EPISODES * max(PRESET.seeds) + MAX_EPISODES,
+        POLICY_BASE + 10_000,
+        first_league,
+    ]
     assert min(league_range) > max(earlier)
     assert league.league_seed_base("validation", 3) == VALIDATION_BASE + 3 * MAX_EPISODES
     plateau = PRESETS["league_plateau"]  # its claims' test episodes: above the league's
@@ -45,20 +50,63 @@ def test_each_recipe_reads_32_samples_per_update():
         assert windows * stages == 32, recipe
 
 
-@pytest.mark.parametrize("method,delay,pattern,flags", [
-    ("async_chunking", 4, "full,queued*7", ["--policy.n_action_steps=8", "--policy.skip_elapsed_actions=true"]),
-    ("rtc", 6, "full,queued*7", ["--policy.rtc_config.enabled=true", "--policy.rtc_config.max_guidance_weight=10"]),
-    ("tidal_rtc", 2, "macro,queued*3,micro,queued*3,micro,queued*3,micro,queued*3",
-     ["--policy.skip_elapsed_actions=true", "--policy.rtc_config.max_guidance_weight=1"]),
-    ("async_blend", 4, "full,queued*7", ["--policy.chunk_blend_steps=8", "--policy.chunk_blend_weight=0.5"]),
-    ("ttrtc", 8, "full,queued*7", ["--policy.rtc_config.mode=trained", "--policy.rtc_config.execution_horizon=8",
-                                   "--policy.skip_elapsed_actions=true"]),
-    # The intent swaps at the first micro call the backbone's d steps have reached: 8 calls at d = 8, 4 at d = 2.
-    ("tidal_async_refresh", 8, "macro|micro,queued*3,micro,queued*3,micro,queued*3,micro,queued*3",
-     ["--policy.async_intent_refresh=true", "--policy.async_intent_swap_calls=8", "--policy.skip_elapsed_actions=true"]),
-    ("tidal_async_refresh", 2, "macro|micro,queued*3,micro,queued*3,micro,queued*3,micro,queued*3",
-     ["--policy.async_intent_swap_calls=4"]),
-])
+@pytest.mark.parametrize(
+    "method,delay,pattern,flags",
+    [
+        (
+            "async_chunking",
+            4,
+            "full,queued*7",
+            ["--policy.n_action_steps=8", "--policy.skip_elapsed_actions=true"],
+        ),
+        (
+            "rtc",
+            6,
+            "full,queued*7",
+            ["--policy.rtc_config.enabled=true", "--policy.rtc_config.max_guidance_weight=10"],
+        ),
+        (
+            "tidal_rtc",
+            2,
+            "macro,queued*3,micro,queued*3,micro,queued*3,micro,queued*3",
+            ["--policy.skip_elapsed_actions=true", "--policy.rtc_config.max_guidance_weight=1"],
+        ),
+        (
+            "async_blend",
+            4,
+            "full,queued*7",
+            ["--policy.chunk_blend_steps=8", "--policy.chunk_blend_weight=0.5"],
+        ),
+        (
+            "ttrtc",
+            8,
+            "full,queued*7",
+            [
+                "--policy.rtc_config.mode=trained",
+                "--policy.rtc_config.execution_horizon=8",
+                "--policy.skip_elapsed_actions=true",
+            ],
+        ),
+        # The intent swaps at the first micro call the backbone's d steps have reached: 8 calls at d = 8, 4 at
+        # d = 2.
+        (
+            "tidal_async_refresh",
+            8,
+            "macro|micro,queued*3,micro,queued*3,micro,queued*3,micro,queued*3",
+            [
+                "--policy.async_intent_refresh=true",
+                "--policy.async_intent_swap_calls=8",
+                "--policy.skip_elapsed_actions=true",
+            ],
+        ),
+        (
+            "tidal_async_refresh",
+            2,
+            "macro|micro,queued*3,micro,queued*3,micro,queued*3,micro,queued*3",
+            ["--policy.async_intent_swap_calls=4"],
+        ),
+    ],
+)
 def test_async_cells_declare_the_delay_to_the_env_and_the_policy_alike(method, delay, pattern, flags):
     cell = league.LeagueCell(method, "hard", "async", delay=delay)
     argv = league.eval_argv(PRESET, Path("/run"), cell, 2, "cpu", "test", {"rtc": 10.0, "tidal_rtc": 1.0})
@@ -70,19 +118,27 @@ def test_async_cells_declare_the_delay_to_the_env_and_the_policy_alike(method, d
 
 
 def test_a_few_cells_run_through_lerobot_eval_and_the_report_reads_what_ran(tmp_path):
-    """Real lerobot-eval in the eval workers: the argv each cell ran with is the one the report stores, and the
-    env's held-step log shows the declared delay on every backbone call."""
+    """Real lerobot-eval in the eval workers: the argv each cell ran with is the one the report stores, and
+    the env's held-step log shows the declared delay on every backbone call."""
     out = tmp_path / "run"
     for recipe in ("baseline_motion", "tidal"):
         for seed in (0, 1):
             path = league.model_path(out, recipe, seed)
             path.parent.mkdir(parents=True)
             path.symlink_to(FIXTURE.resolve())
-    preset = dataclasses.replace(PRESET, seeds=(0, 1), episode_length=40, recipes=("tidal", "baseline_motion"),
-                                 eval_episodes=1, claim_episodes=1)
-    cells = [league.LeagueCell("rtc", "hard", "async", delay=4),
-             league.LeagueCell("tidal_skip", "hard", "async", delay=4),
-             league.LeagueCell("tidal_async_refresh", "hard", "async", delay=4)]
+    preset = dataclasses.replace(
+        PRESET,
+        seeds=(0, 1),
+        episode_length=40,
+        recipes=("tidal", "baseline_motion"),
+        eval_episodes=1,
+        claim_episodes=1,
+    )
+    cells = [
+        league.LeagueCell("rtc", "hard", "async", delay=4),
+        league.LeagueCell("tidal_skip", "hard", "async", delay=4),
+        league.LeagueCell("tidal_async_refresh", "hard", "async", delay=4),
+    ]
     with pytest.raises(RuntimeError, match="tune stage"):
         league.evaluate(preset, out, "cpu", "test", cells)
     league.tuning_file(out).write_text(json.dumps({"rtc_weights": {"rtc": 1.0, "tidal_rtc": 1.0}}))
@@ -92,40 +148,60 @@ def test_a_few_cells_run_through_lerobot_eval_and_the_report_reads_what_ran(tmp_
         records = found[cell.name]
         assert [r["seed"] for r in records] == [0, 1]
         for r in records:
-            assert r["argv"] == ["lerobot-eval", *league.eval_argv(preset, out, cell, r["seed"], "cpu", "test",
-                                                                    {"rtc": 1.0})]
+            assert r["argv"] == [
+                "lerobot-eval",
+                *league.eval_argv(preset, out, cell, r["seed"], "cpu", "test", {"rtc": 1.0}),
+            ]
             assert r["episode_seeds"] == [league.LEAGUE_TEST_BASE + 1000 * r["seed"]]
             (episode,) = r["held"]["episodes"]
             assert episode["seed"] == r["episode_seeds"][0] and r["held"]["as_declared"]
-        (log,) = [json.loads(line) for line in league.held_log_file(out, cell, 0, "test").read_text().splitlines()]
+        (log,) = [
+            json.loads(line) for line in league.held_log_file(out, cell, 0, "test").read_text().splitlines()
+        ]
         period = 8 if cell.method == "rtc" else 16  # a backbone call every s = 8 calls, TIDAL's every 16
         backbone = log["held"][::period]
         if cell.method == "tidal_async_refresh":  # the first call's backbone only; the later ones run beside
             assert backbone == [4] + [1] * (len(backbone) - 1)
         else:
             assert backbone == [4] * len(backbone)
-        assert not league.held_summary([{**log, "held": [3, *log["held"][1:]]}], records[0]["argv"])["as_declared"]
+        assert not league.held_summary([{**log, "held": [3, *log["held"][1:]]}], records[0]["argv"])[
+            "as_declared"
+        ]
     assert league.pending(preset, out, "test", cells) == []  # a second run has nothing left to do
 
 
 def _synthetic_results(rate_of) -> dict:
     """results.json's shape with every cell filled: seed s of a cell succeeds in round(rate_of(cell, s) * 20)
     of its 20 episodes."""
+
     def seeds(cell, split):
         out = []
         for s in league.seeds_of(PRESET, cell):
             n = league.episodes(PRESET, cell, split)
             k = round(rate_of(cell, s) * n)
             base = league.league_seed_base(split, s)
-            out.append({"seed": s, "episode_seeds": list(range(base, base + n)), "successes": [1] * k + [0] * (n - k)})
+            out.append(
+                {
+                    "seed": s,
+                    "episode_seeds": list(range(base, base + n)),
+                    "successes": [1] * k + [0] * (n - k),
+                }
+            )
         return out
 
-    return {"preset": "league", "preset_config": dataclasses.asdict(PRESET), "commit": "abc",
-            "machine": {"cpu": "cpu", "cores": 2, "lerobot": "0.7.1", "torch": "2", "mujoco": "4"},
-            "stage_times": [], "tuning": {"rtc_weights": {"rtc": 10.0, "tidal_rtc": 1.0}},
-            "claims": league.claim_records(league.CLAIMS),
-            "validation_cells": [{"name": c.name, "seeds": seeds(c, "validation")} for c in league.tuning_cells()],
-            "cells": [{"name": c.name, "seeds": seeds(c, "test")} for c in league.league_cells()]}
+    return {
+        "preset": "league",
+        "preset_config": dataclasses.asdict(PRESET),
+        "commit": "abc",
+        "machine": {"cpu": "cpu", "cores": 2, "lerobot": "0.7.1", "torch": "2", "mujoco": "4"},
+        "stage_times": [],
+        "tuning": {"rtc_weights": {"rtc": 10.0, "tidal_rtc": 1.0}},
+        "claims": league.claim_records(league.CLAIMS),
+        "validation_cells": [
+            {"name": c.name, "seeds": seeds(c, "validation")} for c in league.tuning_cells()
+        ],
+        "cells": [{"name": c.name, "seeds": seeds(c, "test")} for c in league.league_cells()],
+    }
 
 
 def test_verdicts_follow_the_t_interval_and_the_report_renders(tmp_path):
@@ -141,8 +217,9 @@ def test_verdicts_follow_the_t_interval_and_the_report_renders(tmp_path):
     assert verdicts[first.text]["verdict"] == "holds"
     assert verdicts[first.text]["difference"]["interval"] == "t"
     assert verdicts[league.CLAIMS[6].text]["verdict"] == "fails"  # equal cells: "beats" fails
-    flipped = _synthetic_results(lambda cell, seed: rate_of(first.b if cell == first.a else
-                                                            first.a if cell == first.b else cell, seed))
+    flipped = _synthetic_results(
+        lambda cell, seed: rate_of(first.b if cell == first.a else first.a if cell == first.b else cell, seed)
+    )
     assert league.claim_verdicts(flipped)[0]["verdict"] == "fails"
     league.render(results, tmp_path)
     tables = (tmp_path / "tables.md").read_text()
@@ -158,7 +235,9 @@ def test_a_run_carried_from_a_published_one_evaluates_only_what_it_lacks(tmp_pat
     published = _synthetic_results(lambda cell, seed: 0.3)
     published["claims"] = published["claims"][:-3]
     for key in ("cells", "validation_cells"):
-        published[key] = [c for c in published[key] if not c["name"].startswith(new) and "retrained" not in c["name"]]
+        published[key] = [
+            c for c in published[key] if not c["name"].startswith(new) and "retrained" not in c["name"]
+        ]
     (tmp_path / "published.json").write_text(json.dumps(published))
     out = tmp_path / "run"
     league.carry(out, tmp_path / "published.json")
@@ -168,7 +247,8 @@ def test_a_run_carried_from_a_published_one_evaluates_only_what_it_lacks(tmp_pat
     lacking = {c for c in league.league_cells() if c.method in new} | retrained
     assert {c for c, _ in league.pending(PRESET, out, "test")} == lacking
     assert {c for c, _ in league.pending(PRESET, out, "validation")} == {
-        c for c in league.tuning_cells() if c.method in new}
+        c for c in league.tuning_cells() if c.method in new
+    }
     by_name = {c["name"]: c["seeds"] for c in published["cells"]}
     for name, records in league.collect_cells(PRESET, out, "test").items():
         assert records == by_name.get(name, []), name
@@ -176,10 +256,14 @@ def test_a_run_carried_from_a_published_one_evaluates_only_what_it_lacks(tmp_pat
     again = _async("rtc", delay=8, retrained=True)
     original = by_name[again.name.removesuffix("-retrained")]
     flipped = [{**r, "successes": r["successes"][::-1]} for r in original]
-    summary = league.carried_summary(out, {"cells": [{"name": again.name, "retrained": True, "seeds": flipped}]})
+    summary = league.carried_summary(
+        out, {"cells": [{"name": again.name, "retrained": True, "seeds": flipped}]}
+    )
     assert summary["commit"] == "abc" and summary["cells"] == sorted(by_name)
     assert summary["retrained"][again.name]["same_episodes"] is False  # the same rate, other episodes
-    summary = league.carried_summary(out, {"cells": [{"name": again.name, "retrained": True, "seeds": original}]})
+    summary = league.carried_summary(
+        out, {"cells": [{"name": again.name, "retrained": True, "seeds": original}]}
+    )
     assert summary["retrained"][again.name]["same_episodes"] is True
     with pytest.raises(ValueError, match="preset 'league'"):
         (tmp_path / "quick.json").write_text(json.dumps({"preset": "quick"}))
@@ -187,35 +271,55 @@ def test_a_run_carried_from_a_published_one_evaluates_only_what_it_lacks(tmp_pat
 
 
 def test_the_plateau_check_sets_the_longer_budget_beside_the_league_and_reads_the_margin(tmp_path):
-    """league_plateau trains the baseline, training-time RTC and TIDAL recipes for twice the league's updates and runs
-    their budget cells (no RTC weight cells) and the cells of the league's claims across those recipes; a
-    method whose longer budget matches the league's on every seed is at its plateau, one that gains 0.3 on every seed
-    is not, a claim's verdict is read again at the longer budget, and the report renders all three."""
+    """league_plateau trains the baseline, training-time RTC and TIDAL recipes for twice the league's updates
+    and runs their budget cells (no RTC weight cells) and the cells of the league's claims across those
+    recipes; a method whose longer budget matches the league's on every seed is at its plateau, one that gains
+    0.3 on every seed is not, a claim's verdict is read again at the longer budget, and the report renders all
+    three."""
     plateau = PRESETS["league_plateau"]
     cells = league.tuning_cells(plateau)
     assert {c.method for c in cells} == {"open_loop", "async_chunking", "ttrtc", "tidal", "tidal_skip"}
-    assert {c.checkpoint for c in cells} == {"002000", "last"} and league.half_budget(PRESET.save_freq) == "001000"
+    assert {c.checkpoint for c in cells} == {"002000", "last"} and league.half_budget(
+        PRESET.save_freq
+    ) == "001000"
     assert plateau.steps == 2 * PRESET.steps and plateau.seeds == PRESET.seeds
     claims = league.budget_claims(plateau)
     assert league.budget_claims(PRESET) == [] and claims
     assert all(c.a.spec.recipe != c.b.spec.recipe for c in claims)
-    assert len(claims) == 12 and "sync orin, hard: latency-matched training + skip beats TIDAL as published" not in {
-        c.text for c in claims}  # a recipe the check does not train
+    assert len(
+        claims
+    ) == 12 and "sync orin, hard: latency-matched training + skip beats TIDAL as published" not in {
+        c.text for c in claims
+    }  # a recipe the check does not train
     assert not any(cell.retrained for c in claims for cell in (c.a, c.b))  # every model is the check's own
     validation = league.cells_of(plateau, "validation")
     claimed = set(league.budget_claim_cells(plateau))
-    assert claimed == {c for claim in claims for c in (claim.a, claim.b)} and claimed <= set(validation) and set(cells) <= set(validation)
-    assert all(league.episodes(plateau, c, "validation") == (PRESET.claim_episodes if c in claimed
-                                                             else league.TUNING_EPISODES) for c in validation)
+    assert (
+        claimed == {c for claim in claims for c in (claim.a, claim.b)}
+        and claimed <= set(validation)
+        and set(cells) <= set(validation)
+    )
+    assert all(
+        league.episodes(plateau, c, "validation")
+        == (PRESET.claim_episodes if c in claimed else league.TUNING_EPISODES)
+        for c in validation
+    )
     assert league.budget_cell("tidal") in claimed  # a budget cell a claim reads runs the claim's episodes
 
     def seeds(cell, rate, preset=PRESET, split="validation"):
         out = []
         for s in league.seeds_of(preset, cell):
             base, n = league.league_seed_base(split, s, preset), league.episodes(preset, cell, split)
-            k = round((rate + 0.1 * (s % 3)) * 10)  # seeds differ, the same way in both runs; every 10 episodes alike
-            out.append({"seed": s, "episode_seeds": list(range(base, base + n)),
-                        "successes": ([1] * k + [0] * (10 - k)) * (n // 10)})
+            k = round(
+                (rate + 0.1 * (s % 3)) * 10
+            )  # seeds differ, the same way in both runs; every 10 episodes alike
+            out.append(
+                {
+                    "seed": s,
+                    "episode_seeds": list(range(base, base + n)),
+                    "successes": ([1] * k + [0] * (10 - k)) * (n // 10),
+                }
+            )
         return out
 
     assert league.cells_of(plateau, "test") == league.budget_claim_cells(plateau)
@@ -224,22 +328,36 @@ def test_the_plateau_check_sets_the_longer_budget_beside_the_league_and_reads_th
     league_run = _synthetic_results(lambda cell, seed: 0.3)
     league_run["validation_cells"] = [{"name": c.name, "seeds": seeds(c, 0.3)} for c in league.tuning_cells()]
     texts = {c.text for c in claims}
-    results = {"preset": "league_plateau", "preset_config": dataclasses.asdict(plateau), "commit": "def",
-               "machine": league_run["machine"], "stage_times": [], "margin": league.PLATEAU_MARGIN,
-               "claims": league.claim_records(claims),
-               "train_loss": {"tidal-seed0": 0.5}, "validation_cells": [
-                   {"name": c.name, "seeds": seeds(c, 0.3 + gain.get(c.method, 0.0), plateau)} for c in validation],
-               # on the test episodes TIDAL is level with the league's 0.3, so the paused claim turns
-               "cells": [{"name": c.name, "seeds": seeds(c, 0.3, plateau, "test")} for c in claimed],
-               "compared_with": {"results": "docs/results/league/results.json", "commit": "abc",
-                                 "preset_config": league_run["preset_config"], "train_loss": {"tidal-seed0": 0.6},
-                                 "validation_cells": league_run["validation_cells"],
-                                 "claims": [r for r in league.claim_verdicts(league_run) if r["text"] in texts]}}
+    results = {
+        "preset": "league_plateau",
+        "preset_config": dataclasses.asdict(plateau),
+        "commit": "def",
+        "machine": league_run["machine"],
+        "stage_times": [],
+        "margin": league.PLATEAU_MARGIN,
+        "claims": league.claim_records(claims),
+        "train_loss": {"tidal-seed0": 0.5},
+        "validation_cells": [
+            {"name": c.name, "seeds": seeds(c, 0.3 + gain.get(c.method, 0.0), plateau)} for c in validation
+        ],
+        # on the test episodes TIDAL is level with the league's 0.3, so the paused claim turns
+        "cells": [{"name": c.name, "seeds": seeds(c, 0.3, plateau, "test")} for c in claimed],
+        "compared_with": {
+            "results": "docs/results/league/results.json",
+            "commit": "abc",
+            "preset_config": league_run["preset_config"],
+            "train_loss": {"tidal-seed0": 0.6},
+            "validation_cells": league_run["validation_cells"],
+            "claims": [r for r in league.claim_verdicts(league_run) if r["text"] in texts],
+        },
+    }
     rows = {r["method"]: r for r in league.plateau_rows(results)}
     assert rows["open_loop"]["verdict"] == "holds" and not rows["open_loop"]["excludes_zero"]
     assert rows["tidal"]["verdict"] == "fails" and rows["tidal"]["excludes_zero"]
     assert rows["tidal"]["difference"]["mean"] == pytest.approx(0.3)
-    assert rows["tidal"]["difference"]["seeds"] == 5 and len(rows["tidal"]["all"][0]["successes"]) == 10  # paired
+    assert (
+        rows["tidal"]["difference"]["seeds"] == 5 and len(rows["tidal"]["all"][0]["successes"]) == 10
+    )  # paired
     verdicts = {v["text"]: v["verdict"] for v in league.claim_verdicts(results, "validation")}
     paused = "paused, hard: TIDAL within 0.1 of replan"  # TIDAL's cells gain 0.3, TIDAL + skip's nothing
     assert verdicts[paused] == "fails" and verdicts["sync orin, hard: TIDAL beats replan"] == "holds"
@@ -249,14 +367,19 @@ def test_the_plateau_check_sets_the_longer_budget_beside_the_league_and_reads_th
     assert "| TIDAL, paused |" in tables and "**fails**; the longer budget differs" in tables
     assert "| tidal-seed0 | 0.600 | 0.500 |" in tables
     assert league.claim_verdicts(results)[0]["rate_a"] == pytest.approx(0.38)  # the test cells' own episodes
-    assert (f"| {paused} | 0.38 [0.28, 0.48] (5×20) | 0.38 [0.28, 0.48] (5×20) | +0.00 [+0.00, +0.00] | **holds** "
-            "| +0.30 [+0.30, +0.30], fails | +0.00 [+0.00, +0.00], holds |") in tables
+    assert (
+        f"| {paused} | 0.38 [0.28, 0.48] (5×20) | 0.38 [0.28, 0.48] (5×20) | +0.00 [+0.00, +0.00] | "
+        "**holds** "
+        "| +0.30 [+0.30, +0.30], fails | +0.00 [+0.00, +0.00], holds |"
+    ) in tables
 
 
 def test_the_plateau_check_s_test_episodes_wait_for_its_validation_cells(tmp_path):
-    """The budget check precedes the test episodes: with a validation cell-seed still to run, the eval stage refuses
-    and names it and the stage to run."""
-    with pytest.raises(RuntimeError, match=r"budget check has \d+ validation cell-seeds left .*run the tune stage"):
+    """The budget check precedes the test episodes: with a validation cell-seed still to run, the eval stage
+    refuses and names it and the stage to run."""
+    with pytest.raises(
+        RuntimeError, match=r"budget check has \d+ validation cell-seeds left .*run the tune stage"
+    ):
         league.evaluate(PRESETS["league_plateau"], tmp_path, "cpu", "test")
 
 
@@ -270,48 +393,64 @@ COMMITTED = Path(__file__).parents[1] / "docs" / "results" / "league"
 PLATEAU_COMMITTED = COMMITTED.parent / "league_plateau"
 
 
-@pytest.mark.parametrize("preset,committed,files", [
-    ("league", COMMITTED, ("tables.md", "success_vs_delay.png")),
-    ("league_plateau", PLATEAU_COMMITTED, ("tables.md",)),
-])
+@pytest.mark.parametrize(
+    "preset,committed,files",
+    [
+        ("league", COMMITTED, ("tables.md", "success_vs_delay.png")),
+        ("league_plateau", PLATEAU_COMMITTED, ("tables.md",)),
+    ],
+)
 def test_the_committed_run_rebuilds_byte_for_byte_through_report_only(tmp_path, preset, committed, files):
     import subprocess
     import sys
 
     shutil.copy(committed / "results.json", tmp_path / "results.json")
-    subprocess.run([sys.executable, "-m", "reproduction", "--preset", preset, "--report-only", "--out", str(tmp_path)],
-                   check=True, capture_output=True, cwd=Path(__file__).parents[1])
+    subprocess.run(
+        [sys.executable, "-m", "reproduction", "--preset", preset, "--report-only", "--out", str(tmp_path)],
+        check=True,
+        capture_output=True,
+        cwd=Path(__file__).parents[1],
+    )
     for name in files:
         assert (tmp_path / name).read_bytes() == (committed / name).read_bytes(), name
 
 
-def test_the_committed_plateau_check_ran_its_cells_on_the_league_s_validation_episodes_and_its_own_test_episodes():
-    """The plateau check's validation and test cells with every seed and episode, run with the argv the league builds
-    for them (the test cells on the check's own episode range), and the
+def test_the_committed_plateau_check_ran_its_cells_on_the_league_s_validation_and_its_own_test_episodes():
+    """The plateau check's validation and test cells with every seed and episode, run with the argv the league
+    builds for them (the test cells on the check's own episode range), and the
     league cells it compares with exactly as the committed league run recorded them."""
     plateau = PRESETS["league_plateau"]
     results = json.loads((PLATEAU_COMMITTED / "results.json").read_text())
-    assert results["rtc_weights"] == json.loads((COMMITTED / "results.json").read_text())["tuning"]["rtc_weights"]
+    assert (
+        results["rtc_weights"]
+        == json.loads((COMMITTED / "results.json").read_text())["tuning"]["rtc_weights"]
+    )
     for split, key in (("validation", "validation_cells"), ("test", "cells")):
         cells = {c["name"]: c["seeds"] for c in results[key]}
         assert set(cells) == {c.name for c in league.cells_of(plateau, split)}
         for cell in league.cells_of(plateau, split):
             assert [r["seed"] for r in cells[cell.name]] == list(league.seeds_of(plateau, cell))
             for r in cells[cell.name]:
-                argv = ["lerobot-eval", *league.eval_argv(plateau, Path("<out>"), cell, r["seed"], "cpu", split,
-                                                          results["rtc_weights"])]
+                argv = [
+                    "lerobot-eval",
+                    *league.eval_argv(
+                        plateau, Path("<out>"), cell, r["seed"], "cpu", split, results["rtc_weights"]
+                    ),
+                ]
                 assert r["argv"] == argv, cell.name
                 assert len(r["successes"]) == league.episodes(plateau, cell, split), cell.name
                 assert r["episode_seeds"][0] == league.league_seed_base(split, r["seed"], plateau)
-    published = {c["name"]: c for c in json.loads((COMMITTED / "results.json").read_text())["validation_cells"]}
+    published = {
+        c["name"]: c for c in json.loads((COMMITTED / "results.json").read_text())["validation_cells"]
+    }
     for c in results["compared_with"]["validation_cells"]:
         assert published[c["name"]]["seeds"] == c["seeds"], c["name"]
     assert all(r["verdict"] in ("holds", "fails", "not shown") for r in league.plateau_rows(results))
 
 
 def test_the_committed_run_ran_each_cell_as_the_league_defines_it():
-    """Every test cell of the committed run with all of its seeds and episodes, run with the argv the league builds
-    for it (the run's own directory written as <out>) and the latency its cell declared."""
+    """Every test cell of the committed run with all of its seeds and episodes, run with the argv the league
+    builds for it (the run's own directory written as <out>) and the latency its cell declared."""
     results = json.loads((COMMITTED / "results.json").read_text())
     cells = {c["name"]: c for c in results["cells"]}
     weights = results["tuning"]["rtc_weights"]
@@ -320,7 +459,10 @@ def test_the_committed_run_ran_each_cell_as_the_league_defines_it():
         records = cells[cell.name]["seeds"]
         assert [r["seed"] for r in records] == list(league.seeds_of(PRESET, cell))
         for r in records:
-            argv = ["lerobot-eval", *league.eval_argv(PRESET, Path("<out>"), cell, r["seed"], "cpu", "test", weights)]
+            argv = [
+                "lerobot-eval",
+                *league.eval_argv(PRESET, Path("<out>"), cell, r["seed"], "cpu", "test", weights),
+            ]
             assert r["argv"] == argv, cell.name
             assert len(r["successes"]) == league.episodes(PRESET, cell, "test")
             assert cell.protocol == "paused" or r["held"]["as_declared"]
@@ -331,10 +473,22 @@ def test_carry_from_a_missing_file_is_refused_naming_the_flag_before_anything_is
 
     out = tmp_path / "run"
     with pytest.raises(SystemExit) as stop:
-        main(["--preset", "league", "--out", str(out), "--carry-from", str(tmp_path / "results.json"),
-              "--stages", "train"])
+        main(
+            [
+                "--preset",
+                "league",
+                "--out",
+                str(out),
+                "--carry-from",
+                str(tmp_path / "results.json"),
+                "--stages",
+                "train",
+            ]
+        )
     assert stop.value.code == 2
     last = capsys.readouterr().err.strip().splitlines()[-1]
-    assert last.endswith(f"error: --carry-from {tmp_path / 'results.json'}: no such file; pass a published league "
-                         "run's results.json (e.g. docs/results/league/results.json)")
+    assert last.endswith(
+        f"error: --carry-from {tmp_path / 'results.json'}: no such file; pass a published league "
+        "run's results.json (e.g. docs/results/league/results.json)"
+    )
     assert not out.exists()

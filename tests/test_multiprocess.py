@@ -10,6 +10,7 @@ import subprocess
 import warnings
 
 from helpers.cli import BIN
+
 from lerobot_policy_tidal import TidalPolicy
 
 ATTEMPT_TIMEOUT_S = 180  # a run takes 12-25 s here; see `launch` for what a timeout means
@@ -45,15 +46,41 @@ def launch(cmd: list[str], timeout: float) -> tuple[int | None, str]:
 def test_two_process_training_exits_0_and_writes_a_loadable_checkpoint(synthetic_dataset, tmp_path):
     for attempt in (1, 2):
         out = tmp_path / f"out{attempt}"
-        cmd = [str(BIN / "accelerate"), "launch", "--multi_gpu", "--num_processes", "2", "--num_machines", "1",
-               "--mixed_precision", "no", "--dynamo_backend", "no", "--main_process_port", str(free_port()),
-               str(BIN / "lerobot-train"), "--policy.type=tidal", "--dataset.repo_id=local/synthetic",
-               f"--dataset.root={synthetic_dataset}", "--steps=4", "--batch_size=4", "--num_workers=0",
-               "--log_freq=1", "--policy.push_to_hub=false", "--trackio.enable=false", "--policy.device=cpu",
-               f"--output_dir={out}"]
+        cmd = [
+            str(BIN / "accelerate"),
+            "launch",
+            "--multi_gpu",
+            "--num_processes",
+            "2",
+            "--num_machines",
+            "1",
+            "--mixed_precision",
+            "no",
+            "--dynamo_backend",
+            "no",
+            "--main_process_port",
+            str(free_port()),
+            str(BIN / "lerobot-train"),
+            "--policy.type=tidal",
+            "--dataset.repo_id=local/synthetic",
+            f"--dataset.root={synthetic_dataset}",
+            "--steps=4",
+            "--batch_size=4",
+            "--num_workers=0",
+            "--log_freq=1",
+            "--policy.push_to_hub=false",
+            "--trackio.enable=false",
+            "--policy.device=cpu",
+            f"--output_dir={out}",
+        ]
         rc, log = launch(cmd, ATTEMPT_TIMEOUT_S)
         ckpt = out / "checkpoints" / "last" / "pretrained_model"
-        if rc is None and attempt == 1 and "End of training" in log and (ckpt / "model.safetensors").is_file():
+        if (
+            rc is None
+            and attempt == 1
+            and "End of training" in log
+            and (ckpt / "model.safetensors").is_file()
+        ):
             # Seen once in ~15 runs on a loaded machine: training and the checkpoint are complete, then a rank
             # hangs forever in teardown, when train() returns and frees the DDP model: c10d::Reducer's
             # destructor (called with the GIL held) joins ProcessGroupGloo's worker threads while one of them

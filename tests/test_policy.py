@@ -4,13 +4,13 @@ import json
 
 import pytest
 import torch
+from helpers.weights import assert_same_state_dict, perturb_weights
 from lerobot.configs import PreTrainedConfig
+from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.datasets.factory import resolve_delta_timestamps
 from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
 from lerobot.utils.feature_utils import dataset_to_policy_features
-from lerobot.configs.types import FeatureType, PolicyFeature
 
-from helpers.weights import assert_same_state_dict, perturb_weights
 from lerobot_policy_tidal import TidalConfig, TidalPolicy, make_tidal_pre_post_processors
 
 
@@ -23,7 +23,9 @@ def make_policy_and_data(root, **overrides):
         output_features={k: f for k, f in features.items() if f.type is FeatureType.ACTION},
         **overrides,
     )
-    dataset = LeRobotDataset("local/synthetic", root=root, delta_timestamps=resolve_delta_timestamps(cfg, meta))
+    dataset = LeRobotDataset(
+        "local/synthetic", root=root, delta_timestamps=resolve_delta_timestamps(cfg, meta)
+    )
     pre, post = make_tidal_pre_post_processors(cfg, dataset_stats=meta.stats)
     return cfg, TidalPolicy(cfg, dataset_stats=meta.stats), dataset, pre, post
 
@@ -71,20 +73,32 @@ def test_training_lowers_the_loss(synthetic_dataset):
 
 
 def test_one_euler_step_from_noise_lands_on_an_overfit_chunk():
-    """4 fixed (observation, chunk) pairs, 600 Adam steps of the flow loss: x0 + v(x0, 0) is the demonstrated chunk.
+    """4 fixed (observation, chunk) pairs, 600 Adam steps of the flow loss: x0 + v(x0, 0) is the demonstrated
+    chunk.
 
-    Untrained, the zero-initialised head returns x0 itself: error E(x0 - x1)^2 = 1 + E x1^2 (1.63 on these draws).
-    Trained, 0.006-0.008 over torch seeds 0-2; the bound is 0.03. A reversed flow target learns v = x0 - x1 and
-    samples 2 x0 - x1, error 4 (1 + E x1^2).
+    Untrained, the zero-initialised head returns x0 itself: error E(x0 - x1)^2 = 1 + E x1^2 (1.63 on these
+    draws). Trained, 0.006-0.008 over torch seeds 0-2; the bound is 0.03. A reversed flow target learns v = x0
+    - x1 and samples 2 x0 - x1, error 4 (1 + E x1^2).
     """
     torch.manual_seed(0)
     batch_size, horizon = 4, 8
     cfg = TidalConfig(
-        device="cpu", chunk_size=horizon, n_action_steps=2, latency_stages=1, training_alignment="aligned",
-        dim_model=32, n_heads=2, n_head_layers=1, dim_feedforward=64, backbone_dim=32, backbone_layers=1,
+        device="cpu",
+        chunk_size=horizon,
+        n_action_steps=2,
+        latency_stages=1,
+        training_alignment="aligned",
+        dim_model=32,
+        n_heads=2,
+        n_head_layers=1,
+        dim_feedforward=64,
+        backbone_dim=32,
+        backbone_layers=1,
         backbone_heads=2,
-        input_features={"observation.image": PolicyFeature(FeatureType.VISUAL, (3, 32, 32)),
-                        "observation.state": PolicyFeature(FeatureType.STATE, (2,))},
+        input_features={
+            "observation.image": PolicyFeature(FeatureType.VISUAL, (3, 32, 32)),
+            "observation.state": PolicyFeature(FeatureType.STATE, (2,)),
+        },
         output_features={"action": PolicyFeature(FeatureType.ACTION, (2,))},
     )
     assert cfg.resolved_flow_steps == 1
@@ -93,16 +107,24 @@ def test_one_euler_step_from_noise_lands_on_an_overfit_chunk():
     state = torch.randn(batch_size, 2, generator=g)
     t = torch.linspace(0, 1, horizon)
     shape = torch.stack([torch.sin(3 * t), torch.cos(2 * t)], -1)  # (H, 2), a curved chunk
-    chunks = state[:, None] + shape[None] * torch.tensor([1.0, -1.0, 0.5, -0.5])[:, None, None]  # one per state
-    batch = {"observation.image": torch.rand(batch_size, 3, 32, 32, generator=g), "observation.state": state,
-             "action": chunks, "action_is_pad": torch.zeros(batch_size, horizon, dtype=torch.bool), "task": ["a"] * 4}
+    chunks = (
+        state[:, None] + shape[None] * torch.tensor([1.0, -1.0, 0.5, -0.5])[:, None, None]
+    )  # one per state
+    batch = {
+        "observation.image": torch.rand(batch_size, 3, 32, 32, generator=g),
+        "observation.state": state,
+        "action": chunks,
+        "action_is_pad": torch.zeros(batch_size, horizon, dtype=torch.bool),
+        "task": ["a"] * 4,
+    }
 
     def one_step_error() -> float:
         repeats = 16  # 16 noise draws per observation
         obs = {k: v.repeat(repeats, *[1] * (v.dim() - 1)) for k, v in batch.items() if torch.is_tensor(v)}
         torch.manual_seed(5)
-        sample = policy.eval().predict_action_chunk({**obs, "task": batch["task"] * repeats},
-                                                        continue_schedule=False)
+        sample = policy.eval().predict_action_chunk(
+            {**obs, "task": batch["task"] * repeats}, continue_schedule=False
+        )
         policy.train()
         return (sample - obs["action"]).pow(2).mean().item()
 
@@ -134,7 +156,11 @@ def test_checkpoint_round_trip_gives_identical_actions(tmp_path, synthetic_datas
     assert_same_state_dict(policy, loaded)
     other = perturb_weights(TidalPolicy.from_pretrained(tmp_path / "ckpt"), seed=1)
     policy.eval()
-    obs = {"observation.image": torch.rand(2, 3, 32, 32), "observation.state": torch.randn(2, 2), "task": ["a", "b"]}
+    obs = {
+        "observation.image": torch.rand(2, 3, 32, 32),
+        "observation.state": torch.randn(2, 2),
+        "task": ["a", "b"],
+    }
     runs = []
     for p in (policy, loaded, other):
         torch.manual_seed(123)
@@ -151,7 +177,11 @@ def test_a_deep_copy_acts_with_its_own_weights(synthetic_dataset):
     _, policy, *_ = make_policy_and_data(synthetic_dataset)
     perturb_weights(policy, seed=0)
     clone = perturb_weights(copy.deepcopy(policy), seed=1)
-    obs = {"observation.image": torch.rand(2, 3, 32, 32), "observation.state": torch.randn(2, 2), "task": ["a", "b"]}
+    obs = {
+        "observation.image": torch.rand(2, 3, 32, 32),
+        "observation.state": torch.randn(2, 2),
+        "task": ["a", "b"],
+    }
     runs = []
     for p in (policy.eval(), clone.eval()):
         torch.manual_seed(123)
@@ -167,8 +197,11 @@ def test_loading_mismatched_shapes_fails_loudly(tmp_path, synthetic_dataset):
     config = json.loads((tmp_path / "ckpt" / "config.json").read_text())
     config["dim_feedforward"] = 256
     (tmp_path / "ckpt" / "config.json").write_text(json.dumps(config))
-    with pytest.raises(RuntimeError, match=r"does not fit this policy \(head.blocks.0.mlp.0.bias: file \(384,\), policy "
-                                           r"\(256,\);.*other features or dimensions than the checkpoint"):
+    with pytest.raises(
+        RuntimeError,
+        match=r"does not fit this policy \(head.blocks.0.mlp.0.bias: file \(384,\), policy "
+        r"\(256,\);.*other features or dimensions than the checkpoint",
+    ):
         TidalPolicy.from_pretrained(tmp_path / "ckpt")
 
 
@@ -176,8 +209,12 @@ def test_a_checkpoint_of_another_action_size_names_both_sizes(tmp_path, syntheti
     cfg, policy, *_ = make_policy_and_data(synthetic_dataset)
     policy.save_pretrained(tmp_path / "ckpt")
     config = PreTrainedConfig.from_pretrained(tmp_path / "ckpt")
-    config.output_features = {"action": PolicyFeature(FeatureType.ACTION, (4,))}  # built for another env's action
-    with pytest.raises(RuntimeError, match=r"the checkpoint predicts 2-d actions, this policy was built for 4-d ones"):
+    config.output_features = {
+        "action": PolicyFeature(FeatureType.ACTION, (4,))
+    }  # built for another env's action
+    with pytest.raises(
+        RuntimeError, match=r"the checkpoint predicts 2-d actions, this policy was built for 4-d ones"
+    ):
         TidalPolicy.from_pretrained(tmp_path / "ckpt", config=config)
 
 
@@ -186,11 +223,26 @@ def test_loading_another_policy_type_fails_loudly(tmp_path, synthetic_dataset):
     from lerobot.policies.act.modeling_act import ACTPolicy
 
     cfg, *_ = make_policy_and_data(synthetic_dataset)
-    act = ACTPolicy(ACTConfig(device="cpu", input_features=cfg.input_features, output_features=cfg.output_features,
-                              pretrained_backbone_weights=None, dim_model=32, n_heads=2, dim_feedforward=32,
-                              n_encoder_layers=1, latent_dim=4, n_vae_encoder_layers=1))
+    act = ACTPolicy(
+        ACTConfig(
+            device="cpu",
+            input_features=cfg.input_features,
+            output_features=cfg.output_features,
+            pretrained_backbone_weights=None,
+            dim_model=32,
+            n_heads=2,
+            dim_feedforward=32,
+            n_encoder_layers=1,
+            latent_dim=4,
+            n_vae_encoder_layers=1,
+        )
+    )
     act.save_pretrained(tmp_path / "act")
-    with pytest.raises(TypeError, match="got ACTConfig: this is a checkpoint of policy type 'act', not a TIDAL one. Load it with its own"):
+    with pytest.raises(
+        TypeError,
+        match="got ACTConfig: this is a checkpoint of policy type 'act', not a TIDAL one. Load it with its "
+        "own",
+    ):
         TidalPolicy.from_pretrained(tmp_path / "act")
 
 
@@ -203,7 +255,8 @@ def test_aligned_training_reads_single_frames(synthetic_dataset):
 
 
 def test_backbone_compute_repeats_runs_the_backbone_that_often_outside_training_and_keeps_its_result():
-    """The wall-clock league's stand-in for a heavier backbone: real compute, the same intent, training untouched."""
+    """The wall-clock league's stand-in for a heavier backbone: real compute, the same intent, training
+    untouched."""
     from pathlib import Path
 
     from lerobot_policy_tidal import TidalPolicy

@@ -1,5 +1,6 @@
-"""LeRobot 0.7's remote inference with TIDAL: the server config generator, a real `lerobot-policy-server` and a real
-`lerobot-rollout --inference.type=remote` driving `intercept_sim` on 127.0.0.1, and what each refuses."""
+"""LeRobot 0.7's remote inference with TIDAL: the server config generator, a real `lerobot-policy-server` and
+a real `lerobot-rollout --inference.type=remote` driving `intercept_sim` on 127.0.0.1, and what each
+refuses."""
 
 from __future__ import annotations
 
@@ -17,16 +18,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-
 from gym_intercept.sim_robot import ACTION_KEYS, CAMERA_KEY, STATE_KEYS, InterceptSim, InterceptSimConfig
 from helpers.cli import BIN, train_tiny_checkpoint
+
 from lerobot_policy_tidal.cli import server_config
 from reproduction.processes import free_port, stop
 
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": "egl", "OMP_NUM_THREADS": "1"}
 # lerobot-policy-server, with TidalPolicy.reset() printing the schedule's counts first: the server resets the
-# policy after warmup, when a session opens and closes, and on the client's reset, so the line with the most chunks
-# holds the session's chunk requests and backbone calls.
+# policy after warmup, when a session opens and closes, and on the client's reset, so the line with the most
+# chunks holds the session's chunk requests and backbone calls.
 COUNTING_SERVER = """
 import sys
 from lerobot_policy_tidal.modeling_tidal import TidalPolicy
@@ -65,17 +66,29 @@ def _generate(capsys, *args) -> str:
 
 
 def _robot_args(tmp_path: Path, **extra) -> list[str]:
-    return ["--strategy.type=base", "--robot.type=intercept_sim", "--robot.image_size=32",
-            "--robot.float_observations=state", f"--robot.calibration_dir={tmp_path / 'calibration'}",
-            *(f"--robot.{k}={v}" for k, v in extra.items()), "--fps=50", "--return_to_initial_position=false"]
+    return [
+        "--strategy.type=base",
+        "--robot.type=intercept_sim",
+        "--robot.image_size=32",
+        "--robot.float_observations=state",
+        f"--robot.calibration_dir={tmp_path / 'calibration'}",
+        *(f"--robot.{k}={v}" for k, v in extra.items()),
+        "--fps=50",
+        "--return_to_initial_position=false",
+    ]
 
 
 def test_intercept_sim_reports_the_chosen_floats_and_holds_its_command(tmp_path):
     assert InterceptSim.supports_command_hold
-    with pytest.raises(ValueError, match=r"float_observations='proprio' is not one of .*--robot.float_observations"):
+    with pytest.raises(
+        ValueError, match=r"float_observations='proprio' is not one of .*--robot.float_observations"
+    ):
         InterceptSimConfig(float_observations="proprio")
-    robot = InterceptSim(InterceptSimConfig(calibration_dir=tmp_path / "calibration", image_size=32,
-                                            task="static", float_observations="state"))
+    robot = InterceptSim(
+        InterceptSimConfig(
+            calibration_dir=tmp_path / "calibration", image_size=32, task="static", float_observations="state"
+        )
+    )
     assert list(robot.observation_features) == [*STATE_KEYS, CAMERA_KEY]
     robot.connect()
     try:
@@ -93,40 +106,75 @@ def test_intercept_sim_reports_the_chosen_floats_and_holds_its_command(tmp_path)
     finally:
         robot.disconnect()
     full = InterceptSim(InterceptSimConfig(calibration_dir=tmp_path / "calibration"))
-    assert {"contact", "cube_vx", "drawer_opening"} <= set(full.observation_features)  # the default: every float
+    assert {"contact", "cube_vx", "drawer_opening"} <= set(
+        full.observation_features
+    )  # the default: every float
 
 
-def test_the_generator_writes_the_server_config_and_refuses_what_cannot_be_served(checkpoint, tmp_path, capsys):
+def test_the_generator_writes_the_server_config_and_refuses_what_cannot_be_served(
+    checkpoint, tmp_path, capsys
+):
     out = tmp_path / "server.yaml"
-    printed = _generate(capsys, "--checkpoint", checkpoint, "--out", out, "--port", 17001, "--n-action-steps", 8)
+    printed = _generate(
+        capsys, "--checkpoint", checkpoint, "--out", out, "--port", 17001, "--n-action-steps", 8
+    )
     cfg = yaml.safe_load(out.read_text())
     assert cfg["deployment"] == "tidal-intercept" and cfg["robot_type"] == "intercept_sim"
     assert cfg["semantics"] == "intercept-position-v1" and cfg["model"]["repo_or_path"] == str(checkpoint)
     assert cfg["execution"]["action_fps"] == 50 and cfg["execution"]["n_action_steps"] == 8
     assert cfg["zenoh"] == {"mode": "peer", "listen_endpoints": ["tcp/127.0.0.1:17001"]}
     assert [(f["name"], f["shape"], f["kind"]) for f in cfg["features"]] == [
-        ("observation.images.workspace", [32, 32, 3], "rgb"), ("observation.state", [7], "tensor")]
-    assert cfg["features"][1]["names"] == list(STATE_KEYS) and cfg["action_feature"]["names"] == list(ACTION_KEYS)
-    assert "--robot.float_observations=state" in printed and "--inference.endpoint=tcp/127.0.0.1:17001" in printed
+        ("observation.images.workspace", [32, 32, 3], "rgb"),
+        ("observation.state", [7], "tensor"),
+    ]
+    assert cfg["features"][1]["names"] == list(STATE_KEYS) and cfg["action_feature"]["names"] == list(
+        ACTION_KEYS
+    )
+    assert (
+        "--robot.float_observations=state" in printed
+        and "--inference.endpoint=tcp/127.0.0.1:17001" in printed
+    )
     assert " ".join(server_config.SCHEDULE_FLAGS) in printed
 
     features = json.loads((checkpoint / "config.json").read_text())["input_features"]
-    renamed = {("observation.image" if k == "observation.images.workspace" else k): v for k, v in features.items()}
+    renamed = {
+        ("observation.image" if k == "observation.images.workspace" else k): v for k, v in features.items()
+    }
     refusals = {
-        "missing": (["--checkpoint", tmp_path / "nothing"], r"--checkpoint .*nothing does not exist: pass the local pretrained_model directory"),
-        "contact gate": (["--checkpoint", _variant(checkpoint, tmp_path / "gate", motion_source="predicted")],
-                         r"reads \['observation.contact'\], which LeRobot's remote rollout cannot send .*"
-                         r"--policy.motion_source=none, or .*--policy.contact_key=null"),
-        "privileged": (["--checkpoint", _variant(checkpoint, tmp_path / "privileged", motion_source="privileged",
-                                                 contact_key=None)],
-                       r"reads \['observation.environment_state'\]"),
-        "camera name": (["--checkpoint", _variant(checkpoint, tmp_path / "camera", input_features=renamed)],
-                        r"cameras are \['observation.image'\]; intercept_sim sends one camera, "
-                        r"observation.images.workspace"),
-        "N not dividing the refresh": (["--checkpoint", checkpoint, "--n-action-steps", 3],
-                                       r"--n-action-steps 3: TidalConfig.intent_refresh_steps"),
-        "N of open_loop": (["--checkpoint", _variant(checkpoint, tmp_path / "open", inference_schedule="open_loop"),
-                            "--n-action-steps", 4], r"--n-action-steps 4: an open_loop checkpoint"),
+        "missing": (
+            ["--checkpoint", tmp_path / "nothing"],
+            r"--checkpoint .*nothing does not exist: pass the local pretrained_model directory",
+        ),
+        "contact gate": (
+            ["--checkpoint", _variant(checkpoint, tmp_path / "gate", motion_source="predicted")],
+            r"reads \['observation.contact'\], which LeRobot's remote rollout cannot send .*"
+            r"--policy.motion_source=none, or .*--policy.contact_key=null",
+        ),
+        "privileged": (
+            [
+                "--checkpoint",
+                _variant(checkpoint, tmp_path / "privileged", motion_source="privileged", contact_key=None),
+            ],
+            r"reads \['observation.environment_state'\]",
+        ),
+        "camera name": (
+            ["--checkpoint", _variant(checkpoint, tmp_path / "camera", input_features=renamed)],
+            r"cameras are \['observation.image'\]; intercept_sim sends one camera, "
+            r"observation.images.workspace",
+        ),
+        "N not dividing the refresh": (
+            ["--checkpoint", checkpoint, "--n-action-steps", 3],
+            r"--n-action-steps 3: TidalConfig.intent_refresh_steps",
+        ),
+        "N of open_loop": (
+            [
+                "--checkpoint",
+                _variant(checkpoint, tmp_path / "open", inference_schedule="open_loop"),
+                "--n-action-steps",
+                4,
+            ],
+            r"--n-action-steps 4: an open_loop checkpoint",
+        ),
         "deployment name": (["--checkpoint", checkpoint, "--deployment", "tidal/intercept"], r"--deployment"),
     }
     for case, (args, message) in refusals.items():
@@ -142,8 +190,12 @@ def test_a_remote_rollout_drives_the_robot_on_the_policy_schedule(checkpoint, tm
     cfg = yaml.safe_load((tmp_path / "server.yaml").read_text())
     log = tmp_path / "server.log"
     with open(log, "w") as f:
-        server = subprocess.Popen([sys.executable, "-c", COUNTING_SERVER, f"--config_path={tmp_path / 'server.yaml'}"],
-                                  stdout=f, stderr=subprocess.STDOUT, env=ENV)
+        server = subprocess.Popen(
+            [sys.executable, "-c", COUNTING_SERVER, f"--config_path={tmp_path / 'server.yaml'}"],
+            stdout=f,
+            stderr=subprocess.STDOUT,
+            env=ENV,
+        )
     try:
         deadline = time.monotonic() + 120
         while "Policy server ready" not in log.read_text():
@@ -151,14 +203,27 @@ def test_a_remote_rollout_drives_the_robot_on_the_policy_schedule(checkpoint, tm
             time.sleep(0.5)
         episodes = tmp_path / "episodes.jsonl"
         rollout = subprocess.run(
-            [BIN / "lerobot-rollout", *_robot_args(tmp_path, episode_steps=100, log_command_times="true",
-                                                  episode_log_path=episodes),
-             "--inference.type=remote", f"--inference.endpoint=tcp/127.0.0.1:{port}",
-             f"--inference.deployment={cfg['deployment']}", f"--inference.semantics={cfg['semantics']}",
-             *server_config.SCHEDULE_FLAGS, "--duration=4"],
-            capture_output=True, text=True, env=ENV, timeout=180)
+            [
+                BIN / "lerobot-rollout",
+                *_robot_args(
+                    tmp_path, episode_steps=100, log_command_times="true", episode_log_path=episodes
+                ),
+                "--inference.type=remote",
+                f"--inference.endpoint=tcp/127.0.0.1:{port}",
+                f"--inference.deployment={cfg['deployment']}",
+                f"--inference.semantics={cfg['semantics']}",
+                *server_config.SCHEDULE_FLAGS,
+                "--duration=4",
+            ],
+            capture_output=True,
+            text=True,
+            env=ENV,
+            timeout=180,
+        )
         assert rollout.returncode == 0, rollout.stderr[-4000:]
-        deadline = time.monotonic() + 20  # the server releases the session once its close has reset the policy
+        deadline = (
+            time.monotonic() + 20
+        )  # the server releases the session once its close has reset the policy
         while "Session released" not in log.read_text() and time.monotonic() < deadline:
             time.sleep(0.2)
     finally:
@@ -170,8 +235,11 @@ def test_a_remote_rollout_drives_the_robot_on_the_policy_schedule(checkpoint, tm
     # The arm gets a command on (nearly) every 20 ms tick: chunks arrive before the previous one has run out.
     assert commands >= 0.8 * sum(r["sim_steps"] for r in records) and commands > 100, records
     assert 0.018 <= float(np.median(gaps)) <= 0.025, float(np.median(gaps))
-    counts = [dict(kv.split("=") for kv in line.split()[2:]) for line in log.read_text().splitlines()
-              if line.startswith("TIDAL counts")]
+    counts = [
+        dict(kv.split("=") for kv in line.split()[2:])
+        for line in log.read_text().splitlines()
+        if line.startswith("TIDAL counts")
+    ]
     session = {k: int(v) for k, v in max(counts, key=lambda c: int(c["chunks"])).items()}
     # Each request executes the served N = 4 actions, and the backbone runs every R / N = 16 / 4 requests.
     n = 4
@@ -183,10 +251,21 @@ def test_a_remote_rollout_drives_the_robot_on_the_policy_schedule(checkpoint, tm
 def test_a_remote_rollout_without_a_server_fails_within_the_handshake_timeout(tmp_path):
     port = free_port()  # nothing listens there
     proc = subprocess.Popen(
-        [BIN / "lerobot-rollout", *_robot_args(tmp_path), "--inference.type=remote",
-         f"--inference.endpoint=tcp/127.0.0.1:{port}", "--inference.deployment=tidal-intercept",
-         "--inference.semantics=intercept-position-v1", "--inference.handshake_timeout_s=2", "--duration=30"],
-        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=ENV)
+        [
+            BIN / "lerobot-rollout",
+            *_robot_args(tmp_path),
+            "--inference.type=remote",
+            f"--inference.endpoint=tcp/127.0.0.1:{port}",
+            "--inference.deployment=tidal-intercept",
+            "--inference.semantics=intercept-position-v1",
+            "--inference.handshake_timeout_s=2",
+            "--duration=30",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=ENV,
+    )
     refused = f"Cannot open remote connection to 'tcp/127.0.0.1:{port}'"
     lines, connecting, failed = [], None, None
     try:
@@ -202,19 +281,32 @@ def test_a_remote_rollout_without_a_server_fails_within_the_handshake_timeout(tm
             proc.kill()
     output = "".join(lines)
     assert proc.returncode != 0 and connecting is not None and failed is not None, output[-3000:]
-    # The 2 s handshake, then the error: well before LeRobot's default handshake timeout (10 s) would end it. Timed
-    # to the error line, not to the process's exit, whose teardown a loaded machine slows.
+    # The 2 s handshake, then the error: well before LeRobot's default handshake timeout (10 s) would end it.
+    # Timed to the error line, not to the process's exit, whose teardown a loaded machine slows.
     assert failed - connecting < 2 + 4, failed - connecting
 
 
 def test_the_server_refuses_a_feature_the_checkpoint_does_not_read(checkpoint, tmp_path, capsys):
     _generate(capsys, "--checkpoint", checkpoint, "--out", tmp_path / "server.yaml", "--port", free_port())
     cfg = yaml.safe_load((tmp_path / "server.yaml").read_text())
-    cfg["features"].append({"name": "observation.contact", "shape": [1], "dtype": "float32", "kind": "tensor",
-                            "names": ["contact"], "semantics": cfg["semantics"]})
+    cfg["features"].append(
+        {
+            "name": "observation.contact",
+            "shape": [1],
+            "dtype": "float32",
+            "kind": "tensor",
+            "names": ["contact"],
+            "semantics": cfg["semantics"],
+        }
+    )
     (tmp_path / "server.yaml").write_text(yaml.safe_dump(cfg))
-    proc = subprocess.Popen([BIN / "lerobot-policy-server", f"--config_path={tmp_path / 'server.yaml'}"],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=ENV)
+    proc = subprocess.Popen(
+        [BIN / "lerobot-policy-server", f"--config_path={tmp_path / 'server.yaml'}"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=ENV,
+    )
     lines = []
     try:
         for line in proc.stdout:
@@ -233,8 +325,13 @@ def test_the_server_names_a_checkpoint_path_that_does_not_exist(checkpoint, tmp_
     missing = "/home/someone/run/checkpoints/last/pretrained_model"  # the setup copied from another machine
     cfg["model"]["repo_or_path"] = missing
     (tmp_path / "server.yaml").write_text(yaml.safe_dump(cfg))
-    proc = subprocess.run([BIN / "lerobot-policy-server", f"--config_path={tmp_path / 'server.yaml'}"],
-                          capture_output=True, text=True, env=ENV, timeout=120)
+    proc = subprocess.run(
+        [BIN / "lerobot-policy-server", f"--config_path={tmp_path / 'server.yaml'}"],
+        capture_output=True,
+        text=True,
+        env=ENV,
+        timeout=120,
+    )
     assert proc.returncode != 0
     last = (proc.stdout + proc.stderr).strip().splitlines()[-1]
     assert f"model.repo_or_path={missing} in the server config does not exist on this machine" in last, last

@@ -1,5 +1,6 @@
 """The `intercept_sim` robot on the wall clock: alone (50 Hz real-time ticks, held commands, automatic
-resets, the episode log) and driven by a real `lerobot-rollout` with a checkpoint from a real `lerobot-train`."""
+resets, the episode log) and driven by a real `lerobot-rollout` with a checkpoint from a real
+`lerobot-train`."""
 
 from __future__ import annotations
 
@@ -9,19 +10,32 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from gym_intercept.sim_robot import ACTION_KEYS, ENV_STATE_KEYS, STATE_KEYS, InterceptSim, InterceptSimConfig
 from gym_intercept.tiers import TIERS
 from helpers.cli import BIN, train_tiny_checkpoint
 from helpers.cli import run as _run
 
 DT = 0.02
-RECORD_FIELDS = {"episode", "seed", "tier", "success", "end", "duration_s", "sim_steps", "commands", "ticks_missed"}
+RECORD_FIELDS = {
+    "episode",
+    "seed",
+    "tier",
+    "success",
+    "end",
+    "duration_s",
+    "sim_steps",
+    "commands",
+    "ticks_missed",
+}
 
 
 def _robot(tmp_path: Path, **kwargs) -> InterceptSim:
-    config = InterceptSimConfig(calibration_dir=tmp_path / "calibration", image_size=32,
-                                episode_log_path=str(tmp_path / "episodes.jsonl"), **kwargs)
+    config = InterceptSimConfig(
+        calibration_dir=tmp_path / "calibration",
+        image_size=32,
+        episode_log_path=str(tmp_path / "episodes.jsonl"),
+        **kwargs,
+    )
     return InterceptSim(config)
 
 
@@ -70,7 +84,9 @@ def test_holds_the_last_command_and_rejects_foreign_actions(tmp_path):
     try:
         before = robot.get_observation()
         time.sleep(0.2)
-        assert robot.get_observation()["workspace"] is before["workspace"]  # the world waits for a first command
+        assert (
+            robot.get_observation()["workspace"] is before["workspace"]
+        )  # the world waits for a first command
         home = np.array([before[k] for k in STATE_KEYS[:3]])
         target = home + np.array([0.10, -0.05, -0.08])
         sent = robot.send_action({**dict(zip(ACTION_KEYS[:3], target.tolist())), "gripper.pos": 5.0})
@@ -106,11 +122,13 @@ def test_an_oracle_at_50_hz_succeeds_and_the_cell_resets(tmp_path):
         while not _records(robot) and time.monotonic() < deadline:
             tick = time.monotonic()
             obs = robot.get_observation()
-            action = oracle.act({
-                "agent_pos": np.array([obs[k] for k in STATE_KEYS], np.float32),
-                "contact": np.array([obs["contact"]], np.float32),
-                "environment_state": np.array([obs[k] for k in ENV_STATE_KEYS], np.float32),
-            })
+            action = oracle.act(
+                {
+                    "agent_pos": np.array([obs[k] for k in STATE_KEYS], np.float32),
+                    "contact": np.array([obs["contact"]], np.float32),
+                    "environment_state": np.array([obs[k] for k in ENV_STATE_KEYS], np.float32),
+                }
+            )
             robot.send_action(dict(zip(ACTION_KEYS, action.tolist())))
             time.sleep(max(0.0, DT - (time.monotonic() - tick)))
         (record,) = _records(robot)
@@ -151,16 +169,25 @@ def tiny_checkpoint(tmp_path_factory) -> Path:
 # thread guided towards the previous chunk (weight 1: the one-step micro loop reproduces the frozen prefix).
 INFERENCE = {
     "sync": ["--inference.type=sync"],
-    "rtc": ["--inference.type=rtc", "--inference.rtc.execution_horizon=8", "--inference.rtc.max_guidance_weight=1"],
-    # Trained RTC: the previous chunk's actions within the delay clamped into the next (LeRobot's admission bounds:
-    # rtc_training_max_delay <= execution_horizon <= H - rtc_training_max_delay).
-    "rtc_trained": ["--inference.type=rtc", "--inference.rtc.mode=trained", "--inference.rtc.execution_horizon=8"],
+    "rtc": [
+        "--inference.type=rtc",
+        "--inference.rtc.execution_horizon=8",
+        "--inference.rtc.max_guidance_weight=1",
+    ],
+    # Trained RTC: the previous chunk's actions within the delay clamped into the next (LeRobot's admission
+    # bounds: rtc_training_max_delay <= execution_horizon <= H - rtc_training_max_delay).
+    "rtc_trained": [
+        "--inference.type=rtc",
+        "--inference.rtc.mode=trained",
+        "--inference.rtc.execution_horizon=8",
+    ],
 }
 
 
 def _declared_trained_with_prefixes(checkpoint: Path, target: Path, max_delay: int) -> Path:
-    """The checkpoint with its config saying rtc_training_max_delay=max_delay: the tiny model was trained without
-    prefixes, so this drives the trained-RTC plumbing, not its skill (tests/test_trained_rtc.py tests the skill)."""
+    """The checkpoint with its config saying rtc_training_max_delay=max_delay: the tiny model was trained
+    without prefixes, so this drives the trained-RTC plumbing, not its skill (tests/test_trained_rtc.py tests
+    the skill)."""
     target.mkdir()
     for item in checkpoint.iterdir():
         if item.name != "config.json":
@@ -176,17 +203,27 @@ def test_lerobot_rollout_drives_the_robot(tiny_checkpoint, tmp_path, inference):
     if inference == "rtc_trained":
         tiny_checkpoint = _declared_trained_with_prefixes(tiny_checkpoint, tmp_path / "checkpoint", 4)
     proc = _run(
-        BIN / "lerobot-rollout", "--robot.type=intercept_sim", "--robot.image_size=32", "--robot.episode_steps=50",
-        f"--robot.episode_log_path={log}", f"--robot.calibration_dir={tmp_path / 'calibration'}",
-        f"--policy.path={tiny_checkpoint}", *INFERENCE[inference], "--duration=3", "--fps=50",
-        "--return_to_initial_position=false", f"--task={TIERS['easy'].description}",
+        BIN / "lerobot-rollout",
+        "--robot.type=intercept_sim",
+        "--robot.image_size=32",
+        "--robot.episode_steps=50",
+        f"--robot.episode_log_path={log}",
+        f"--robot.calibration_dir={tmp_path / 'calibration'}",
+        f"--policy.path={tiny_checkpoint}",
+        *INFERENCE[inference],
+        "--duration=3",
+        "--fps=50",
+        "--return_to_initial_position=false",
+        f"--task={TIERS['easy'].description}",
         timeout=240,
     )
     records = [json.loads(line) for line in log.read_text().splitlines()]
     # The physics runs on the wall clock, so where the 3 s stop falls in an episode varies: every episode
     # before the last ran out its 50-tick budget; the last did too or was cut short (`interrupted`).
     *complete, last = records
-    assert len(complete) >= 2 and all(r["end"] == "budget" and r["sim_steps"] == 50 for r in complete), records
+    assert len(complete) >= 2 and all(r["end"] == "budget" and r["sim_steps"] == 50 for r in complete), (
+        records
+    )
     assert (last["end"], last["sim_steps"] == 50) in {("budget", True), ("interrupted", False)}, records
     assert sum(r["commands"] for r in records) > 0, records  # the policy's actions reached the robot
     output = proc.stdout + proc.stderr
@@ -194,8 +231,9 @@ def test_lerobot_rollout_drives_the_robot(tiny_checkpoint, tmp_path, inference):
     assert "Rollout finished" in output
 
 
-def test_the_wall_clock_league_runs_a_row_with_its_settings_and_scores_the_episodes_that_ended(tiny_checkpoint,
-                                                                                              tmp_path):
+def test_the_wall_clock_league_runs_a_row_with_its_settings_and_scores_the_episodes_that_ended(
+    tiny_checkpoint, tmp_path
+):
     """reproduction.wallclock's asynchronous-chunking row (LeRobot's `rtc` engine, guidance off) in a real
     lerobot-rollout: its checkpoint carries the row's schedule and the backbone's repeat count, and the row's
     episodes are the robot's records that ended (the one the stop cut short is left out)."""
@@ -209,10 +247,15 @@ def test_the_wall_clock_league_runs_a_row_with_its_settings_and_scores_the_episo
         target.parent.mkdir(parents=True)
         target.symlink_to(tiny_checkpoint)
     row = next(r for r in wallclock.ROWS if r.name == "async_chunking")
-    (cell,) = wallclock.measure(run, tmp_path / "out", 3, 4.0, {**os.environ, "OMP_NUM_THREADS": "1"}, rows=[row],
-                                episode_steps=50)
+    (cell,) = wallclock.measure(
+        run, tmp_path / "out", 3, 4.0, {**os.environ, "OMP_NUM_THREADS": "1"}, rows=[row], episode_steps=50
+    )
     config = json.loads((tmp_path / "out" / "checkpoints" / row.name / "config.json").read_text())
-    assert (config["inference_schedule"], config["n_action_steps"], config["backbone_compute_repeats"]) == ("replan", 8, 3)
+    assert (config["inference_schedule"], config["n_action_steps"], config["backbone_compute_repeats"]) == (
+        "replan",
+        8,
+        3,
+    )
     assert "--inference.type=rtc" in cell["argv"] and "--inference.rtc.enabled=false" in cell["argv"]
     ended = [r for r in cell["records"] if r["end"] != "interrupted"]
     assert cell["episodes"] == len(ended) >= 2 and cell["successes"] == sum(r["success"] for r in ended)

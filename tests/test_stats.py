@@ -1,4 +1,5 @@
-"""reproduction/stats.py: seed-level bootstrap intervals and the verdicts of paired claims, on synthetic cells."""
+"""reproduction/stats.py: seed-level bootstrap intervals and the verdicts of paired claims, on synthetic
+cells."""
 
 import json
 import sys
@@ -19,8 +20,13 @@ def cell(*rates, episodes=100, pattern=0):
         hits = round(rate * episodes)
         successes = np.array([1] * hits + [0] * (episodes - hits))
         np.random.default_rng(1000 * pattern + s).shuffle(successes)
-        records.append({"seed": s, "episode_seeds": list(range(1000 + 1000 * s, 1000 + 1000 * s + episodes)),
-                        "successes": successes.tolist()})
+        records.append(
+            {
+                "seed": s,
+                "episode_seeds": list(range(1000 + 1000 * s, 1000 + 1000 * s + episodes)),
+                "successes": successes.tolist(),
+            }
+        )
     return records
 
 
@@ -46,9 +52,11 @@ def test_bootstrap_is_deterministic():
     a, b = cell(0.3, 0.6, 0.5, episodes=34), cell(0.2, 0.4, 0.5, episodes=34, pattern=1)
     assert json.dumps(bootstrap_rate(a)) == json.dumps(bootstrap_rate(a))
     assert json.dumps(bootstrap_paired(a, b)) == json.dumps(bootstrap_paired(a, b))
-    assert json.dumps(verdict("greater", a, b, 0.0, min_episodes=0)) == \
-        json.dumps(verdict("greater", a, b, 0.0, min_episodes=0))
-    # The interval's ends lie on a grid of 1/102, so a different seed may hit the same ends; over several it will not.
+    assert json.dumps(verdict("greater", a, b, 0.0, min_episodes=0)) == json.dumps(
+        verdict("greater", a, b, 0.0, min_episodes=0)
+    )
+    # The interval's ends lie on a grid of 1/102, so a different seed may hit the same ends; over several it
+    # will not.
     assert len({tuple(bootstrap_rate(a, seed=s)["ci95"]) for s in range(5)}) > 1
 
 
@@ -111,7 +119,9 @@ def test_pairing_mismatch_names_training_seeds():
 def test_pairing_mismatch_names_episode_seeds():
     a, b = cell(0.5, 0.5, 0.5), cell(0.5, 0.5, 0.5)
     b[1] = dict(b[1], episode_seeds=[9999] + b[1]["episode_seeds"][1:])
-    with pytest.raises(ValueError, match=r"training seed 1: episode seeds differ: only in a \[2000\], only in b \[9999\]"):
+    with pytest.raises(
+        ValueError, match=r"training seed 1: episode seeds differ: only in a \[2000\], only in b \[9999\]"
+    ):
         bootstrap_paired(a, b)
     with pytest.raises(ValueError, match="episode seeds differ"):
         verdict("greater", a, b, 0.0)
@@ -144,7 +154,9 @@ def test_verdict(kind, threshold, rates_a, rates_b, expected):
     if expected == "not defined":
         assert result["difference"] is None
     else:
-        assert result["difference"] == bootstrap_paired(a, b, scale_b=threshold if kind == "ratio_at_least" else 1.0)
+        assert result["difference"] == bootstrap_paired(
+            a, b, scale_b=threshold if kind == "ratio_at_least" else 1.0
+        )
     json.dumps(result)
 
 
@@ -152,7 +164,10 @@ def test_verdict(kind, threshold, rates_a, rates_b, expected):
 def test_verdict_too_few_seeds(kind):
     result = verdict(kind, cell(0.9, 0.9, episodes=100), cell(0.1, 0.1, episodes=100, pattern=1), 0.1)
     assert result["verdict"] == "too few episodes" and result["difference"] is None
-    assert "a has 2 training seeds (< 3)" in result["reason"] and "b has 2 training seeds (< 3)" in result["reason"]
+    assert (
+        "a has 2 training seeds (< 3)" in result["reason"]
+        and "b has 2 training seeds (< 3)" in result["reason"]
+    )
 
 
 @pytest.mark.parametrize("kind", ["greater", "ratio_at_least", "within"])
@@ -160,8 +175,10 @@ def test_verdict_too_few_episodes(kind):
     result = verdict(kind, cell(0.9, 0.9, 0.9, episodes=34), cell(0.1, 0.1, 0.1, episodes=30, pattern=1), 0.1)
     assert result["verdict"] == "too few episodes"
     assert result["reason"] == "b has 90 episodes (< 100)"
-    assert verdict(kind, *(cell(0.5, 0.5, episodes=10),) * 2, 0.1, min_seeds=2, min_episodes=20)["verdict"] \
+    assert (
+        verdict(kind, *(cell(0.5, 0.5, episodes=10),) * 2, 0.1, min_seeds=2, min_episodes=20)["verdict"]
         != "too few episodes"
+    )
 
 
 def test_too_few_is_checked_before_not_defined():
@@ -187,8 +204,9 @@ SEED_SPREAD = 0.10  # between-seed spread of a method's success rate on this ben
 
 
 def simulated_pair(rng, seeds: int, episodes: int, difference: float) -> tuple[list, list]:
-    """Two paired cells: per training seed, rates p_a ~ N(0.5, SPREAD) and p_b = p_a - d_s, d_s ~ N(difference,
-    SPREAD); each episode a Bernoulli draw of its seed's rate (paired episodes share a uniform draw)."""
+    """Two paired cells: per training seed, rates p_a ~ N(0.5, SPREAD) and p_b = p_a - d_s, d_s ~
+    N(difference, SPREAD); each episode a Bernoulli draw of its seed's rate (paired episodes share a uniform
+    draw)."""
     a, b = [], []
     for s in range(seeds):
         p_a = np.clip(rng.normal(0.5, SEED_SPREAD), 0.05, 0.95)

@@ -29,7 +29,9 @@ sys.meta_path.insert(0, Block())
 
 
 def test_a_checkpoint_loads_and_acts_with_the_benchmark_and_mujoco_blocked():
-    script = WITHOUT_BENCHMARK + f"""
+    script = (
+        WITHOUT_BENCHMARK
+        + f"""
 import torch
 from lerobot.policies.factory import make_pre_post_processors
 
@@ -45,6 +47,7 @@ assert all(a.shape == (1, config.action_feature.shape[0]) and torch.isfinite(a).
 assert not [m for m in sys.modules if m.split(".")[0] in {BENCHMARK!r}], sorted(sys.modules)
 print("acted", len(actions))
 """
+    )
     proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-4000:]
     assert "acted 6" in proc.stdout
@@ -57,14 +60,17 @@ def _requirements(distribution: str, extras: frozenset[str]) -> set[tuple[str, f
     needed = set()
     for text in metadata.requires(distribution) or []:
         requirement = Requirement(text)
-        if requirement.marker is None or any(requirement.marker.evaluate({"extra": e}) for e in extras or {""}):
+        if requirement.marker is None or any(
+            requirement.marker.evaluate({"extra": e}) for e in extras or {""}
+        ):
             needed.add((re.sub(r"[-_.]+", "_", requirement.name.lower()), frozenset(requirement.extras)))
     return needed
 
 
 def test_installing_the_policy_distribution_alone_pulls_no_mujoco_and_no_benchmark():
-    """The installed metadata's requirement graph, as pip resolves it: from `lerobot_policy_tidal` with no extra,
-    through every requirement that applies, no MuJoCo, no gymnasium-robotics and no interception env."""
+    """The installed metadata's requirement graph, as pip resolves it: from `lerobot_policy_tidal` with no
+    extra, through every requirement that applies, no MuJoCo, no gymnasium-robotics and no interception
+    env."""
     seen, todo = set(), [("lerobot_policy_tidal", frozenset())]
     while todo:
         name, extras = todo.pop()
@@ -84,19 +90,28 @@ def test_installing_the_policy_distribution_alone_pulls_no_mujoco_and_no_benchma
 
 # ---------------------------------------------------------------------------------------------- one period
 
-LIBRARY = [ROOT / "lerobot_policy_tidal", ROOT / "envs" / "gym_intercept", ROOT / "reproduction", ROOT / "examples"]
+LIBRARY = [
+    ROOT / "lerobot_policy_tidal",
+    ROOT / "envs" / "gym_intercept",
+    ROOT / "reproduction",
+    ROOT / "examples",
+]
 TIMING_NAME = re.compile(r"(fps|hz|period|_dt$|^dt$|control_ms|rate$)", re.IGNORECASE)
 PERIOD_LITERALS = {50, 50.0, 0.02, 20, 20.0}
 TIMING_TEXT = re.compile(r"fps=50(\.0)?\b|refill_seconds=0?\.02\b")
 
 
 def _literal_periods(source: str) -> list[str]:
-    """Places where a timing-named target, keyword, dict key or comparison is given 50 (Hz), 20 (ms) or 0.02 (s)
-    as a literal, or a string spells a rate flag with the benchmark's rate."""
+    """Places where a timing-named target, keyword, dict key or comparison is given 50 (Hz), 20 (ms) or 0.02
+    (s) as a literal, or a string spells a rate flag with the benchmark's rate."""
     found = []
 
     def literal(node) -> bool:
-        return isinstance(node, ast.Constant) and type(node.value) in (int, float) and node.value in PERIOD_LITERALS
+        return (
+            isinstance(node, ast.Constant)
+            and type(node.value) in (int, float)
+            and node.value in PERIOD_LITERALS
+        )
 
     def name_of(node) -> str:
         return node.id if isinstance(node, ast.Name) else node.attr if isinstance(node, ast.Attribute) else ""
@@ -105,42 +120,69 @@ def _literal_periods(source: str) -> list[str]:
         where = f"line {getattr(node, 'lineno', '?')}"
         if isinstance(node, (ast.Assign, ast.AnnAssign)):
             targets = node.targets if isinstance(node, ast.Assign) else [node.target]
-            if any(TIMING_NAME.search(name_of(t)) for t in targets) and node.value is not None and literal(node.value):
+            if (
+                any(TIMING_NAME.search(name_of(t)) for t in targets)
+                and node.value is not None
+                and literal(node.value)
+            ):
                 found.append(f"{where}: {ast.unparse(node)}")
-        elif isinstance(node, ast.keyword) and node.arg and TIMING_NAME.search(node.arg) and literal(node.value):
+        elif (
+            isinstance(node, ast.keyword)
+            and node.arg
+            and TIMING_NAME.search(node.arg)
+            and literal(node.value)
+        ):
             found.append(f"{where}: {node.arg}={ast.unparse(node.value)}")
         elif isinstance(node, ast.Dict):
             for key, value in zip(node.keys, node.values):
-                if isinstance(key, ast.Constant) and isinstance(key.value, str) and TIMING_NAME.search(key.value) \
-                        and literal(value):
+                if (
+                    isinstance(key, ast.Constant)
+                    and isinstance(key.value, str)
+                    and TIMING_NAME.search(key.value)
+                    and literal(value)
+                ):
                     found.append(f"{where}: {key.value!r}: {ast.unparse(value)}")
         elif isinstance(node, ast.Compare):
             sides = [node.left, *node.comparators]
             if any(TIMING_NAME.search(name_of(s)) for s in sides) and any(literal(s) for s in sides):
                 found.append(f"{where}: {ast.unparse(node)}")
-        elif isinstance(node, ast.Constant) and isinstance(node.value, str) and TIMING_TEXT.search(node.value):
+        elif (
+            isinstance(node, ast.Constant) and isinstance(node.value, str) and TIMING_TEXT.search(node.value)
+        ):
             found.append(f"{where}: {node.value!r}")
     return found
 
 
 def test_no_library_module_states_the_control_period_a_second_time():
     """chunk_timing.CONTROL is the clock: env, policy, reproduction and examples derive their rate from it."""
-    offenders = {str(path.relative_to(ROOT)): hits for folder in LIBRARY for path in sorted(folder.rglob("*.py"))
-                 if (hits := _literal_periods(path.read_text()))}
+    offenders = {
+        str(path.relative_to(ROOT)): hits
+        for folder in LIBRARY
+        for path in sorted(folder.rglob("*.py"))
+        if (hits := _literal_periods(path.read_text()))
+    }
     assert not offenders, offenders
 
 
-@pytest.mark.parametrize("line", ["fps: int = 50", "deployment_fps = 50.0", "CONTROL_DT = 0.02",
-                                  "metadata = {'render_fps': 50}", "x = make(fps=50)", "if self.fps != 50: pass",
-                                  "argv = ['--fps=50']"])
+@pytest.mark.parametrize(
+    "line",
+    [
+        "fps: int = 50",
+        "deployment_fps = 50.0",
+        "CONTROL_DT = 0.02",
+        "metadata = {'render_fps': 50}",
+        "x = make(fps=50)",
+        "if self.fps != 50: pass",
+        "argv = ['--fps=50']",
+    ],
+)
 def test_the_period_check_catches_each_way_of_restating_it(line):
     assert _literal_periods(line), line
 
 
 def test_the_env_derives_its_step_and_render_rate_from_the_clock():
-    import gymnasium as gym
-
     import gym_intercept  # noqa: F401
+    import gymnasium as gym
     from chunk_timing import CONTROL
     from gym_intercept.env import InterceptEnv
     from gym_intercept.lerobot_config import InterceptEnvConfig
@@ -155,10 +197,17 @@ def test_the_env_derives_its_step_and_render_rate_from_the_clock():
 
 def test_every_public_module_level_class_and_function_of_the_three_distributions_has_a_docstring():
     missing = []
-    for folder in (ROOT / "lerobot_policy_tidal", ROOT / "envs" / "gym_intercept", ROOT / "timing" / "chunk_timing"):
+    for folder in (
+        ROOT / "lerobot_policy_tidal",
+        ROOT / "envs" / "gym_intercept",
+        ROOT / "timing" / "chunk_timing",
+    ):
         for path in sorted(folder.rglob("*.py")):
             for node in ast.parse(path.read_text()).body:
-                if isinstance(node, (ast.FunctionDef, ast.ClassDef)) and not node.name.startswith("_") \
-                        and ast.get_docstring(node) is None:
+                if (
+                    isinstance(node, (ast.FunctionDef, ast.ClassDef))
+                    and not node.name.startswith("_")
+                    and ast.get_docstring(node) is None
+                ):
                     missing.append(f"{path.relative_to(ROOT)}:{node.lineno} {node.name}")
     assert not missing, missing

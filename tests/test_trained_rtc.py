@@ -1,5 +1,5 @@
-"""Training-time RTC (`rtc_training_max_delay`, LeRobot's RTC mode "trained"): a clean action prefix in training,
-clamped to the previous chunk's actions at inference."""
+"""Training-time RTC (`rtc_training_max_delay`, LeRobot's RTC mode "trained"): a clean action prefix in
+training, clamped to the previous chunk's actions at inference."""
 
 import json
 from pathlib import Path
@@ -8,10 +8,10 @@ import pytest
 import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.policies.rtc.configuration_rtc import RTCConfig, validate_trained_rtc_horizon
+from test_policy import make_policy_and_data
 
 from lerobot_policy_tidal import TidalConfig, TidalPolicy
 from lerobot_policy_tidal.flow_matching import sample_prefix_mask
-from test_policy import make_policy_and_data
 
 CHECKPOINT = Path(__file__).parent / "fixtures" / "replay" / "checkpoint"
 
@@ -51,8 +51,13 @@ def test_the_clean_prefix_enters_the_head_clean_at_flow_time_one_and_leaves_the_
         seen["bump"] = where[..., None].float() * 5.0
         torch.manual_seed(1)
         bumped, _ = policy.forward(batch)
-        assert (abs(bumped.item() - loss.item()) > 1e-3) is changes, (where.sum().item(), loss.item(), bumped.item())
-    # The clean actions are the chunk's own (unaltered by noise): a second draw of noise leaves them as they were.
+        assert (abs(bumped.item() - loss.item()) > 1e-3) is changes, (
+            where.sum().item(),
+            loss.item(),
+            bumped.item(),
+        )
+    # The clean actions are the chunk's own (unaltered by noise): a second draw of noise leaves them as they
+    # were.
     first = x[clean]
     del seen["bump"]
     torch.manual_seed(1)
@@ -61,8 +66,8 @@ def test_the_clean_prefix_enters_the_head_clean_at_flow_time_one_and_leaves_the_
 
 
 def test_the_head_conditions_each_action_on_its_own_flow_time():
-    """A clean prefix at flow time 1 reaches the head token by token: per-action times all equal to the chunk's give
-    the chunk's output, and raising the prefix's to 1 changes the prefix's outputs most."""
+    """A clean prefix at flow time 1 reaches the head token by token: per-action times all equal to the
+    chunk's give the chunk's output, and raising the prefix's to 1 changes the prefix's outputs most."""
     from lerobot_policy_tidal.modeling_tidal import FlowActionHead
 
     torch.manual_seed(0)
@@ -84,19 +89,31 @@ def test_the_head_conditions_each_action_on_its_own_flow_time():
 
 
 def test_a_model_trained_with_clean_prefixes_continues_the_mode_its_prefix_starts():
-    """One observation, two demonstrated chunks (a curve and its mirror). Without a prefix the one-step flow map
-    cannot tell them apart and lands between them; trained with clean prefixes (d ~ U{0..4}) and given the first
-    3 actions of either, it plays that one's tail. Trained without prefixes, the clamped prefix is a token the model
-    never saw clean, and the tail stays between the two (the third assertion)."""
+    """One observation, two demonstrated chunks (a curve and its mirror). Without a prefix the one-step flow
+    map cannot tell them apart and lands between them; trained with clean prefixes (d ~ U{0..4}) and given the
+    first 3 actions of either, it plays that one's tail. Trained without prefixes, the clamped prefix is a
+    token the model never saw clean, and the tail stays between the two (the third assertion)."""
 
     def trained(max_delay: int) -> TidalPolicy:
         torch.manual_seed(0)
         cfg = TidalConfig(
-            device="cpu", chunk_size=8, n_action_steps=2, latency_stages=1, training_alignment="aligned",
-            dim_model=32, n_heads=2, n_head_layers=2, dim_feedforward=64, backbone_dim=32, backbone_layers=1,
-            backbone_heads=2, rtc_training_max_delay=max_delay,
-            input_features={"observation.image": PolicyFeature(FeatureType.VISUAL, (3, 16, 16)),
-                            "observation.state": PolicyFeature(FeatureType.STATE, (2,))},
+            device="cpu",
+            chunk_size=8,
+            n_action_steps=2,
+            latency_stages=1,
+            training_alignment="aligned",
+            dim_model=32,
+            n_heads=2,
+            n_head_layers=2,
+            dim_feedforward=64,
+            backbone_dim=32,
+            backbone_layers=1,
+            backbone_heads=2,
+            rtc_training_max_delay=max_delay,
+            input_features={
+                "observation.image": PolicyFeature(FeatureType.VISUAL, (3, 16, 16)),
+                "observation.state": PolicyFeature(FeatureType.STATE, (2,)),
+            },
             output_features={"action": PolicyFeature(FeatureType.ACTION, (2,))},
         )
         policy = TidalPolicy(cfg)
@@ -119,9 +136,13 @@ def test_a_model_trained_with_clean_prefixes_continues_the_mode_its_prefix_start
     g = torch.Generator().manual_seed(1)
     image, state = torch.rand(1, 3, 16, 16, generator=g), torch.zeros(1, 2)
     n = 16  # 8 copies of each mode a batch
-    batch = {"observation.image": image.expand(n, -1, -1, -1), "observation.state": state.expand(n, -1),
-             "action": modes.repeat(n // 2, 1, 1), "action_is_pad": torch.zeros(n, 8, dtype=torch.bool),
-             "task": ["a"] * n}
+    batch = {
+        "observation.image": image.expand(n, -1, -1, -1),
+        "observation.state": state.expand(n, -1),
+        "action": modes.repeat(n // 2, 1, 1),
+        "action_is_pad": torch.zeros(n, 8, dtype=torch.bool),
+        "task": ["a"] * n,
+    }
 
     def tail_error(policy: TidalPolicy, mode: int, delay: int = 3) -> float:
         rtc = RTCConfig(enabled=True, mode="trained", execution_horizon=8)
@@ -130,8 +151,9 @@ def test_a_model_trained_with_clean_prefixes_continues_the_mode_its_prefix_start
         obs = {"observation.image": image.expand(32, -1, -1, -1), "observation.state": state.expand(32, -1)}
         torch.manual_seed(5)
         with torch.no_grad():
-            chunk = policy.generate_chunk(policy.encode_intent(obs), obs, 1, **policy._rtc_kwargs(
-                delay, modes[mode][None], None))
+            chunk = policy.generate_chunk(
+                policy.encode_intent(obs), obs, 1, **policy._rtc_kwargs(delay, modes[mode][None], None)
+            )
         torch.testing.assert_close(chunk[:, :delay], modes[mode][None, :delay].expand(32, -1, -1))  # clamped
         return (chunk[:, delay:] - modes[mode][None, delay:]).pow(2).mean().item()
 
@@ -152,42 +174,66 @@ def test_trained_mode_needs_a_checkpoint_trained_with_prefixes_at_least_as_long_
     with pytest.raises(ValueError, match=r"rtc_training_max_delay=0.*--policy.rtc_training_max_delay=D"):
         policy.init_rtc_processor()
     policy.config.rtc_training_max_delay = 2
-    policy.config.deployment_latency, policy.config.skip_elapsed_actions = "orin", True  # up to 5 steps a call
+    policy.config.deployment_latency, policy.config.skip_elapsed_actions = (
+        "orin",
+        True,
+    )  # up to 5 steps a call
     with pytest.raises(ValueError, match=r"up to 5 control steps.*--policy.rtc_training_max_delay=5"):
         policy.init_rtc_processor()
     policy.config.skip_elapsed_actions = False
     policy.init_rtc_processor()
-    obs = {"observation.state": torch.zeros(1, *policy.config.robot_state_feature.shape),
-           "observation.contact": torch.zeros(1, 1)}
+    obs = {
+        "observation.state": torch.zeros(1, *policy.config.robot_state_feature.shape),
+        "observation.contact": torch.zeros(1, 1),
+    }
     previous = torch.zeros(1, 16, *policy.config.action_feature.shape)
     with pytest.raises(ValueError, match=r"inference delay is 3 .* rtc_training_max_delay=2"):
-        policy.generate_chunk(torch.zeros(1, 1, policy.config.dim_model), obs, 1,
-                              **policy._rtc_kwargs(3, previous, None))
+        policy.generate_chunk(
+            torch.zeros(1, 1, policy.config.dim_model), obs, 1, **policy._rtc_kwargs(3, previous, None)
+        )
 
 
-@pytest.mark.parametrize("max_delay, modes", [(0, {"chunk", "rtc_guided"}), (6, {"chunk", "rtc_guided", "rtc_trained"})])
+@pytest.mark.parametrize(
+    "max_delay, modes", [(0, {"chunk", "rtc_guided"}), (6, {"chunk", "rtc_guided", "rtc_trained"})]
+)
 def test_the_chunk_contract_offers_trained_rtc_for_a_checkpoint_trained_with_prefixes(max_delay, modes):
     config = TidalConfig.from_pretrained(CHECKPOINT)
     config.rtc_training_max_delay = max_delay
     spec = TidalPolicy(config).chunk_inference_spec()
     assert {m.value for m in spec.modes} == modes and spec.training_max_delay == max_delay
     if max_delay:
-        validate_trained_rtc_horizon(8, spec.prediction_steps, spec.training_max_delay)  # LeRobot's admission bound
+        validate_trained_rtc_horizon(
+            8, spec.prediction_steps, spec.training_max_delay
+        )  # LeRobot's admission bound
 
 
 def test_lerobot_eval_runs_trained_rtc_under_async_delay_with_the_prefix_each_call_declares(tmp_path):
     from chunk_timing import LATENCY_PROFILES, held_pattern, parse_call_pattern
-
     from helpers.cli import run_cli
 
     held_log = tmp_path / "held.jsonl"
-    # The fixture was trained without prefixes: this checks the plumbing (flags, delays, clamping), not the skill.
-    run_cli("lerobot-eval", f"--policy.path={CHECKPOINT}", "--policy.device=cpu", "--policy.deployment_latency=orin",
-            "--policy.skip_elapsed_actions=true", "--policy.rtc_training_max_delay=5",
-            "--policy.rtc_config.mode=trained", "--policy.rtc_config.execution_horizon=8", "--env.type=intercept",
-            "--env.task=easy", "--env.image_size=32", "--env.episode_length=40", "--env.protocol=async_delay",
-            "--env.latency_profile=orin", f"--env.held_log_path={held_log}", "--eval.n_episodes=1",
-            "--eval.batch_size=1", f"--output_dir={tmp_path / 'eval'}")
+    # The fixture was trained without prefixes: this checks the plumbing (flags, delays, clamping), not the
+    # skill.
+    run_cli(
+        "lerobot-eval",
+        f"--policy.path={CHECKPOINT}",
+        "--policy.device=cpu",
+        "--policy.deployment_latency=orin",
+        "--policy.skip_elapsed_actions=true",
+        "--policy.rtc_training_max_delay=5",
+        "--policy.rtc_config.mode=trained",
+        "--policy.rtc_config.execution_horizon=8",
+        "--env.type=intercept",
+        "--env.task=easy",
+        "--env.image_size=32",
+        "--env.episode_length=40",
+        "--env.protocol=async_delay",
+        "--env.latency_profile=orin",
+        f"--env.held_log_path={held_log}",
+        "--eval.n_episodes=1",
+        "--eval.batch_size=1",
+        f"--output_dir={tmp_path / 'eval'}",
+    )
     (episode,) = [json.loads(line) for line in held_log.read_text().splitlines()]
     delays = held_pattern(parse_call_pattern("tidal"), LATENCY_PROFILES["orin"])
     assert episode["held"] == [delays[i % len(delays)] for i in range(len(episode["held"]))]

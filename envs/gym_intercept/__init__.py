@@ -17,8 +17,12 @@ def register_tiers() -> None:
     """Register the gym id of every tier in TIERS that is not registered yet."""
     for tier in TIERS.values():
         if tier.gym_id not in gym.registry:
-            gym.register(id=tier.gym_id, entry_point="gym_intercept.env:InterceptEnv",
-                         max_episode_steps=tier.episode_steps, kwargs={"task": tier.name})
+            gym.register(
+                id=tier.gym_id,
+                entry_point="gym_intercept.env:InterceptEnv",
+                max_episode_steps=tier.episode_steps,
+                kwargs={"task": tier.name},
+            )
 
 
 register_tiers()

@@ -1,7 +1,8 @@
 """Oracle demonstrations as a LeRobotDataset v3 (paper §IV-A "Data Collection": successful
 paused-physics oracle episodes for fine-tuning), seeded and resumable.
 
-    python -m gym_intercept.collect --task easy --episodes 200 --root DIR [--seed 0] [--image-size 64] [--no-video]
+    python -m gym_intercept.collect --task easy --episodes 200 --root DIR [--seed 0] [--image-size 64]
+    [--no-video]
 
 `--task static,easy,hard` collects one mixed-tier dataset: attempt `i` runs tier i mod 3.
 Attempt `i` runs the env with the seed derived from (--seed, i); only successful attempts are kept,
@@ -38,7 +39,8 @@ REWRITTEN_IN_PLACE = ("meta/info.json", "meta/stats.json", "meta/tasks.parquet")
 
 
 # The collector only writes (videos are encoded with PyAV whatever this says). Naming the read-back backend
-# skips lerobot's torchcodec probe, which logs a ~200-line traceback where FFmpeg's shared libraries are missing.
+# skips lerobot's torchcodec probe, which logs a ~200-line traceback where FFmpeg's shared libraries are
+# missing.
 READ_BACKEND = "pyav"
 
 
@@ -48,13 +50,15 @@ def attempt_seed(base_seed: int, attempt: int) -> int:
 
 
 def episode_origins(root: str | Path) -> list[tuple[str, int]]:
-    """(tier, env seed) of each saved episode of a dataset this collector wrote, in episode order: attempt `a` ran
-    tier a mod (number of tiers) from `attempt_seed(seed, a)`. The tier is not readable from the task string,
-    which `easy` and `hard` share."""
+    """(tier, env seed) of each saved episode of a dataset this collector wrote, in episode order: attempt `a`
+    ran tier a mod (number of tiers) from `attempt_seed(seed, a)`. The tier is not readable from the task
+    string, which `easy` and `hard` share."""
     state = Checkpoints(Path(root)).load()
     if state is None:
-        raise FileNotFoundError(f"{root} has no {STATE_DIR}/{STATE_FILE}: it was not written by gym_intercept.collect, "
-                                "so its episodes' tiers and seeds are unknown")
+        raise FileNotFoundError(
+            f"{root} has no {STATE_DIR}/{STATE_FILE}: it was not written by gym_intercept.collect, "
+            "so its episodes' tiers and seeds are unknown"
+        )
     tiers = state["settings"]["task"].split(",")
     return [(tiers[a % len(tiers)], attempt_seed(state["settings"]["seed"], a)) for a in state["attempts"]]
 
@@ -67,10 +71,16 @@ def dataset_features(image_size: int, video: bool) -> dict:
             "shape": (image_size, image_size, 3),
             "names": ["height", "width", "channels"],
         },
-        "observation.state": {"dtype": "float32", "shape": (len(AGENT_POS_NAMES),), "names": list(AGENT_POS_NAMES)},
+        "observation.state": {
+            "dtype": "float32",
+            "shape": (len(AGENT_POS_NAMES),),
+            "names": list(AGENT_POS_NAMES),
+        },
         "observation.contact": {"dtype": "float32", "shape": (1,), "names": ["contact"]},
         "observation.environment_state": {
-            "dtype": "float32", "shape": (len(ENV_STATE_NAMES),), "names": list(ENV_STATE_NAMES)
+            "dtype": "float32",
+            "shape": (len(ENV_STATE_NAMES),),
+            "names": list(ENV_STATE_NAMES),
         },
         "action": {"dtype": "float32", "shape": (len(ACTION_NAMES),), "names": list(ACTION_NAMES)},
     }
@@ -88,7 +98,8 @@ class Checkpoints:
         return json.loads(self.path.read_text()) if self.path.is_file() else None
 
     def save(self, state: dict, *, snapshot: bool) -> dict:
-        """Record `state`; with `snapshot`, the dataset on disk is finalized and becomes the rollback point."""
+        """Record `state`; with `snapshot`, the dataset on disk is finalized and becomes the rollback
+        point."""
         state = dict(state)
         if snapshot:
             tag = f"ckpt-{state['episodes']:06d}"
@@ -120,7 +131,11 @@ class Checkpoints:
             if saved.is_file():
                 shutil.copy2(saved, self.root / rel)
         for path in sorted(self.root.rglob("*"), reverse=True):  # deepest first
-            if path.is_dir() and STATE_DIR not in path.relative_to(self.root).parts and not any(path.iterdir()):
+            if (
+                path.is_dir()
+                and STATE_DIR not in path.relative_to(self.root).parts
+                and not any(path.iterdir())
+            ):
                 path.rmdir()
 
     def _dataset_files(self) -> set[str]:
@@ -135,10 +150,9 @@ class Checkpoints:
 def _is_empty_dataset(root: Path) -> bool:
     """Only the header LeRobotDataset.create writes: nothing there to lose."""
     files = [p for p in root.rglob("*") if p.is_file()]
-    return (
-        [p.relative_to(root).as_posix() for p in files] == ["meta/info.json"]
-        and json.loads(files[0].read_text()).get("total_episodes") == 0
-    )
+    return [p.relative_to(root).as_posix() for p in files] == ["meta/info.json"] and json.loads(
+        files[0].read_text()
+    ).get("total_episodes") == 0
 
 
 def collect(
@@ -172,7 +186,9 @@ def collect(
     state = checkpoints.load() if root.exists() else None
     if root.exists() and state is None:
         if not _is_empty_dataset(root):
-            raise FileExistsError(f"--root {root} exists but was not written by this collector; choose a new --root.")
+            raise FileExistsError(
+                f"--root {root} exists but was not written by this collector; choose a new --root."
+            )
         shutil.rmtree(root)  # killed between creating the dataset and recording the first state
     if state is not None and state["settings"] != settings:
         raise ValueError(
@@ -185,8 +201,13 @@ def collect(
 
     if state is None:
         dataset = LeRobotDataset.create(
-            repo_id, fps=int(CONTROL.fps), features=dataset_features(image_size, video), root=root, robot_type="panda",
-            use_videos=video, video_backend=READ_BACKEND,
+            repo_id,
+            fps=int(CONTROL.fps),
+            features=dataset_features(image_size, video),
+            root=root,
+            robot_type="panda",
+            use_videos=video,
+            video_backend=READ_BACKEND,
         )
         state = checkpoints.save(
             dict(settings=settings, episodes=0, next_attempt=0, attempts=[]), snapshot=True
@@ -212,17 +233,23 @@ def collect(
                     f"task {task!r} (raise --max-attempts to keep trying)."
                 )
             frames: list[dict] = []
-            tier, env, oracle = tiers[attempt % len(tiers)], envs[attempt % len(tiers)], oracles[attempt % len(tiers)]
+            tier, env, oracle = (
+                tiers[attempt % len(tiers)],
+                envs[attempt % len(tiers)],
+                oracles[attempt % len(tiers)],
+            )
 
             def keep(obs, action):
-                frames.append({
-                    CAMERA_KEY: obs["pixels"][CAMERA],
-                    "observation.state": obs["agent_pos"],
-                    "observation.contact": obs["contact"],
-                    "observation.environment_state": obs["environment_state"],
-                    "action": action,
-                    "task": tier.description,
-                })
+                frames.append(
+                    {
+                        CAMERA_KEY: obs["pixels"][CAMERA],
+                        "observation.state": obs["agent_pos"],
+                        "observation.contact": obs["contact"],
+                        "observation.environment_state": obs["environment_state"],
+                        "action": action,
+                        "task": tier.description,
+                    }
+                )
 
             result = run_episode(env, oracle, attempt_seed(seed, attempt), on_step=keep)
             attempt += 1
@@ -238,7 +265,8 @@ def collect(
             if result["success"] and (saved % checkpoint_every == 0 or saved == episodes):
                 dataset.finalize()
                 state = checkpoints.save(
-                    dict(settings=settings, episodes=saved, next_attempt=attempt, attempts=attempts), snapshot=True
+                    dict(settings=settings, episodes=saved, next_attempt=attempt, attempts=attempts),
+                    snapshot=True,
                 )
                 if saved < episodes:
                     dataset = LeRobotDataset.resume(repo_id, root=root, video_backend=READ_BACKEND)
@@ -247,31 +275,58 @@ def collect(
         for env in envs:
             env.close()
     minutes = (time.perf_counter() - start) / 60
-    print(f"{root}: {saved} episodes ({new_episodes} new in {minutes:.2f} min, "
-          f"{new_episodes / max(minutes, 1e-9):.1f} episodes/min), {attempt} attempts.")
+    print(
+        f"{root}: {saved} episodes ({new_episodes} new in {minutes:.2f} min, "
+        f"{new_episodes / max(minutes, 1e-9):.1f} episodes/min), {attempt} attempts."
+    )
     return root
 
 
 def main(argv: list[str] | None = None) -> None:
     """The command line of the collector."""
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--task", required=True, help="static | easy | hard, or a comma list for a mixed-tier dataset")
-    parser.add_argument("--episodes", type=int, required=True, help="successful episodes the dataset should hold")
-    parser.add_argument("--root", required=True, help="dataset directory (created, or resumed if collected before)")
-    parser.add_argument("--seed", type=int, default=0, help="base seed; attempt i uses a seed derived from (seed, i)")
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument(
+        "--task", required=True, help="static | easy | hard, or a comma list for a mixed-tier dataset"
+    )
+    parser.add_argument(
+        "--episodes", type=int, required=True, help="successful episodes the dataset should hold"
+    )
+    parser.add_argument(
+        "--root", required=True, help="dataset directory (created, or resumed if collected before)"
+    )
+    parser.add_argument(
+        "--seed", type=int, default=0, help="base seed; attempt i uses a seed derived from (seed, i)"
+    )
     parser.add_argument("--image-size", type=int, default=64)
-    parser.add_argument("--video", action=argparse.BooleanOptionalAction, default=True,
-                        help="store images as AV1 video (default) or as PNG frames (--no-video)")
+    parser.add_argument(
+        "--video",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="store images as AV1 video (default) or as PNG frames (--no-video)",
+    )
     parser.add_argument("--checkpoint-every", type=int, default=10, help="finalize after this many episodes")
     parser.add_argument("--repo-id", default=None, help="dataset label (default local/intercept_<tiers>)")
     parser.add_argument("--max-attempts", type=int, default=None, help="give up after this many attempts")
-    parser.add_argument("--wander-steps", type=int, default=0,
-                        help="start each episode with up to this many calls of random hand motion before the oracle "
-                             "(gym_intercept.oracle.WanderingOracle): φ_motion pretraining data, not demonstrations")
+    parser.add_argument(
+        "--wander-steps",
+        type=int,
+        default=0,
+        help="start each episode with up to this many calls of random hand motion before the oracle "
+        "(gym_intercept.oracle.WanderingOracle): φ_motion pretraining data, not demonstrations",
+    )
     args = parser.parse_args(argv)
     collect(
-        args.task, args.episodes, args.root, seed=args.seed, image_size=args.image_size, video=args.video,
-        checkpoint_every=args.checkpoint_every, repo_id=args.repo_id, max_attempts=args.max_attempts,
+        args.task,
+        args.episodes,
+        args.root,
+        seed=args.seed,
+        image_size=args.image_size,
+        video=args.video,
+        checkpoint_every=args.checkpoint_every,
+        repo_id=args.repo_id,
+        max_attempts=args.max_attempts,
         wander_steps=args.wander_steps,
     )
 

@@ -13,7 +13,13 @@ import numpy as np
 from chunk_timing import CONTROL
 from gymnasium import spaces
 
-from gym_intercept.lerobot_config import ACTION_NAMES, AGENT_POS_NAMES, CAMERA, ENV_STATE_NAMES, check_image_size
+from gym_intercept.lerobot_config import (
+    ACTION_NAMES,
+    AGENT_POS_NAMES,
+    CAMERA,
+    ENV_STATE_NAMES,
+    check_image_size,
+)
 from gym_intercept.protocol import HeldLog, make_latency_model
 from gym_intercept.scene import CONTROL_DT, N_SUBSTEPS, Scene
 from gym_intercept.tiers import get_tier
@@ -85,7 +91,7 @@ class InterceptEnv(gym.Env):
     | `protocol` | `paused` | `paused`, `non_paused` or `async_delay` |
     | `latency_source` | `declared` | `declared`, `measured` or `replay` |
     | `latency_profile` | `orin` | `orin`, `heavy`, `zero` or "full=..,macro=..,micro=..,queued=.." |
-    | `call_pattern` | None | the policy's periodic call pattern, a registered name (e.g. `tidal`) or "full,queued*15"; required for `declared` non-paused |
+    | `call_pattern` | None | the policy's pattern: a name (`tidal`) or "full,queued*15"; for `declared` |
     | `latency_scale` | 1.0 | multiplies measured latency |
     | `held_log_path` | None | append each episode's held steps (JSONL) |
     | `replay_log_path` | None | the log `replay` reads |
@@ -126,8 +132,12 @@ class InterceptEnv(gym.Env):
         if self.episode_steps < 1:
             raise ValueError(f"episode_steps={episode_steps} must be >= 1.")
         self.latency = make_latency_model(
-            protocol, latency_source, latency_profile=latency_profile, call_pattern=call_pattern,
-            latency_scale=latency_scale, replay_log_path=replay_log_path,
+            protocol,
+            latency_source,
+            latency_profile=latency_profile,
+            call_pattern=call_pattern,
+            latency_scale=latency_scale,
+            replay_log_path=replay_log_path,
         )
         self.protocol = protocol
         self.image_size = image_size
@@ -146,18 +156,23 @@ class InterceptEnv(gym.Env):
         # here would be inherited by forked vector-env workers and hang them.
         self._held_log = HeldLog(held_log_path, self.tier.name)
 
-        self.action_space = spaces.Box(self.ACTION_LOW.astype(np.float32), self.ACTION_HIGH.astype(np.float32))
+        self.action_space = spaces.Box(
+            self.ACTION_LOW.astype(np.float32), self.ACTION_HIGH.astype(np.float32)
+        )
         obs_spaces = {
             "agent_pos": spaces.Box(-np.inf, np.inf, (len(AGENT_POS_NAMES),), np.float32),
             "contact": spaces.Box(0.0, 1.0, (1,), np.float32),
             "environment_state": spaces.Box(-np.inf, np.inf, (len(ENV_STATE_NAMES),), np.float32),
         }
         if pixels:
-            obs_spaces["pixels"] = spaces.Dict({CAMERA: spaces.Box(0, 255, (image_size, image_size, 3), np.uint8)})
+            obs_spaces["pixels"] = spaces.Dict(
+                {CAMERA: spaces.Box(0, 255, (image_size, image_size, 3), np.uint8)}
+            )
         self.observation_space = spaces.Dict(obs_spaces)
 
         self._frame: tuple[int, np.ndarray] | None = None  # (sim step, pixels) of the latest image
-        # async_delay: the observations of the last steps, (sim step, observation), for calls that act on old ones.
+        # async_delay: the observations of the last steps, (sim step, observation), for calls that act on old
+        # ones.
         self._history: deque = deque(maxlen=self.latency.max_steps() + 2)
         self._reset_counters()
 
@@ -189,8 +204,9 @@ class InterceptEnv(gym.Env):
         action = self._checked(action)
         call = self._calls
         delay = self.latency.held_steps(call)
-        # paused: no hold; non_paused: every call holds while it computes; async_delay: only the first call, which
-        # has no earlier chunk to play meanwhile (later calls act on an observation `delay` steps old instead).
+        # paused: no hold; non_paused: every call holds while it computes; async_delay: only the first call,
+        # which has no earlier chunk to play meanwhile (later calls act on an observation `delay` steps old
+        # instead).
         hold = 0 if self.protocol == "async_delay" and call > 0 else delay
         held = 0
         for _ in range(hold):
@@ -223,7 +239,11 @@ class InterceptEnv(gym.Env):
         if self.render_mode is None:
             return None
         start = time.perf_counter()
-        if self.render_size == self.image_size and self._frame is not None and self._frame[0] == self._sim_steps:
+        if (
+            self.render_size == self.image_size
+            and self._frame is not None
+            and self._frame[0] == self._sim_steps
+        ):
             frame = self._frame[1].copy()
         else:
             frame = self._render_camera(self.render_size)
@@ -250,9 +270,13 @@ class InterceptEnv(gym.Env):
     def _checked(self, action) -> np.ndarray:
         action = np.asarray(action, dtype=np.float64)
         if action.shape != (len(ACTION_NAMES),):
-            raise ValueError(f"action has shape {action.shape}; expected (4,) = tcp x, y, z (m) and gripper [-1, 1].")
+            raise ValueError(
+                f"action has shape {action.shape}; expected (4,) = tcp x, y, z (m) and gripper [-1, 1]."
+            )
         if not np.isfinite(action).all():
-            raise ValueError(f"action {action.tolist()} contains NaN or inf; the policy produced a non-finite action.")
+            raise ValueError(
+                f"action {action.tolist()} contains NaN or inf; the policy produced a non-finite action."
+            )
         clipped = np.clip(action, self.ACTION_LOW, self.ACTION_HIGH)
         if not np.array_equal(clipped, action):
             self._clipped += 1
@@ -281,7 +305,8 @@ class InterceptEnv(gym.Env):
             self._history.append((self._sim_steps, self._observation()))
 
     def _delayed_observation(self, delay: int) -> dict:
-        """The observation of `delay` control steps ago (async_delay), or the oldest kept if the episode is younger."""
+        """The observation of `delay` control steps ago (async_delay), or the oldest kept if the episode is
+        younger."""
         wanted = self._sim_steps - delay
         for step, obs in reversed(self._history):
             if step <= wanted:
@@ -299,7 +324,10 @@ class InterceptEnv(gym.Env):
         self.scene.drive_target(self._heading * self._speed)
 
     def _turn(self, position: np.ndarray) -> None:
-        left, right = np.array([-self._heading[1], self._heading[0]]), np.array([self._heading[1], -self._heading[0]])
+        left, right = (
+            np.array([-self._heading[1], self._heading[0]]),
+            np.array([self._heading[1], -self._heading[0]]),
+        )
         step = self._speed * CONTROL_DT
         options = [h for h in (left, right) if self._inside(position + h * step)]
         # In a corner both turns can lead out; then the only way back in is to reverse.
@@ -357,4 +385,3 @@ class InterceptEnv(gym.Env):
             renderer = self._renderers[size] = mujoco.Renderer(self.scene.model, size, size)
         renderer.update_scene(self.scene.data, camera=CAMERA)
         return renderer.render()
-

@@ -1,18 +1,18 @@
-"""`lerobot-eval` on the intercept env: the declared-latency env charges each call by what the evaluated policy
-computes in it, so the env's `call_pattern` comes from the policy, for any LeRobot policy.
+"""`lerobot-eval` on the intercept env: the declared-latency env charges each call by what the evaluated
+policy computes in it, so the env's `call_pattern` comes from the policy, for any LeRobot policy.
 
-LeRobot reads `--policy.path` in `EvalPipelineConfig.__post_init__`, after the env config is parsed and before any
-env is built: `install()` wraps it to call `resolve_call_pattern` (and, in a running lerobot-eval, wraps its
-`eval_main` so that Ctrl-C ends in one line: `keep_finished_episodes`). The pattern of a policy is
+LeRobot reads `--policy.path` in `EvalPipelineConfig.__post_init__`, after the env config is parsed and before
+any env is built: `install()` wraps it to call `resolve_call_pattern` (and, in a running lerobot-eval, wraps
+its `eval_main` so that Ctrl-C ends in one line: `keep_finished_episodes`). The pattern of a policy is
 - its config's own `call_pattern` where it states one (a TIDAL policy's follows its schedule and settings);
-- otherwise one full inference every `execution_steps` calls, from the policy's `chunk_inference_spec()` (LeRobot
-  0.7's chunk contract; the policy is built on the meta device to ask it, no weights are loaded);
+- otherwise one full inference every `execution_steps` calls, from the policy's `chunk_inference_spec()`
+  (LeRobot 0.7's chunk contract; the policy is built on the meta device to ask it, no weights are loaded);
 - for a policy whose chunk contract refuses its config (observation history, temporal ensembling), every
   `n_action_steps` calls: how often its `select_action` refills its action queue.
 
 A missing `--env.call_pattern` is filled in; one given by hand that differs is refused, naming both. Under
-`async_delay`, a delay as long as the policy's chunk is refused, and a policy config that states the rate it counts
-control steps at (`deployment_fps`) must state the env's. Each fails before the first episode.
+`async_delay`, a delay as long as the policy's chunk is refused, and a policy config that states the rate it
+counts control steps at (`deployment_fps`) must state the env's. Each fails before the first episode.
 """
 
 from __future__ import annotations
@@ -51,7 +51,8 @@ class DelayBeyondChunkError(EvalSettingsError):
 
 @dataclass(frozen=True)
 class PolicyCalls:
-    """What an evaluated policy computes per call: its call pattern, chunk length, and where they come from."""
+    """What an evaluated policy computes per call: its call pattern, chunk length, and where they come
+    from."""
 
     call_pattern: CallPattern
     chunk_size: int
@@ -63,12 +64,18 @@ def policy_calls(policy_cfg) -> PolicyCalls:
     stated = getattr(policy_cfg, "call_pattern", None)
     if isinstance(stated, (str, CallPattern)):
         settings = getattr(policy_cfg, "call_pattern_settings", "")
-        return PolicyCalls(CallPattern.parse(stated), policy_cfg.chunk_size, f"{type(policy_cfg).__name__}.call_pattern ({settings})")
+        return PolicyCalls(
+            CallPattern.parse(stated),
+            policy_cfg.chunk_size,
+            f"{type(policy_cfg).__name__}.call_pattern ({settings})",
+        )
     spec, why = _chunk_spec(policy_cfg)
     if spec is not None:
         prediction, execution = spec.prediction_steps, spec.execution_steps
-        source = (f"{policy_cfg.type}'s chunk_inference_spec(): prediction_steps={prediction}, "
-                  f"execution_steps={execution}")
+        source = (
+            f"{policy_cfg.type}'s chunk_inference_spec(): prediction_steps={prediction}, "
+            f"execution_steps={execution}"
+        )
     else:
         execution = int(getattr(policy_cfg, "n_action_steps", 1))
         prediction = int(getattr(policy_cfg, "chunk_size", None) or getattr(policy_cfg, "horizon", execution))
@@ -91,8 +98,9 @@ def _chunk_spec(policy_cfg):
 
 
 def resolve_call_pattern(policy_cfg, env_cfg) -> None:
-    """Check the evaluated policy's control rate and action size against the intercept env's, fill in or check the
-    env's `call_pattern` from the policy, then check that its `async_delay` delays fit the policy's chunk."""
+    """Check the evaluated policy's control rate and action size against the intercept env's, fill in or check
+    the env's `call_pattern` from the policy, then check that its `async_delay` delays fit the policy's
+    chunk."""
     from gym_intercept.lerobot_config import InterceptEnvConfig
 
     if policy_cfg is None or not isinstance(env_cfg, InterceptEnvConfig):
@@ -109,14 +117,16 @@ def resolve_call_pattern(policy_cfg, env_cfg) -> None:
 
 
 def check_control_rate(policy_cfg, env_cfg) -> None:
-    """A policy config that states the rate it counts control steps at (`deployment_fps`, TIDAL's: its training
-    data's) runs only on an env stepping at that rate."""
+    """A policy config that states the rate it counts control steps at (`deployment_fps`, TIDAL's: its
+    training data's) runs only on an env stepping at that rate."""
     rate = getattr(policy_cfg, "deployment_fps", None)
     if isinstance(rate, (int, float)) and not math.isclose(float(rate), float(env_cfg.fps)):
         raise RateMismatchError(
-            f"This policy counts its control steps at deployment_fps={rate:g} (the rate its training data was "
+            f"This policy counts its control steps at deployment_fps={rate:g} (the rate its training data "
+            "was "
             f"recorded at), and the intercept env steps at {env_cfg.fps} Hz: every action would last "
-            f"{rate / env_cfg.fps:.2f} times as long as it did in the data. Evaluate a policy trained on data "
+            f"{rate / env_cfg.fps:.2f} times as long as it did in the data. Evaluate a policy trained on "
+            "data "
             f"recorded at {env_cfg.fps} Hz (gym_intercept.collect's)."
         )
 
@@ -129,8 +139,10 @@ def check_action_size(policy_cfg, env_cfg) -> None:
     if feature is not None and tuple(feature.shape) != (len(ACTION_NAMES),):
         raise ActionSizeError(
             f"This policy predicts actions of shape {tuple(feature.shape)} and the intercept env takes "
-            f"({len(ACTION_NAMES)},): {', '.join(ACTION_NAMES)}. It was trained on another robot's data: evaluate it "
-            "where its actions come from, or train on the env's demonstrations (python -m gym_intercept.collect)."
+            f"({len(ACTION_NAMES)},): {', '.join(ACTION_NAMES)}. It was trained on another robot's data: "
+            "evaluate it "
+            "where its actions come from, or train on the env's demonstrations (python -m "
+            "gym_intercept.collect)."
         )
 
 
@@ -147,21 +159,26 @@ def _fill_or_check(calls: PolicyCalls, env_cfg) -> None:
 
 
 def check_delay_fits_the_chunk(calls: PolicyCalls, env_cfg) -> None:
-    """Under `async_delay` the chunk a call computes is executed from its action d, d the call's delay in control
-    steps: a delay of the whole chunk or more leaves it nothing to execute (chunks pile up in flight)."""
+    """Under `async_delay` the chunk a call computes is executed from its action d, d the call's delay in
+    control steps: a delay of the whole chunk or more leaves it nothing to execute (chunks pile up in
+    flight)."""
     from gym_intercept.protocol import make_latency_model
 
     if env_cfg.protocol != "async_delay":
         return
-    model = make_latency_model(env_cfg.protocol, env_cfg.latency_source, require_call_pattern=False,
-                               **env_cfg._latency_kwargs())
+    model = make_latency_model(
+        env_cfg.protocol, env_cfg.latency_source, require_call_pattern=False, **env_cfg._latency_kwargs()
+    )
     longest, chunk = (model.max_steps() if model is not None else 0), calls.chunk_size
     if longest >= chunk:
         execution = len(calls.call_pattern.period)
         raise DelayBeyondChunkError(
-            f"--env.protocol=async_delay with --env.latency_profile={env_cfg.latency_profile}: a call takes up to "
-            f"{longest} control steps, and this policy's chunks hold chunk_size={chunk} actions, so a chunk arrives "
-            f"after its last action's time and about {math.ceil(longest / execution)} chunks would be in flight at "
+            f"--env.protocol=async_delay with --env.latency_profile={env_cfg.latency_profile}: a call takes "
+            "up to "
+            f"{longest} control steps, and this policy's chunks hold chunk_size={chunk} actions, so a chunk "
+            "arrives "
+            f"after its last action's time and about {math.ceil(longest / execution)} chunks would be in "
+            "flight at "
             f"once. Declare calls shorter than {chunk} steps of {CONTROL.period_ms:g} ms (< "
             f"{chunk * CONTROL.period_ms:g} ms each), or evaluate a policy trained with a longer chunk."
         )
@@ -173,8 +190,8 @@ _episode_log: list[str] = []  # the episode log of the lerobot-eval run in this 
 
 def keep_finished_episodes(env_cfg, output_dir) -> None:
     """Each finished episode is appended to `--env.held_log_path` as the env ends it (its seed, its end:
-    `terminated` is a success, and its held steps); where none is given, to EPISODE_LOG under `--output_dir`, so
-    that an interrupted lerobot-eval keeps the outcomes of the episodes it finished."""
+    `terminated` is a success, and its held steps); where none is given, to EPISODE_LOG under `--output_dir`,
+    so that an interrupted lerobot-eval keeps the outcomes of the episodes it finished."""
     from pathlib import Path
 
     if env_cfg.held_log_path is None and output_dir is not None:
@@ -185,8 +202,8 @@ def keep_finished_episodes(env_cfg, output_dir) -> None:
 
 
 def _end_an_interrupted_eval_in_one_line() -> None:
-    """lerobot-eval's `eval_main`, wrapped where it runs: Ctrl-C ends it with one line naming the file that holds
-    the finished episodes (LeRobot writes eval_info.json only after the last one), exit 130."""
+    """lerobot-eval's `eval_main`, wrapped where it runs: Ctrl-C ends it with one line naming the file that
+    holds the finished episodes (LeRobot writes eval_info.json only after the last one), exit 130."""
     import sys
 
     module = sys.modules.get("lerobot.scripts.lerobot_eval")
@@ -205,17 +222,27 @@ def _end_an_interrupted_eval_in_one_line() -> None:
 
             log = Path(_episode_log[0]) if _episode_log else None
             lines = log.read_text().splitlines() if log is not None and log.is_file() else []
-            done = sum('"end": "interrupted"' not in line for line in lines)  # the episode cut short is not one
-            where = f"recorded in {log} (one JSON line each: seed, end 'terminated' = success, held steps)" if log \
+            done = sum(
+                '"end": "interrupted"' not in line for line in lines
+            )  # the episode cut short is not one
+            where = (
+                f"recorded in {log} (one JSON line each: seed, end 'terminated' = success, held steps)"
+                if log
                 else "not recorded"
+            )
             from tqdm import tqdm
 
             bars = list(getattr(tqdm, "_instances", ()))
-            for bar in bars:  # the rollout's bars would print after the line; closed, they leave the cursor mid-line
+            for bar in (
+                bars
+            ):  # the rollout's bars would print after the line; closed, they leave the cursor mid-line
                 bar.close()
             print("\n" if bars else "", end="", file=sys.stderr)
-            print(f"lerobot-eval interrupted: {done} finished episode(s) {where}; eval_info.json was not written.",
-                  file=sys.stderr)
+            print(
+                f"lerobot-eval interrupted: {done} finished episode(s) {where}; eval_info.json was not "
+                "written.",
+                file=sys.stderr,
+            )
             raise SystemExit(130) from None
 
     setattr(eval_main, HOOK_MARK, True)
@@ -232,10 +259,10 @@ def _refuse(wrapped: str, found: str) -> None:
 
 
 def install() -> None:
-    """Wrap `EvalPipelineConfig.__post_init__` to run `resolve_call_pattern` after LeRobot has read the policy, and
-    to keep each finished episode (`keep_finished_episodes`); and, in a running lerobot-eval, its `eval_main`
-    (`_end_an_interrupted_eval_in_one_line`). A refusal is raised as draccus's DecodingError, which LeRobot's
-    parser prints as `error: ...` (exit 1)."""
+    """Wrap `EvalPipelineConfig.__post_init__` to run `resolve_call_pattern` after LeRobot has read the
+    policy, and to keep each finished episode (`keep_finished_episodes`); and, in a running lerobot-eval, its
+    `eval_main` (`_end_an_interrupted_eval_in_one_line`). A refusal is raised as draccus's DecodingError,
+    which LeRobot's parser prints as `error: ...` (exit 1)."""
     from draccus.utils import DecodingError
     from lerobot.configs.eval import EvalPipelineConfig
 

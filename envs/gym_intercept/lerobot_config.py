@@ -40,8 +40,9 @@ class InterceptEnvConfig(EnvConfig):
     episode_length: int | None = None  # budget in simulated control steps; None = the tier's (300/400/400)
     image_size: int = 64
     render_size: int | None = None  # video frames; None = image_size
-    # The language prompt the policy is given (`task_description`); None = the tier's description, the task string
-    # the collector records with every demonstration. LeRobot's own sim configs (pusht, aloha) name it alike.
+    # The language prompt the policy is given (`task_description`); None = the tier's description, the task
+    # string the collector records with every demonstration. LeRobot's own sim configs (pusht, aloha) name it
+    # alike.
     instruction: str | None = None
     # Physics protocol (see gym_intercept/protocol.py).
     protocol: str = "paused"  # paused | non_paused | async_delay
@@ -75,20 +76,27 @@ class InterceptEnvConfig(EnvConfig):
     def __post_init__(self):
         tier = get_tier(self.task)
         if self.fps != CONTROL.fps:
-            raise ValueError(f"fps={self.fps}: the interception env runs at {CONTROL.fps:g} Hz ({CONTROL.period_ms:g} ms "
-                             f"steps); leave env.fps at {CONTROL.fps:g}.")
+            raise ValueError(
+                f"fps={self.fps}: the interception env runs at {CONTROL.fps:g} Hz ({CONTROL.period_ms:g} ms "
+                f"steps); leave env.fps at {CONTROL.fps:g}."
+            )
         check_image_size("image_size", self.image_size)
         check_image_size("render_size", self.render_size)
         if self.episode_length is None:
             self.episode_length = tier.episode_steps
         if self.instruction is None:
             self.instruction = tier.description
-        self.features["pixels"] = PolicyFeature(type=FeatureType.VISUAL, shape=(self.image_size, self.image_size, 3))
+        self.features["pixels"] = PolicyFeature(
+            type=FeatureType.VISUAL, shape=(self.image_size, self.image_size, 3)
+        )
         if self.call_pattern is not None:
             # Resolved here, where the policy plugin has registered its names; env workers get the kinds.
             self.call_pattern = str(CallPattern.parse(self.call_pattern))
-        # A missing pattern is refused when the env is built (sim_settings), after a policy plugin could fill it in.
-        make_latency_model(self.protocol, self.latency_source, require_call_pattern=False, **self._latency_kwargs())
+        # A missing pattern is refused when the env is built (sim_settings), after a policy plugin could fill
+        # it in.
+        make_latency_model(
+            self.protocol, self.latency_source, require_call_pattern=False, **self._latency_kwargs()
+        )
 
     def _latency_kwargs(self) -> dict:
         return dict(
@@ -101,7 +109,8 @@ class InterceptEnvConfig(EnvConfig):
     def sim_settings(self) -> dict[str, Any]:
         make_latency_model(self.protocol, self.latency_source, **self._latency_kwargs())
         return {
-            "type": "gym",  # lerobot.sim.integrations.gym: gym.make(gym_id, **gym_kwargs), importing gym_intercept
+            # lerobot.sim.integrations.gym: gym.make(gym_id, **gym_kwargs), importing gym_intercept
+            "type": "gym",
             "task": self.task,
             "fps": self.fps,
             "control_mode": "position",
@@ -113,8 +122,9 @@ class InterceptEnvConfig(EnvConfig):
                 "gym_id": self.gym_id,
                 "gym_kwargs": self.gym_kwargs,
                 "disable_env_checker": self.disable_env_checker,
-                # LeRobot reads the policy's prompt (`task_description`) off the env gym.make returns, whose wrappers
-                # do not forward attributes: without `instruction` every policy would be prompted with the tier's name.
+                # LeRobot reads the policy's prompt (`task_description`) off the env gym.make returns, whose
+                # wrappers do not forward attributes: without `instruction` every policy would be prompted
+                # with the tier's name.
                 "instruction": self.instruction,
             },
         }

@@ -215,8 +215,12 @@ def run_episode(env, oracle: InterceptOracle | WanderingOracle, seed: int, on_st
         obs, _, terminated, truncated, info = env.step(action)
         steps += 1
         if terminated or truncated:
-            return dict(success=bool(info["is_success"]), steps=steps, sim_steps=info["sim_steps"],
-                        phase=oracle.phase.value)
+            return dict(
+                success=bool(info["is_success"]),
+                steps=steps,
+                sim_steps=info["sim_steps"],
+                phase=oracle.phase.value,
+            )
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -225,20 +229,36 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--task", default="easy", help="static | easy | hard")
     parser.add_argument("--episodes", type=int, default=50)
     parser.add_argument("--protocol", default="paused")
-    parser.add_argument("--latency-profile", default="orin", help="preset or 'full=..,macro=..,micro=..,queued=..'")
-    parser.add_argument("--call-pattern", default="full,queued*15",
-                        help="declared per-call pattern for non_paused (default: full inference every 16 calls)")
-    parser.add_argument("--episode-steps", type=int, default=None, help="budget in simulated steps (default: tier's)")
+    parser.add_argument(
+        "--latency-profile", default="orin", help="preset or 'full=..,macro=..,micro=..,queued=..'"
+    )
+    parser.add_argument(
+        "--call-pattern",
+        default="full,queued*15",
+        help="declared per-call pattern for non_paused (default: full inference every 16 calls)",
+    )
+    parser.add_argument(
+        "--episode-steps", type=int, default=None, help="budget in simulated steps (default: tier's)"
+    )
     args = parser.parse_args(argv)
-    env = InterceptEnv(task=args.task, pixels=False, protocol=args.protocol, latency_profile=args.latency_profile,
-                       call_pattern=args.call_pattern, episode_steps=args.episode_steps)
+    env = InterceptEnv(
+        task=args.task,
+        pixels=False,
+        protocol=args.protocol,
+        latency_profile=args.latency_profile,
+        call_pattern=args.call_pattern,
+        episode_steps=args.episode_steps,
+    )
     oracle = InterceptOracle(env)
     results = [run_episode(env, oracle, seed) for seed in range(args.episodes)]
     successes = [r for r in results if r["success"]]
     print(
-        f"task={args.task} protocol={args.protocol} latency_profile={args.latency_profile} call_pattern={args.call_pattern} "
-        f"episode_steps={env.episode_steps}: success {len(successes)}/{len(results)} = {len(successes) / len(results):.2f}, "
-        f"mean calls of successes {np.mean([r['steps'] for r in successes]) if successes else float('nan'):.0f}"
+        f"task={args.task} protocol={args.protocol} latency_profile={args.latency_profile} "
+        f"call_pattern={args.call_pattern} "
+        f"episode_steps={env.episode_steps}: success {len(successes)}/{len(results)} = "
+        f"{len(successes) / len(results):.2f}, "
+        "mean calls of successes "
+        f"{np.mean([r['steps'] for r in successes]) if successes else float('nan'):.0f}"
     )
 
 

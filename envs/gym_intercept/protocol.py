@@ -5,12 +5,12 @@
 steps with the robot holding its previous command (the target keeps moving), then one step with `a`,
 where held = round_half_up(latency_ms / 20).
 `async_delay`: physics runs on, and the arm keeps executing queued actions while the next chunk computes
-(asynchronous chunking, as in real-time chunking's and VLASH's evaluations). Every `env.step(a)` is one control
-step; call i acts on the observation of d_i steps earlier, d_i its latency in steps, so the chunk a call computes
-from the observation at step t is executed from step t + d_i on (a policy plays its earlier chunk's actions in
-between, and starts the new chunk at action d_i). The first call of an episode has no chunk to play meanwhile:
-the arm holds d_0 steps first. The env, not the policy, decides the delay. Where latency_ms comes from
-(`latency_source`):
+(asynchronous chunking, as in real-time chunking's and VLASH's evaluations). Every `env.step(a)` is one
+control step; call i acts on the observation of d_i steps earlier, d_i its latency in steps, so the chunk a
+call computes from the observation at step t is executed from step t + d_i on (a policy plays its earlier
+chunk's actions in between, and starts the new chunk at action d_i). The first call of an episode has no chunk
+to play meanwhile: the arm holds d_0 steps first. The env, not the policy, decides the delay. Where latency_ms
+comes from (`latency_source`):
 
 - `declared`: deterministic, from the policy's declared call pattern (`call_pattern`, see
   `chunk_timing`): call `i` (0-based since reset; one env.step == one `select_action` in
@@ -117,7 +117,9 @@ class ReplayLatency(LatencyModel):
     def __init__(self, path: str | Path):
         path = Path(path)
         if not path.is_file():
-            raise FileNotFoundError(f"replay_log_path={str(path)!r} does not exist; write one with held_log_path=.")
+            raise FileNotFoundError(
+                f"replay_log_path={str(path)!r} does not exist; write one with held_log_path=."
+            )
         self.path = path
         self._by_seed: dict[int, list[int]] = {}
         self._unseeded: list[list[int]] = []
@@ -128,7 +130,9 @@ class ReplayLatency(LatencyModel):
                 record = json.loads(line)
                 held = [int(h) for h in record["held"]]
             except (ValueError, KeyError, TypeError) as e:
-                raise ValueError(f"{path}:{line_no} is not a held-step record {{'seed', 'held'}}: {e}") from None
+                raise ValueError(
+                    f"{path}:{line_no} is not a held-step record {{'seed', 'held'}}: {e}"
+                ) from None
             if record.get("seed") is None:
                 self._unseeded.append(held)
             else:
@@ -176,7 +180,8 @@ def make_latency_model(
     require_call_pattern: bool = True,
 ) -> LatencyModel | None:
     """The protocol's latency model; with `require_call_pattern=False` only the settings are checked where the
-    pattern is still missing (None is returned), so that a policy plugin may fill it in before the env is built."""
+    pattern is still missing (None is returned), so that a policy plugin may fill it in before the env is
+    built."""
     if protocol not in PROTOCOLS:
         raise ValueError(f"Unknown protocol={protocol!r}; choose one of {list(PROTOCOLS)}.")
     if latency_source not in LATENCY_SOURCES:
@@ -186,7 +191,9 @@ def make_latency_model(
     if call_pattern is not None:
         call_pattern = CallPattern.parse(call_pattern)
     if latency_source == "replay" and replay_log_path is None:
-        raise ValueError("latency_source='replay' needs replay_log_path= (a log written with held_log_path=).")
+        raise ValueError(
+            "latency_source='replay' needs replay_log_path= (a log written with held_log_path=)."
+        )
     if protocol == "paused":
         return Paused()
     if latency_source == "declared":
@@ -195,16 +202,21 @@ def make_latency_model(
                 return None
             raise ValueError(
                 f"call_pattern is required with protocol={protocol!r} and latency_source='declared': the env "
-                "charges each call by what the evaluated policy computes in it. State the policy's pattern, e.g. "
-                f"--env.call_pattern=tidal (registered: {', '.join(CALL_PATTERNS) or 'none'}; match the schedule "
-                "the policy runs) or 'full,queued*15' for a policy that runs full inference every 16 calls. lerobot-eval "
+                "charges each call by what the evaluated policy computes in it. State the policy's pattern, "
+                "e.g. "
+                f"--env.call_pattern=tidal (registered: {', '.join(CALL_PATTERNS) or 'none'}; match the "
+                "schedule "
+                "the policy runs) or 'full,queued*15' for a policy that runs full inference every 16 calls. "
+                "lerobot-eval "
                 "fills in a TIDAL policy's own pattern (import lerobot_policy_tidal)."
             )
         return DeclaredLatency(latency_profile, call_pattern)
     if latency_source == "measured":
         if protocol == "async_delay":
-            raise ValueError("protocol='async_delay' needs each call's delay before the call starts, which a measured "
-                             "latency only knows after it; use latency_source='declared' (or 'replay').")
+            raise ValueError(
+                "protocol='async_delay' needs each call's delay before the call starts, which a measured "
+                "latency only knows after it; use latency_source='declared' (or 'replay')."
+            )
         return MeasuredLatency(latency_scale)
     return ReplayLatency(replay_log_path)
 
@@ -229,6 +241,8 @@ class HeldLog:
     def flush(self, end: str) -> None:
         if self._open and self.path is not None and self.held:
             record = {"seed": self._seed, "task": self.task, "held": self.held, "end": end}
-            with self.path.open("a") as f:  # one short write per episode: appends from workers don't interleave
+            with self.path.open(
+                "a"
+            ) as f:  # one short write per episode: appends from workers don't interleave
                 f.write(json.dumps(record) + "\n")
         self._open = False

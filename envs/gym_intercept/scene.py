@@ -19,7 +19,9 @@ ASSET = Path(__file__).parent / "assets" / "intercept.xml"
 _PANDA_MESHES = ("envs", "assets", "kitchen_franka", "franka_assets", "meshes")
 
 CONTROL_DT = CONTROL.dt  # s, one env step
-N_SUBSTEPS = 10  # physics steps per control step: the MJCF's timestep is CONTROL_DT / N_SUBSTEPS (checked on load)
+N_SUBSTEPS = (
+    10  # physics steps per control step: the MJCF's timestep is CONTROL_DT / N_SUBSTEPS (checked on load)
+)
 TARGET_HALF = 0.025  # m, half the cube's edge
 FINGER_MAX = 0.04  # m, travel of each finger; the gripper opening is at most 2 * FINGER_MAX
 DRIVE_CLEARANCE = 5e-4  # m the driven cube floats above the table, so it never rubs on it
@@ -35,7 +37,9 @@ def panda_mesh_dir() -> Path:
         )
     mesh_dir = Path(spec.submodule_search_locations[0]).joinpath(*_PANDA_MESHES)
     if not (mesh_dir / "collision" / "link0.stl").is_file():
-        raise FileNotFoundError(f"No Panda meshes under {mesh_dir}; is this gymnasium_robotics version complete?")
+        raise FileNotFoundError(
+            f"No Panda meshes under {mesh_dir}; is this gymnasium_robotics version complete?"
+        )
     return mesh_dir
 
 
@@ -45,9 +49,11 @@ def load_model() -> mujoco.MjModel:
     spec.meshdir = str(panda_mesh_dir())
     model = spec.compile()
     if not np.isclose(model.opt.timestep * N_SUBSTEPS, CONTROL_DT):
-        raise ValueError(f"{ASSET.name}'s timestep {model.opt.timestep} s x {N_SUBSTEPS} substeps is not the control "
-                         f"period {CONTROL_DT} s (chunk_timing.CONTROL): set the MJCF's <option timestep> to "
-                         f"{CONTROL_DT / N_SUBSTEPS:g}.")
+        raise ValueError(
+            f"{ASSET.name}'s timestep {model.opt.timestep} s x {N_SUBSTEPS} substeps is not the control "
+            f"period {CONTROL_DT} s (chunk_timing.CONTROL): set the MJCF's <option timestep> to "
+            f"{CONTROL_DT / N_SUBSTEPS:g}."
+        )
     return model
 
 
@@ -136,7 +142,9 @@ class Scene:
 
     @property
     def tcp_vel(self) -> np.ndarray:
-        mujoco.mj_objectVelocity(self.model, self.data, mujoco.mjtObj.mjOBJ_SITE, self._tcp, self._velocity, 0)
+        mujoco.mj_objectVelocity(
+            self.model, self.data, mujoco.mjtObj.mjOBJ_SITE, self._tcp, self._velocity, 0
+        )
         return self._velocity[3:]  # (angular, linear) in the world frame -> linear
 
     @property

@@ -1,7 +1,7 @@
 """The interception scene (paper §IV-A) as a LeRobot `Robot` on the wall clock, `--robot.type=intercept_sim`:
-physics runs in its own thread at 50 Hz of real time whether or not the policy keeps up (the non-paused protocol,
-for real), the arm holds its last command, the cell resets itself after success or the tier's time budget (each
-outcome appended to a JSONL log), and `float_observations` chooses the floats it reports.
+physics runs in its own thread at 50 Hz of real time whether or not the policy keeps up (the non-paused
+protocol, for real), the arm holds its last command, the cell resets itself after success or the tier's time
+budget (each outcome appended to a JSONL log), and `float_observations` chooses the floats it reports.
 """
 
 import json
@@ -23,11 +23,20 @@ from gym_intercept.tiers import get_tier
 
 logger = logging.getLogger(__name__)
 
-# lerobot-rollout's local inference (sync, rtc) builds `observation.state` from the float features named `*.pos` /
-# `*.vel` (in this order, which is the dataset's AGENT_POS_NAMES order), its remote inference from every float
-# feature; both build `observation.images.<key>` from each frame.
-STATE_KEYS = ("tcp_x.pos", "tcp_y.pos", "tcp_z.pos", "gripper_opening.pos", "tcp_x.vel", "tcp_y.vel", "tcp_z.vel")
-# Without a `.pos`/`.vel` suffix: local inference leaves them out of `observation.state`, remote inference does not.
+# lerobot-rollout's local inference (sync, rtc) builds `observation.state` from the float features named
+# `*.pos` / `*.vel` (in this order, which is the dataset's AGENT_POS_NAMES order), its remote inference from
+# every float feature; both build `observation.images.<key>` from each frame.
+STATE_KEYS = (
+    "tcp_x.pos",
+    "tcp_y.pos",
+    "tcp_z.pos",
+    "gripper_opening.pos",
+    "tcp_x.vel",
+    "tcp_y.vel",
+    "tcp_z.vel",
+)
+# Without a `.pos`/`.vel` suffix: local inference leaves them out of `observation.state`, remote inference
+# does not.
 CONTACT_KEY = "contact"
 ENV_STATE_KEYS = ENV_STATE_NAMES
 # The floats each `float_observations` choice reports, in this order.
@@ -58,8 +67,9 @@ class InterceptSimConfig(RobotConfig):
     # Hold the first episode at its reset state until the first command: lerobot-rollout connects the
     # robot before it builds and warms up the policy.
     wait_for_first_command: bool = True
-    # The floats get_observation() reports: "state" (the 7 of STATE_KEYS), "state+contact" or "all" (also the cube
-    # and drawer state). LeRobot's remote rollout packs every reported float into observation.state: use "state".
+    # The floats get_observation() reports: "state" (the 7 of STATE_KEYS), "state+contact" or "all" (also the
+    # cube and drawer state). LeRobot's remote rollout packs every reported float into observation.state: use
+    # "state".
     float_observations: str = "all"
 
     def __post_init__(self):
@@ -73,17 +83,19 @@ class InterceptSimConfig(RobotConfig):
             )
         check_image_size("image_size", self.image_size)
         if self.episode_steps is not None and self.episode_steps < 1:
-            raise ValueError(f"episode_steps={self.episode_steps} must be >= 1 (ticks of {CONTROL.period_ms:g} ms), "
-                             "or None.")
+            raise ValueError(
+                f"episode_steps={self.episode_steps} must be >= 1 (ticks of {CONTROL.period_ms:g} ms), "
+                "or None."
+            )
 
 
 class InterceptSim(Robot):
     """A simulated Franka cell whose physics, once the first command has arrived, never waits for the policy.
 
     `get_observation()` returns the latest tick's camera frame and the floats `float_observations` chooses
-    (state, contact, cube/drawer state); `send_action()` replaces the command that every following tick applies
-    (the first one also starts the first episode, with `wait_for_first_command`), and `hold()` keeps it (LeRobot's
-    command hold: nothing to do). Each episode record in
+    (state, contact, cube/drawer state); `send_action()` replaces the command that every following tick
+    applies (the first one also starts the first episode, with `wait_for_first_command`), and `hold()` keeps
+    it (LeRobot's command hold: nothing to do). Each episode record in
     `episode_log_path` is {"episode", "seed", "tier", "success", "end" (success | budget | interrupted),
     "duration_s" (wall clock from the reset to the end of the last tick), "sim_steps", "commands"
     (send_action calls), "ticks_missed" (20 ms slots in which the thread was too late to step, so the
@@ -154,8 +166,13 @@ class InterceptSim(Robot):
             self._stop.set()
             self._thread.join(timeout=10)
             raise RuntimeError("intercept_sim: the physics thread did not start") from self._error
-        logger.info("%s connected: tier %s, %d px camera, %g Hz physics",
-                    self.name, self.tier.name, self.config.image_size, CONTROL.fps)
+        logger.info(
+            "%s connected: tier %s, %d px camera, %g Hz physics",
+            self.name,
+            self.tier.name,
+            self.config.image_size,
+            CONTROL.fps,
+        )
 
     @check_if_not_connected
     def disconnect(self) -> None:
@@ -184,7 +201,10 @@ class InterceptSim(Robot):
     def send_action(self, action: dict) -> dict:
         self._check_running()
         if set(action) != set(ACTION_KEYS):
-            missing, unexpected = sorted(set(ACTION_KEYS) - set(action)), sorted(set(action) - set(ACTION_KEYS))
+            missing, unexpected = (
+                sorted(set(ACTION_KEYS) - set(action)),
+                sorted(set(action) - set(ACTION_KEYS)),
+            )
             raise ValueError(
                 f"intercept_sim takes the action keys {list(ACTION_KEYS)} (tcp target in m, gripper -1 open "
                 f"... +1 closed); got {sorted(action)}: missing {missing}, unexpected {unexpected}. A policy "
@@ -192,7 +212,9 @@ class InterceptSim(Robot):
             )
         command = np.array([float(action[key]) for key in ACTION_KEYS])
         if not np.isfinite(command).all():
-            raise ValueError(f"intercept_sim got a non-finite action {dict(zip(ACTION_KEYS, command.tolist()))}.")
+            raise ValueError(
+                f"intercept_sim got a non-finite action {dict(zip(ACTION_KEYS, command.tolist()))}."
+            )
         command = np.clip(command, self._action_low, self._action_high)
         with self._lock:
             self._command = command
@@ -216,8 +238,12 @@ class InterceptSim(Robot):
         env = episode = None
         try:
             # Created in this thread, so that the env's lazily made renderer (an EGL context) lives here.
-            env = InterceptEnv(task=self.tier.name, image_size=self.config.image_size, render_mode=None,
-                               episode_steps=self.config.episode_steps)
+            env = InterceptEnv(
+                task=self.tier.name,
+                image_size=self.config.image_size,
+                render_mode=None,
+                episode_steps=self.config.episode_steps,
+            )
             home = np.array([*env.layout.hand_home, -1.0])
             episode = self._start_episode(env, index=0)
             self._ready.set()
@@ -240,7 +266,9 @@ class InterceptSim(Robot):
                     next_tick += skipped * CONTROL_DT
                     episode["ticks_missed"] += skipped
                 if terminated or truncated:
-                    record = self._outcome(episode, success=terminated, end="success" if terminated else "budget")
+                    record = self._outcome(
+                        episode, success=terminated, end="success" if terminated else "budget"
+                    )
                     episode = self._start_episode(env, index=episode["episode"] + 1)
                     self._log(record)  # once logged, an episode's successor is already running
                     next_tick = episode["start"] + CONTROL_DT
@@ -262,7 +290,13 @@ class InterceptSim(Robot):
             self._command = None  # the cell puts the arm back home; it holds there until a command arrives
             self._commands = 0
             self._command_times = []
-        return {"episode": index, "seed": seed, "start": time.perf_counter(), "sim_steps": 0, "ticks_missed": 0}
+        return {
+            "episode": index,
+            "seed": seed,
+            "start": time.perf_counter(),
+            "sim_steps": 0,
+            "ticks_missed": 0,
+        }
 
     def _outcome(self, episode: dict, *, success: bool, end: str) -> dict:
         with self._lock:
@@ -285,9 +319,16 @@ class InterceptSim(Robot):
 
     def _log(self, record: dict) -> None:
         logger.info(
-            "intercept_sim episode %d (%s, seed %d): %s after %d ticks in %.2f s, %d commands, %d ticks missed",
-            record["episode"], record["tier"], record["seed"], record["end"], record["sim_steps"],
-            record["duration_s"], record["commands"], record["ticks_missed"],
+            "intercept_sim episode %d (%s, seed %d): %s after %d ticks in %.2f s, %d commands, %d ticks "
+            "missed",
+            record["episode"],
+            record["tier"],
+            record["seed"],
+            record["end"],
+            record["sim_steps"],
+            record["duration_s"],
+            record["commands"],
+            record["ticks_missed"],
         )
         if self.config.episode_log_path is not None:
             path = Path(self.config.episode_log_path)

@@ -27,5 +27,7 @@ sys.meta_path.insert(0, BlockPolicy())
 def run_lerobot(name: str, *args: str, timeout: float = 600) -> subprocess.CompletedProcess:
     """Run a lerobot console script of this venv; fail with its output if it exits non-zero."""
     proc = subprocess.run([str(BIN / name), *args], capture_output=True, text=True, timeout=timeout)
-    assert proc.returncode == 0, f"{name} exited {proc.returncode}\n{proc.stdout[-4000:]}\n{proc.stderr[-8000:]}"
+    assert proc.returncode == 0, (
+        f"{name} exited {proc.returncode}\n{proc.stdout[-4000:]}\n{proc.stderr[-8000:]}"
+    )
     return proc

@@ -1,5 +1,6 @@
-"""The benchmark is a distribution of its own, `lerobot_env_intercept` (package gym_intercept), usable without the
-policy plugin (like gym-aloha / gym-pusht): LeRobot's plugin discovery registers `--env.type=intercept`."""
+"""The benchmark is a distribution of its own, `lerobot_env_intercept` (package gym_intercept), usable without
+the policy plugin (like gym-aloha / gym-pusht): LeRobot's plugin discovery registers
+`--env.type=intercept`."""
 
 import importlib.metadata
 import importlib.resources
@@ -8,7 +9,9 @@ import sys
 
 from env_testing import BLOCK_POLICY
 
-WITHOUT_POLICY = BLOCK_POLICY + """
+WITHOUT_POLICY = (
+    BLOCK_POLICY
+    + """
 from lerobot.envs.configs import EnvConfig
 from lerobot.envs.factory import make_env
 from lerobot.utils.import_utils import register_third_party_plugins
@@ -24,6 +27,7 @@ assert type(cfg).__module__ == "gym_intercept.lerobot_config"
 assert not any(name.split(".")[0] == "lerobot_policy_tidal" for name in sys.modules)
 print("env ok")
 """
+)
 
 
 def test_the_env_is_an_installed_distribution_with_its_scene():

@@ -3,15 +3,14 @@
 import subprocess
 import sys
 
+import gym_intercept
 import gymnasium as gym
 import numpy as np
 import pytest
-from gymnasium.utils.env_checker import check_env
-
-import gym_intercept
 from gym_intercept.env import InterceptEnv
 from gym_intercept.lerobot_config import InterceptEnvConfig
 from gym_intercept.scene import CONTROL_DT
+from gymnasium.utils.env_checker import check_env
 
 HOME_OPEN = np.array([0.40, 0.0, 0.25, -1.0], dtype=np.float32)  # hand parked above the region, gripper open
 
@@ -45,7 +44,9 @@ def _rollout(seed: int, steps: int, **kwargs) -> list[dict]:
     action_rng = np.random.default_rng(123)  # the same actions for every env seed
     trajectory = [obs]
     for _ in range(steps):
-        obs, *_ = env.step(env.action_space.low + action_rng.random(4) * (env.action_space.high - env.action_space.low))
+        obs, *_ = env.step(
+            env.action_space.low + action_rng.random(4) * (env.action_space.high - env.action_space.low)
+        )
         trajectory.append(obs)
     env.close()
     return trajectory
@@ -58,8 +59,10 @@ def test_same_seed_gives_bit_identical_observations_and_other_seeds_differ():
             np.testing.assert_array_equal(a[key], b[key])
         np.testing.assert_array_equal(a["pixels"]["workspace"], b["pixels"]["workspace"])
     assert not np.array_equal(first[0]["environment_state"], other[0]["environment_state"])
-    assert any(not np.array_equal(a["pixels"]["workspace"], b["pixels"]["workspace"])
-               for a, b in zip(first, other, strict=True))
+    assert any(
+        not np.array_equal(a["pixels"]["workspace"], b["pixels"]["workspace"])
+        for a, b in zip(first, other, strict=True)
+    )
 
 
 def _drive(task: str, seed: int, steps: int):
@@ -176,8 +179,13 @@ def test_bad_arguments_fail_at_construction(kwargs, message):
 
 
 def test_env_config_features_cover_every_observation():
-    cfg = InterceptEnvConfig(task="hard", image_size=32, protocol="non_paused", latency_profile="heavy",
-                             call_pattern="full,queued*15")
+    cfg = InterceptEnvConfig(
+        task="hard",
+        image_size=32,
+        protocol="non_paused",
+        latency_profile="heavy",
+        call_pattern="full,queued*15",
+    )
     assert cfg.gym_id == "gym_intercept/Hard-v0" and cfg.package_name == "gym_intercept"
     assert set(cfg.features) <= set(cfg.features_map)
     assert cfg.features["action"].type.name == "ACTION" and cfg.features_map["action"] == "action"
@@ -196,9 +204,8 @@ def test_env_config_features_cover_every_observation():
 
 
 def test_lerobot_builds_the_env_from_its_sim_settings_with_the_collectors_keys():
-    from lerobot.envs.factory import make_env
-
     from gym_intercept.collect import dataset_features
+    from lerobot.envs.factory import make_env
 
     cfg = InterceptEnvConfig(task="easy", image_size=32)
     vec = make_env(cfg, n_envs=2)["easy"][0]

@@ -1,10 +1,9 @@
 """The scripted oracle solves every tier under paused physics (the collector's premise), also after a
 wandering start."""
 
+import gym_intercept
 import numpy as np
 import pytest
-
-import gym_intercept
 from gym_intercept.env import InterceptEnv
 from gym_intercept.oracle import OPEN, InterceptOracle, Phase, WanderingOracle, run_episode
 

@@ -5,13 +5,19 @@ from pathlib import Path
 import numpy as np
 
 
-def write_synthetic_dataset(root: Path, episodes: int = 4, frames: int = 40, image_size: int = 32, fps: int = 50):
-    """A point moving on a line: the image shows it, the state is its position, the action its next position."""
+def write_synthetic_dataset(
+    root: Path, episodes: int = 4, frames: int = 40, image_size: int = 32, fps: int = 50
+):
+    """A point moving on a line: the image shows it, the state is its position, the action its next
+    position."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     features = {
-        "observation.image": {"dtype": "image", "shape": (image_size, image_size, 3),
-                              "names": ["height", "width", "channels"]},
+        "observation.image": {
+            "dtype": "image",
+            "shape": (image_size, image_size, 3),
+            "names": ["height", "width", "channels"],
+        },
         "observation.state": {"dtype": "float32", "shape": (2,), "names": ["x", "y"]},
         "action": {"dtype": "float32", "shape": (2,), "names": ["x", "y"]},
     }
@@ -24,8 +30,14 @@ def write_synthetic_dataset(root: Path, episodes: int = 4, frames: int = 40, ima
             img = np.zeros((image_size, image_size, 3), dtype=np.uint8)
             px = np.clip(((pos + 2) / 4 * image_size).astype(int), 0, image_size - 1)
             img[px[1], px[0]] = 255
-            ds.add_frame({"observation.image": img, "observation.state": pos.astype(np.float32),
-                          "action": (pos + vel).astype(np.float32), "task": "follow the point"})
+            ds.add_frame(
+                {
+                    "observation.image": img,
+                    "observation.state": pos.astype(np.float32),
+                    "action": (pos + vel).astype(np.float32),
+                    "task": "follow the point",
+                }
+            )
         ds.save_episode()
     ds.finalize()
     return root

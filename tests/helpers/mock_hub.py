@@ -2,7 +2,8 @@
 
 It serves the endpoints that `huggingface_hub` 1.33 uses for `create_repo`, `upload_folder` (regular uploads
 only: no LFS/Xet), `hf_hub_download`, `snapshot_download`, `repo_info`, `list_repo_files` and card validation.
-Point `HF_ENDPOINT` at `MockHub.url` and set `HF_TOKEN` to any string. Serve by hand: `python tests/helpers/mock_hub.py --root DIR`.
+Point `HF_ENDPOINT` at `MockHub.url` and set `HF_TOKEN` to any string. Serve by hand: `python
+tests/helpers/mock_hub.py --root DIR`.
 """
 
 from __future__ import annotations
@@ -54,7 +55,8 @@ class Repo:
 
 
 class HubState:
-    """Repos, commits and content-addressed blobs under `root`; the latest snapshot is mirrored to root/repos."""
+    """Repos, commits and content-addressed blobs under `root`; the latest snapshot is mirrored to
+    root/repos."""
 
     def __init__(self, root: Path):
         self.root = Path(root)
@@ -196,9 +198,13 @@ class _Handler(BaseHTTPRequestHandler):
             match = _RESOLVE.match(path)
             if match:
                 kind = "datasets" if match.group(1) else "models"
-                return self._serve_file(kind, match.group(2), match.group(3), match.group(4), unquote(match.group(5)))
+                return self._serve_file(
+                    kind, match.group(2), match.group(3), match.group(4), unquote(match.group(5))
+                )
             if path == "/api/whoami-v2":
-                return self._json(200, {"type": "user", "name": "mock-user", "auth": {"type": "access_token"}})
+                return self._json(
+                    200, {"type": "user", "name": "mock-user", "auth": {"type": "access_token"}}
+                )
             match = _API_REPO.match(path)
             if match:
                 kind, ns, name, rest = match.groups()
@@ -209,12 +215,14 @@ class _Handler(BaseHTTPRequestHandler):
                 if rest == "" or rest.startswith("revision/"):
                     return self._repo_info(repo, rest.partition("/")[2] or "main")
                 if rest.startswith("tree/"):
-                    revision, _, sub = rest[len("tree/"):].partition("/")
+                    revision, _, sub = rest[len("tree/") :].partition("/")
                     recursive = parse_qs(url.query).get("recursive", ["false"])[0].lower() == "true"
                     return self._tree(repo, revision, unquote(sub), recursive)
                 if rest == "refs":
                     head = repo.head.oid if repo.head else None
-                    branches = [{"name": "main", "ref": "refs/heads/main", "targetCommit": head}] if head else []
+                    branches = (
+                        [{"name": "main", "ref": "refs/heads/main", "targetCommit": head}] if head else []
+                    )
                     return self._json(200, {"branches": branches, "tags": [], "converts": []})
         self._error(404, None, f"mock hub: no GET route for {path}")
 
@@ -227,29 +235,47 @@ class _Handler(BaseHTTPRequestHandler):
             return self._error(404, "RevisionNotFound", f"Revision {revision} not found")
         oid = commit.files.get(filename)
         if oid is None:
-            return self._error(404, "EntryNotFound", f"{filename} not found", headers={"X-Repo-Commit": commit.oid})
+            return self._error(
+                404, "EntryNotFound", f"{filename} not found", headers={"X-Repo-Commit": commit.oid}
+            )
         data = self.state.blob(oid)
-        headers = {"X-Repo-Commit": commit.oid, "ETag": f'"{oid}"', "Accept-Ranges": "bytes",
-                   "Last-Modified": formatdate(usegmt=True)}
+        headers = {
+            "X-Repo-Commit": commit.oid,
+            "ETag": f'"{oid}"',
+            "Accept-Ranges": "bytes",
+            "Last-Modified": formatdate(usegmt=True),
+        }
         range_header = self.headers.get("Range")
         if range_header and range_header.startswith("bytes="):  # resumed downloads ask for `bytes=N-`
-            start = int(range_header[len("bytes="):].split("-")[0] or 0)
+            start = int(range_header[len("bytes=") :].split("-")[0] or 0)
             headers["Content-Range"] = f"bytes {start}-{len(data) - 1}/{len(data)}"
             return self._send(206, data[start:], "application/octet-stream", headers)
         self._send(200, data, "application/octet-stream", headers)
 
     def _entries(self, commit: Commit):
-        return [{"type": "file", "path": p, "size": len(self.state.blob(o)), "oid": o} for p, o in sorted(commit.files.items())]
+        return [
+            {"type": "file", "path": p, "size": len(self.state.blob(o)), "oid": o}
+            for p, o in sorted(commit.files.items())
+        ]
 
     def _repo_info(self, repo: Repo, revision: str):
         commit = self._revision(repo, revision)
         if commit is None:
             return self._error(404, "RevisionNotFound", f"Revision {revision} not found")
-        self._json(200, {
-            "id": repo.repo_id, "_id": repo.repo_id, "private": repo.private, "sha": commit.oid,
-            "lastModified": commit.date, "siblings": [{"rfilename": p} for p in sorted(commit.files)],
-            "tags": [], "downloads": 0, "likes": 0,
-        })
+        self._json(
+            200,
+            {
+                "id": repo.repo_id,
+                "_id": repo.repo_id,
+                "private": repo.private,
+                "sha": commit.oid,
+                "lastModified": commit.date,
+                "siblings": [{"rfilename": p} for p in sorted(commit.files)],
+                "tags": [],
+                "downloads": 0,
+                "likes": 0,
+            },
+        )
 
     def _tree(self, repo: Repo, revision: str, sub: str, recursive: bool):
         commit = self._revision(repo, revision)
@@ -260,13 +286,16 @@ class _Handler(BaseHTTPRequestHandler):
         for entry in self._entries(commit):
             if not entry["path"].startswith(prefix):
                 continue
-            rel = entry["path"][len(prefix):]
+            rel = entry["path"][len(prefix) :]
             if recursive or "/" not in rel:
                 entries.append(entry)
             if "/" in rel:
                 parts = rel.split("/")[:-1] if recursive else rel.split("/")[:1]
                 folders.update(prefix + "/".join(parts[: i + 1]) for i in range(len(parts)))
-        entries += [{"type": "directory", "path": f, "oid": hashlib.sha1(f.encode()).hexdigest()} for f in sorted(folders)]
+        entries += [
+            {"type": "directory", "path": f, "oid": hashlib.sha1(f.encode()).hexdigest()}
+            for f in sorted(folders)
+        ]
         self._json(200, entries)
 
     def _paths_info(self, repo: Repo, revision: str, body: bytes):
@@ -288,7 +317,10 @@ class _Handler(BaseHTTPRequestHandler):
         repo_id = f"{org}/{name}" if org else f"mock-user/{name}"
         prefix = "" if repo_type == "model" else f"{repo_type}s/"
         url = f"{self.server.url}/{prefix}{repo_id}"
-        if (repo_type, repo_id) in self.state.repos:  # the client reads `url` from the 409 body too (exist_ok)
+        if (
+            repo_type,
+            repo_id,
+        ) in self.state.repos:  # the client reads `url` from the 409 body too (exist_ok)
             message = f"You already created this {repo_type} repo"
             return self._json(409, {"error": message, "url": url}, headers={"X-Error-Message": message})
         private = payload.get("visibility") == "private" or bool(payload.get("private"))
@@ -299,8 +331,12 @@ class _Handler(BaseHTTPRequestHandler):
         head = self._revision(repo, revision) if repo.head else None
         files = [
             # Every file goes through the commit body ("regular"): no LFS or Xet storage to stand in for.
-            {"path": f["path"], "uploadMode": "regular", "shouldIgnore": False,
-             "oid": head.files.get(f["path"]) if head else None}
+            {
+                "path": f["path"],
+                "uploadMode": "regular",
+                "shouldIgnore": False,
+                "oid": head.files.get(f["path"]) if head else None,
+            }
             for f in payload.get("files", [])
         ]
         self._json(200, {"files": files, "commitOid": head.oid if head else None})
@@ -323,11 +359,20 @@ class _Handler(BaseHTTPRequestHandler):
             elif key in ("deletedFile", "deletedFolder"):
                 deleted.append(value["path"] + ("/" if key == "deletedFolder" else ""))
             else:
-                return self._error(400, None, f"mock hub: unsupported commit operation {key!r} (LFS is not served)")
+                return self._error(
+                    400, None, f"mock hub: unsupported commit operation {key!r} (LFS is not served)"
+                )
         commit = self.state.commit(repo, title, added, deleted)
         prefix = "" if repo.repo_type == "model" else f"{repo.repo_type}s/"
-        self._json(200, {"commitUrl": f"{self.server.url}/{prefix}{repo.repo_id}/commit/{commit.oid}",
-                         "commitOid": commit.oid, "pullRequestUrl": None, "success": True})
+        self._json(
+            200,
+            {
+                "commitUrl": f"{self.server.url}/{prefix}{repo.repo_id}/commit/{commit.oid}",
+                "commitOid": commit.oid,
+                "pullRequestUrl": None,
+                "success": True,
+            },
+        )
 
     def _validate_yaml(self, payload: dict):
         """What the Hub's card check needs here: front matter that is valid YAML and a mapping.
@@ -377,8 +422,9 @@ class MockHub:
         self._thread: threading.Thread | None = None
 
     def start(self) -> MockHub:
-        self._thread = threading.Thread(target=self._server.serve_forever, kwargs={"poll_interval": 0.1},
-                                        name="mock-hub", daemon=True)
+        self._thread = threading.Thread(
+            target=self._server.serve_forever, kwargs={"poll_interval": 0.1}, name="mock-hub", daemon=True
+        )
         self._thread.start()
         return self
 
@@ -401,8 +447,13 @@ class MockHub:
 
     def env(self) -> dict[str, str]:
         """Environment for a client process that should talk to this server (online mode, dummy token)."""
-        return {"HF_ENDPOINT": self.url, "HF_TOKEN": "hf_dummy", "HF_HUB_OFFLINE": "0",
-                "HF_HUB_DISABLE_XET": "1", "HF_HUB_DISABLE_TELEMETRY": "1"}
+        return {
+            "HF_ENDPOINT": self.url,
+            "HF_TOKEN": "hf_dummy",
+            "HF_HUB_OFFLINE": "0",
+            "HF_HUB_DISABLE_XET": "1",
+            "HF_HUB_DISABLE_TELEMETRY": "1",
+        }
 
     def _get(self, repo_id: str, repo_type: str = "model") -> Repo:
         repo = self.state.repos.get((repo_type, repo_id))
@@ -427,7 +478,10 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=None, help="stop after this long (default: Ctrl-C)")
     args = parser.parse_args()
     hub = MockHub(args.root, port=args.port).start()
-    print(f"mock hub at {hub.url}; export HF_ENDPOINT={hub.url} HF_TOKEN=hf_dummy HF_HUB_DISABLE_XET=1", flush=True)
+    print(
+        f"mock hub at {hub.url}; export HF_ENDPOINT={hub.url} HF_TOKEN=hf_dummy HF_HUB_DISABLE_XET=1",
+        flush=True,
+    )
     try:
         hub._thread.join(args.seconds)
     except KeyboardInterrupt:

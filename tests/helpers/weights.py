@@ -2,7 +2,8 @@
 
 
 def perturb_weights(module, seed: int, scale: float = 0.05):
-    """Add seeded Gaussian noise (std `scale`) to every parameter, frozen ones included, in place; returns `module`.
+    """Add seeded Gaussian noise (std `scale`) to every parameter, frozen ones included, in place; returns
+    `module`.
 
     A freshly built TidalPolicy's action head ends in zero-initialised layers, so every fresh policy turns the
     same noise into the same actions: comparing the actions of two policies says something about their weights
@@ -13,7 +14,9 @@ def perturb_weights(module, seed: int, scale: float = 0.05):
     generator = torch.Generator().manual_seed(seed)
     with torch.no_grad():
         for param in module.parameters():
-            param.add_(scale * torch.randn(param.shape, generator=generator, dtype=param.dtype).to(param.device))
+            param.add_(
+                scale * torch.randn(param.shape, generator=generator, dtype=param.dtype).to(param.device)
+            )
     return module
 
 

@@ -1,7 +1,7 @@
-"""Timing of chunked robot policies, in one home that the interception env, the TIDAL policy and the reproduction
-derive from: the control clock, the kinds of call a policy makes, latency profiles (ms per call kind) and call
-patterns (which kind each call is), and the rule that turns a call's cost into the control steps that pass while
-it computes. Pure Python: importing it needs neither MuJoCo nor torch.
+"""Timing of chunked robot policies, in one home that the interception env, the TIDAL policy and the
+reproduction derive from: the control clock, the kinds of call a policy makes, latency profiles (ms per call
+kind) and call patterns (which kind each call is), and the rule that turns a call's cost into the control
+steps that pass while it computes. Pure Python: importing it needs neither MuJoCo nor torch.
 
 Strings are for command lines: a profile or a pattern is parsed once where it enters (`LatencyProfile.parse`,
 `CallPattern.parse`) and passed on as a value.
@@ -36,11 +36,13 @@ class ControlClock:
         return 1.0 / self.fps
 
     def steps_during(self, latency_ms: float) -> int:
-        """Control steps that pass during `latency_ms`: round half up, so at 50 Hz 170 ms -> 9 and 50 ms -> 3."""
+        """Control steps that pass during `latency_ms`: round half up, so at 50 Hz 170 ms -> 9 and 50 ms ->
+        3."""
         return int(math.floor(latency_ms / self.period_ms + 0.5))
 
 
-# The interception benchmark's clock: its physics, its demonstrations and the policy's default deployment rate.
+# The interception benchmark's clock: its physics, its demonstrations and the policy's default deployment
+# rate.
 CONTROL = ControlClock(50.0)
 
 
@@ -57,16 +59,16 @@ CALL_KINDS = tuple(kind.value for kind in CallKind)
 
 
 class LatencyProfile(Mapping):
-    """Milliseconds per call kind, read-only: `profile["macro"]`, `profile.held("macro")`; `str(profile)` is the
-    command-line form "full=93,macro=63,micro=19,queued=0"."""
+    """Milliseconds per call kind, read-only: `profile["macro"]`, `profile.held("macro")`; `str(profile)` is
+    the command-line form "full=93,macro=63,micro=19,queued=0"."""
 
     def __init__(self, ms: Mapping[str, float]):
         self._ms = {kind: float(ms[kind]) for kind in CALL_KINDS}
 
     @classmethod
     def parse(cls, profile: str | Mapping[str, float], field: str = "latency_profile") -> LatencyProfile:
-        """A preset name (`LATENCY_PROFILES`), a "full=93,macro=63,micro=19,queued=0" string, a mapping kind -> ms
-        or a LatencyProfile; `field` names the setting in messages."""
+        """A preset name (`LATENCY_PROFILES`), a "full=93,macro=63,micro=19,queued=0" string, a mapping kind
+        -> ms or a LatencyProfile; `field` names the setting in messages."""
         if isinstance(profile, LatencyProfile):
             return profile
         typed = profile if isinstance(profile, str) else ",".join(f"{k}={v}" for k, v in profile.items())
@@ -79,8 +81,14 @@ class LatencyProfile(Mapping):
                 raise ValueError(_profile_help(field, typed, "each item must be kind=ms")) from None
         missing, unknown = [k for k in CALL_KINDS if k not in profile], sorted(set(profile) - set(CALL_KINDS))
         if missing or unknown:
-            problem = "; ".join(part for part in (f"missing {missing}" if missing else "",
-                                                  f"unknown kinds {unknown}" if unknown else "") if part)
+            problem = "; ".join(
+                part
+                for part in (
+                    f"missing {missing}" if missing else "",
+                    f"unknown kinds {unknown}" if unknown else "",
+                )
+                if part
+            )
             raise ValueError(_profile_help(field, typed, problem))
         parsed = {}
         for kind, ms in profile.items():
@@ -118,7 +126,8 @@ class LatencyProfile(Mapping):
 
 def _profile_help(field: str, typed: str, problem: str) -> str:
     return (
-        f"Bad {field}={typed!r} ({problem}): give a preset ({', '.join(LATENCY_PROFILES)}) or ms for every call "
+        f"Bad {field}={typed!r} ({problem}): give a preset ({', '.join(LATENCY_PROFILES)}) or ms for every "
+        "call "
         f"kind ({', '.join(CALL_KINDS)}), e.g. 'full=93,macro=63,micro=19,queued=0'."
     )
 
@@ -134,8 +143,8 @@ LATENCY_PROFILES: dict[str, LatencyProfile] = {
 
 
 FIRST_CALLS = "|"  # "first|period": the calls an episode opens with, in place of the period's first ones
-# Named call patterns; policy packages register theirs (lerobot_policy_tidal: tidal, open_loop, replan), as text or
-# as a function that gives it, called when the name is first read.
+# Named call patterns; policy packages register theirs (lerobot_policy_tidal: tidal, open_loop, replan), as
+# text or as a function that gives it, called when the name is first read.
 CALL_PATTERNS: dict[str, str | Callable[[], str]] = {}
 
 
@@ -149,8 +158,8 @@ class CallPattern(NamedTuple):
     @classmethod
     def parse(cls, pattern: str | CallPattern, field: str = "call_pattern") -> CallPattern:
         """A registered name or "kind[*count],..." (one period), optionally after an episode's first calls and
-        "|": e.g. "full,queued*15", or "macro|micro,queued*3" for a policy whose first call runs the backbone and
-        whose later ones run it in the background."""
+        "|": e.g. "full,queued*15", or "macro|micro,queued*3" for a policy whose first call runs the backbone
+        and whose later ones run it in the background."""
         if isinstance(pattern, CallPattern):
             return pattern
         text = CALL_PATTERNS.get(pattern, pattern)
@@ -171,11 +180,15 @@ class CallPattern(NamedTuple):
 
     def held(self, profile: LatencyProfile, clock: ControlClock = CONTROL) -> CallPattern:
         """The pattern's held control steps (ints in place of kinds): what each call costs under `profile`."""
-        return CallPattern(tuple(profile.held(k, clock) for k in self.first),
-                           tuple(profile.held(k, clock) for k in self.period))
+        return CallPattern(
+            tuple(profile.held(k, clock) for k in self.first),
+            tuple(profile.held(k, clock) for k in self.period),
+        )
 
     def __str__(self) -> str:
-        return (format_call_pattern(self.first) + FIRST_CALLS if self.first else "") + format_call_pattern(self.period)
+        return (format_call_pattern(self.first) + FIRST_CALLS if self.first else "") + format_call_pattern(
+            self.period
+        )
 
 
 def register_call_pattern(name: str, pattern: str | Callable[[], str]) -> None:
@@ -189,8 +202,10 @@ def parse_call_pattern(pattern: str, field: str = "call_pattern") -> tuple[str, 
     """One period of call kinds, without an episode's first calls: e.g. "full,queued*15"."""
     first, period = CallPattern.parse(pattern, field)
     if first:
-        raise ValueError(f"Bad {field}={pattern!r}: this takes one period of call kinds, without "
-                         f"'{FIRST_CALLS}' and an episode's first calls.")
+        raise ValueError(
+            f"Bad {field}={pattern!r}: this takes one period of call kinds, without "
+            f"'{FIRST_CALLS}' and an episode's first calls."
+        )
     return period
 
 
@@ -199,18 +214,24 @@ def _parse_kinds(pattern: str, text: str, field: str) -> tuple[str, ...]:
     for item in text.replace(" ", "").split(","):
         kind, _, count = item.partition("*")
         if kind not in CALL_KINDS or (count and not (count.isdigit() and int(count) >= 1)):
-            registered = ", ".join(CALL_PATTERNS) or "none yet: importing lerobot_policy_tidal registers tidal, open_loop, replan"
+            registered = (
+                ", ".join(CALL_PATTERNS)
+                or "none yet: importing lerobot_policy_tidal registers tidal, open_loop, replan"
+            )
             raise ValueError(
                 f"Bad {field}={pattern!r} at {item!r}: give a registered pattern ({registered}) "
-                f"or one period of call kinds ({', '.join(CALL_KINDS)}) as 'kind*count,...', e.g. 'full,queued*15', "
-                f"optionally after an episode's first calls and '{FIRST_CALLS}', e.g. 'macro{FIRST_CALLS}micro,queued*3'."
+                f"or one period of call kinds ({', '.join(CALL_KINDS)}) as 'kind*count,...', e.g. "
+                "'full,queued*15', "
+                f"optionally after an episode's first calls and '{FIRST_CALLS}', e.g. "
+                f"'macro{FIRST_CALLS}micro,queued*3'."
             )
         kinds += [kind] * (int(count) if count else 1)
     return tuple(kinds)
 
 
 def format_call_pattern(kinds: Sequence[str]) -> str:
-    """The inverse of `parse_call_pattern`, with runs compressed: ("full", "queued", "queued") -> "full,queued*2"."""
+    """The inverse of `parse_call_pattern`, with runs compressed: ("full", "queued", "queued") ->
+    "full,queued*2"."""
     items: list[str] = []
     i = 0
     while i < len(kinds):
@@ -222,7 +243,9 @@ def format_call_pattern(kinds: Sequence[str]) -> str:
     return ",".join(items)
 
 
-def held_pattern(kinds: Sequence[str], profile: str | Mapping[str, float], clock: ControlClock = CONTROL) -> list[int]:
+def held_pattern(
+    kinds: Sequence[str], profile: str | Mapping[str, float], clock: ControlClock = CONTROL
+) -> list[int]:
     """Held control steps of each call of one period."""
     profile = LatencyProfile.parse(profile)
     return [profile.held(kind, clock) for kind in kinds]

@@ -25,8 +25,12 @@ def main(root: str, weights: str) -> None:
     meta = LeRobotDatasetMetadata("local/m", root=root)
     held_out = list(range(meta.total_episodes - 60, meta.total_episodes))
     lag, horizon = args["lag"] / meta.fps, args["horizon"] / meta.fps
-    ds = LeRobotDataset("local/m", root=root, episodes=held_out, delta_timestamps={
-        "observation.image": [-lag, 0.0], "observation.environment_state": [0.0, horizon]})
+    ds = LeRobotDataset(
+        "local/m",
+        root=root,
+        episodes=held_out,
+        delta_timestamps={"observation.image": [-lag, 0.0], "observation.environment_state": [0.0, horizon]},
+    )
     stats = meta.stats["observation.environment_state"]
     mean, std = (torch.tensor(stats[k][:6]).float() for k in ("mean", "std"))
     net = MotionPredictor(64, args["image_size"], 6, with_frame=args.get("input") == "difference_and_frame")
@@ -48,7 +52,10 @@ def main(root: str, weights: str) -> None:
     print("|---|---|---|---|---|")
     for tier in TIERS:
         e = np.array(errors[tier])
-        print(f"| {tier} | {len(e)} | {e[:, :3].mean():.3f} | {e[:, 3:].mean():.3f} | {np.mean(start[tier]):.3f} |")
+        print(
+            f"| {tier} | {len(e)} | {e[:, :3].mean():.3f} | {e[:, 3:].mean():.3f} | "
+            f"{np.mean(start[tier]):.3f} |"
+        )
 
 
 if __name__ == "__main__":
