@@ -44,12 +44,16 @@ VIDEO_BACKEND_NOTE = (
 )
 
 
+SERVER_SCRIPT = "lerobot.scripts.lerobot_policy_server"  # lerobot-policy-server's module
+
+
 def install() -> None:
     """Install every wrapper of this module once (plugin import runs it); see the module docstring."""
     _surface_config_errors()
     _check_training_inputs_before_the_first_step()
     _check_checkpoints_before_loading()
     _check_the_server_checkpoint_path()
+    _check_the_server_action_shape()
     _check_features_when_building_the_policy()
     _render_the_tidal_model_card()
     _check_the_rollout_rate()
@@ -192,6 +196,50 @@ def _check_the_server_checkpoint_path() -> None:
         return original(repo_or_path, revision)
 
     deployment.resolve_artifact = resolve_artifact
+
+
+def _check_the_server_action_shape() -> None:
+    """`lerobot-policy-server` compares its YAML's `action_feature` with the checkpoint's action only after
+    loading the policy, and says "Canonical action feature differs from policy output_features." naming
+    neither shape. The wrapper reads the checkpoint's config.json first and names both, for any policy type.
+    Installed where the server has imported lerobot.remote_inference.deployment, as the checkpoint-path
+    hook; the server script binds the function by name before it loads plugins, so every binding of it in a
+    loaded LeRobot module is replaced."""
+    deployment = sys.modules.get("lerobot.remote_inference.deployment")
+    if deployment is None:
+        return
+    original = _wrappable(
+        getattr(deployment, "load_deployment", None),
+        "lerobot.remote_inference.deployment.load_deployment",
+        ("cfg",),
+        "server action hook",
+    )
+    if original is None:
+        return
+
+    @_mark
+    @functools.wraps(original)
+    def load_deployment(cfg):
+        import json
+
+        config_file = Path(str(cfg.model.repo_or_path)).expanduser() / "config.json"
+        served = None if cfg.action_feature is None else list(cfg.action_feature.shape)
+        if served is not None and config_file.is_file():
+            outputs = json.loads(config_file.read_text()).get("output_features", {})
+            trained = outputs.get("action", {}).get("shape")
+            if trained is not None and list(trained) != served:
+                raise ValueError(
+                    f"The server config's action_feature has shape {served}, and the checkpoint "
+                    f"{config_file.parent} outputs actions of shape {list(trained)} (output_features.action "
+                    f"in its config.json): give action_feature the shape {list(trained)} with one name per "
+                    "component (python -m lerobot_policy_tidal.cli.server_config writes it for a TIDAL "
+                    "checkpoint), or serve a checkpoint trained on this robot's actions."
+                )
+        return original(cfg)
+
+    for module in ("lerobot.remote_inference.deployment", "lerobot.remote_inference", SERVER_SCRIPT):
+        if getattr(sys.modules.get(module), "load_deployment", None) is original:
+            setattr(sys.modules[module], "load_deployment", load_deployment)
 
 
 def _check_features_when_building_the_policy() -> None:

@@ -358,7 +358,12 @@ def compare_batches(out: Path, checkouts: dict[str, Checkout], data: dict[str, P
     }
 
 
-def summarize(out: Path, seeds: list[int], checkouts: dict[str, Checkout], name: str) -> dict:
+def summarize(
+    out: Path, seeds: list[int], checkouts: dict[str, Checkout], name: str, include: tuple[Path, ...] = ()
+) -> dict:
+    """The cells under `out` for `seeds`, with the seeds of each `include`d summary.json of an earlier run
+    of the same recipe on the same two commits (refused otherwise); the rates and paired differences over
+    all of them."""
     recipe = RECIPES[name]
     cells = {}
     for cell in recipe.cells:
@@ -374,8 +379,9 @@ def summarize(out: Path, seeds: list[int], checkouts: dict[str, Checkout], name:
                     }
                 )
         cells[cell.name] = records
+    checked_out = {side: {"commit": c.commit, "lerobot": c.lerobot} for side, c in checkouts.items()}
     summary = {
-        "checkouts": {side: {"commit": c.commit, "lerobot": c.lerobot} for side, c in checkouts.items()},
+        "checkouts": checked_out,
         "recipe": {
             "name": name,
             "task": recipe.task,
@@ -388,9 +394,22 @@ def summarize(out: Path, seeds: list[int], checkouts: dict[str, Checkout], name:
             "flags": list(recipe.train_flags),
             "model": list(QUICK_MODEL),
         },
-        "rates": {name: t_rate(records) for name, records in cells.items() if records},
-        "comparisons": [],
     }
+    for path in include:
+        earlier = json.loads(path.read_text())
+        for what in ("checkouts", "recipe"):
+            if earlier[what] != summary[what]:
+                raise SystemExit(
+                    f"--include {path}: its {what} {earlier[what]} differ from this run's {summary[what]}; "
+                    "only a run of the same recipe on the same two commits can join it."
+                )
+        for cell, records in earlier["cells"].items():
+            have = {r["seed"] for r in cells[cell]}
+            cells[cell] += [r for r in records if r["seed"] not in have]
+            cells[cell].sort(key=lambda r: r["seed"])
+    summary["included"] = [str(path) for path in include]
+    summary["rates"] = {name: t_rate(records) for name, records in cells.items() if records}
+    summary["comparisons"] = []
     for a, b, reads in recipe.comparisons:
         shared = sorted({r["seed"] for r in cells[a]} & {r["seed"] for r in cells[b]})
         if len(shared) >= 2:
@@ -431,6 +450,13 @@ def main() -> None:
     parser.add_argument(
         "--summarize", action="store_true", help="only write summary.json from the cells run so far"
     )
+    parser.add_argument(
+        "--include",
+        type=Path,
+        action="append",
+        default=[],
+        help="an earlier run's summary.json (same recipe, same commits) whose seeds join the summary",
+    )
     args = parser.parse_args()
     out = args.out.resolve()
     checkouts = {"old": Checkout(args.old), "new": Checkout(args.new)}
@@ -445,7 +471,7 @@ def main() -> None:
             ]
             for queue in queues:
                 queue.result()
-    summary = summarize(out, args.seeds, checkouts, args.recipe)
+    summary = summarize(out, args.seeds, checkouts, args.recipe, tuple(args.include))
     if args.recipe == "demo":  # the batch bisect runs on the demo recipe's data
         summary["batches"] = compare_batches(
             out, checkouts, {side: out / side / "data" for side in checkouts}

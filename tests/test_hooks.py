@@ -25,6 +25,12 @@ HOOKS = [
         "server checkpoint hook",
     ),
     (
+        "_check_the_server_action_shape",
+        "lerobot.remote_inference.deployment",
+        "load_deployment",
+        "server action hook",
+    ),
+    (
         "_check_features_when_building_the_policy",
         "lerobot.policies.factory",
         "validate_visual_features_consistency",

@@ -336,3 +336,29 @@ def test_the_server_names_a_checkpoint_path_that_does_not_exist(checkpoint, tmp_
     last = (proc.stdout + proc.stderr).strip().splitlines()[-1]
     assert f"model.repo_or_path={missing} in the server config does not exist on this machine" in last, last
     assert "HFValidationError" not in proc.stdout + proc.stderr
+
+
+def test_the_server_names_both_shapes_when_its_action_feature_differs_from_the_checkpoint(
+    checkpoint, tmp_path, capsys
+):
+    """A server YAML written for another robot (here a 3-d action for a 4-d checkpoint): LeRobot's own check
+    says only that the action feature differs; the server action hook names both shapes before the policy
+    loads."""
+    _generate(capsys, "--checkpoint", checkpoint, "--out", tmp_path / "server.yaml", "--port", free_port())
+    cfg = yaml.safe_load((tmp_path / "server.yaml").read_text())
+    trained = list(cfg["action_feature"]["shape"])
+    cfg["action_feature"]["shape"] = [trained[0] - 1]
+    cfg["action_feature"]["names"] = cfg["action_feature"]["names"][:-1]
+    (tmp_path / "server.yaml").write_text(yaml.safe_dump(cfg))
+    proc = subprocess.run(
+        [BIN / "lerobot-policy-server", f"--config_path={tmp_path / 'server.yaml'}"],
+        capture_output=True,
+        text=True,
+        env=ENV,
+        timeout=120,
+    )
+    assert proc.returncode != 0
+    last = (proc.stdout + proc.stderr).strip().splitlines()[-1]
+    assert f"action_feature has shape [{trained[0] - 1}], and the checkpoint" in last, last
+    assert f"outputs actions of shape {trained}" in last, last
+    assert "Policy server ready" not in proc.stdout + proc.stderr

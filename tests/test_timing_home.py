@@ -2,6 +2,7 @@
 distribution pulls no MuJoCo, and no library module states the control rate or period a second time."""
 
 import ast
+import json
 import re
 import subprocess
 import sys
@@ -86,6 +87,24 @@ def test_installing_the_policy_distribution_alone_pulls_no_mujoco_and_no_benchma
     assert not names & {"mujoco", "gymnasium_robotics", "lerobot_env_intercept"}, sorted(names)
     sim = {name for name, _ in _requirements("lerobot_policy_tidal", frozenset({"sim"}))}
     assert "lerobot_env_intercept" in sim  # the benchmark is one extra away
+
+
+def test_pip_resolves_the_policy_distribution_from_scratch_without_mujoco(tmp_path):
+    """What a fresh venv would install: pip resolves the timing and policy distributions from their sources
+    and PyPI, ignoring everything installed here (a dry run: metadata only, nothing installed)."""
+    report = tmp_path / "report.json"
+    proc = subprocess.run(
+        [sys.executable, "-m", "pip", "install", "--dry-run", "--ignore-installed", "--quiet",
+         "--report", str(report), str(ROOT / "timing"), str(ROOT)],
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    names = {
+        item["metadata"]["name"].lower().replace("-", "_")
+        for item in json.loads(report.read_text())["install"]
+    }
+    assert {"lerobot_policy_tidal", "chunk_timing", "lerobot", "torch"} <= names, sorted(names)
+    assert not names & {"mujoco", "gymnasium_robotics", "lerobot_env_intercept"}, sorted(names)
 
 
 # ---------------------------------------------------------------------------------------------- one period
