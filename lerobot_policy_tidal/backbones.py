@@ -83,7 +83,7 @@ def make_backbone(config, num_cameras: int) -> IntentBackbone:
     """The backbone `config.backbone` names. With `config.backbone_checkpoint` set (by
     `TidalPolicy.from_pretrained`) its weights come from that TIDAL checkpoint, which holds them, rather than
     from `backbone_path`."""
-    if config.backbone is Backbone.CONV_TRANSFORMER:
+    if config.backbone == Backbone.CONV_TRANSFORMER:
         return ConvTransformerBackbone(
             num_cameras=num_cameras,
             dim=config.backbone_dim,
@@ -91,7 +91,7 @@ def make_backbone(config, num_cameras: int) -> IntentBackbone:
             heads=config.backbone_heads,
             max_task_tokens=config.max_task_tokens,
         )
-    if config.backbone is Backbone.TRANSFORMERS:
+    if config.backbone == Backbone.TRANSFORMERS:
         return TransformersBackbone(config, num_cameras=num_cameras, checkpoint=config.backbone_checkpoint)
     raise ValueError(
         f"TidalConfig.backbone='{config.backbone}' is unknown; use 'conv_transformer' or 'transformers'."

@@ -311,7 +311,7 @@ class TidalConfig(PreTrainedConfig):
     def _validate_model(self) -> None:
         """The intent backbone and the action head's widths."""
         _require(
-            self.backbone is not Backbone.TRANSFORMERS or bool(self.backbone_path),
+            self.backbone != Backbone.TRANSFORMERS or bool(self.backbone_path),
             "backbone_path",
             "must name a local directory or Hub repo id when backbone='transformers'",
         )
@@ -355,7 +355,7 @@ class TidalConfig(PreTrainedConfig):
                 "computes",
             )
         _require(
-            not self.async_intent_refresh or self.inference_schedule is InferenceSchedule.TIDAL,
+            not self.async_intent_refresh or self.inference_schedule == InferenceSchedule.TIDAL,
             "async_intent_refresh",
             "is only meaningful for inference_schedule='tidal' (got "
             f"inference_schedule='{self.inference_schedule}': "
@@ -380,7 +380,7 @@ class TidalConfig(PreTrainedConfig):
             f"is the incoming chunk's weight and must be in (0, 1], got {self.chunk_blend_weight}",
         )
         _require(
-            not self.chunk_blend_steps or self.inference_schedule is not InferenceSchedule.OPEN_LOOP,
+            not self.chunk_blend_steps or self.inference_schedule != InferenceSchedule.OPEN_LOOP,
             "chunk_blend_steps",
             "blends a new chunk with the previous one where both predict the same control steps, and "
             "open_loop "
@@ -494,7 +494,7 @@ class TidalConfig(PreTrainedConfig):
     @property
     def sampled_stages(self) -> int:
         """Stages the training sampler draws from: latency_stages if misaligned, else 1 (stage 0 only)."""
-        return self.latency_stages if self.training_alignment is TrainingAlignment.MISALIGNED else 1
+        return self.latency_stages if self.training_alignment == TrainingAlignment.MISALIGNED else 1
 
     @property
     def resolved_motion_frame_lag(self) -> int:
@@ -511,14 +511,14 @@ class TidalConfig(PreTrainedConfig):
         """num_flow_steps, or the schedule's default where it is None (tidal 1, the baselines 4)."""
         if self.num_flow_steps is not None:
             return self.num_flow_steps
-        return 1 if self.inference_schedule is InferenceSchedule.TIDAL else 4
+        return 1 if self.inference_schedule == InferenceSchedule.TIDAL else 4
 
     # lerobot's dataset windows: one list for every `observation.*` key, one for `action`.
     @property
     def observation_offsets(self) -> list[int]:
         """Every stage's state offset; with the predicted motion cue also its frame-difference partner."""
         return observation_offsets(
-            *self.stage_offsets, with_motion=self.motion_source is MotionSource.PREDICTED
+            *self.stage_offsets, with_motion=self.motion_source == MotionSource.PREDICTED
         )
 
     @property
@@ -565,7 +565,7 @@ class TidalConfig(PreTrainedConfig):
             )
         if self.action_feature is None:
             raise ValueError("TIDAL needs an `action` output feature.")
-        if self.motion_source is MotionSource.PRIVILEGED:
+        if self.motion_source == MotionSource.PRIVILEGED:
             if self.env_state_feature is None:
                 raise ValueError(
                     "motion_source='privileged' reads `observation.environment_state`, which the dataset/env "
@@ -580,7 +580,7 @@ class TidalConfig(PreTrainedConfig):
                     f"observation.environment_state (size {size})."
                 )
         if (
-            self.motion_source is not MotionSource.NONE
+            self.motion_source != MotionSource.NONE
             and self.contact_key
             and self.contact_key not in self.input_features
         ):
@@ -590,7 +590,7 @@ class TidalConfig(PreTrainedConfig):
                 "record the gripper contact (gym_intercept does) or set --policy.contact_key=null to disable "
                 "the gate."
             )
-        if self.motion_source is MotionSource.PREDICTED and self.motion_camera not in (
+        if self.motion_source == MotionSource.PREDICTED and self.motion_camera not in (
             None,
             *self.image_features,
         ):
@@ -606,9 +606,9 @@ class TidalConfig(PreTrainedConfig):
         """The non-image keys the policy reads, at a training stage's offset kN: the state, and the contact
         and environment state only where the motion cue uses them."""
         keys = ["observation.state"]
-        if self.motion_source is not MotionSource.NONE and self.contact_key:
+        if self.motion_source != MotionSource.NONE and self.contact_key:
             keys.append(self.contact_key)
-        if self.motion_source is MotionSource.PRIVILEGED:
+        if self.motion_source == MotionSource.PRIVILEGED:
             keys.append("observation.environment_state")
         return keys
 
@@ -637,11 +637,11 @@ class TidalConfig(PreTrainedConfig):
     def motion_slot_dim(self) -> int:
         """Size of the motion part of s~."""
         if (
-            self.motion_source is MotionSource.PREDICTED
-            and self.motion_representation is MotionRepresentation.EMBEDDING
+            self.motion_source == MotionSource.PREDICTED
+            and self.motion_representation == MotionRepresentation.EMBEDDING
         ):
             return self.motion_dim
-        return 0 if self.motion_source is MotionSource.NONE else len(self.privileged_motion_indices)
+        return 0 if self.motion_source == MotionSource.NONE else len(self.privileged_motion_indices)
 
 
 def _require(ok: bool, name: str, message: str) -> None:

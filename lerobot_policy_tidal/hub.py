@@ -93,7 +93,7 @@ The pre/post-processors (normalization statistics) are in `policy_preprocessor*.
 
 
 def _backbone_text(config) -> str:
-    if config.backbone is Backbone.TRANSFORMERS:
+    if config.backbone == Backbone.TRANSFORMERS:
         mode = (
             "fine-tuned with the policy"
             if config.backbone_trainable
@@ -154,7 +154,7 @@ def make_model_card(
     dataset_meta=None,
 ) -> ModelCard:
     """The TIDAL model card (not yet validated; see `validate_model_card`)."""
-    hf_backbone = config.backbone is Backbone.TRANSFORMERS
+    hf_backbone = config.backbone == Backbone.TRANSFORMERS
     card_data = ModelCardData(
         license=license or "apache-2.0",
         library_name="lerobot",

@@ -73,12 +73,12 @@ def plan_step(
     """
     schedule = InferenceSchedule(schedule)
     elapsed = elapsed or {}
-    if schedule is InferenceSchedule.OPEN_LOOP:
+    if schedule == InferenceSchedule.OPEN_LOOP:
         skip = elapsed.get(CallKind.FULL.value if flow_steps > 1 else CallKind.MACRO.value, 0)
         boundary = step % (chunk_size - skip) == 0
         return StepPlan(boundary, boundary, flow_steps, chunk_size - skip, skip)
     resample = step % n_action_steps == 0
-    refresh = resample if schedule is InferenceSchedule.REPLAN else step % intent_refresh_steps == 0
+    refresh = resample if schedule == InferenceSchedule.REPLAN else step % intent_refresh_steps == 0
     background = async_refresh and refresh
     plan = StepPlan(refresh, resample, flow_steps, n_action_steps, background=background)
     return StepPlan(
@@ -102,10 +102,10 @@ def call_period(
     async_refresh: bool = False,
 ) -> int:
     """Calls after which the plans repeat."""
-    if InferenceSchedule(schedule) is InferenceSchedule.OPEN_LOOP:
+    if InferenceSchedule(schedule) == InferenceSchedule.OPEN_LOOP:
         skip = (elapsed or {}).get(CallKind.FULL.value if flow_steps > 1 else CallKind.MACRO.value, 0)
         return chunk_size - skip
-    if InferenceSchedule(schedule) is InferenceSchedule.REPLAN:
+    if InferenceSchedule(schedule) == InferenceSchedule.REPLAN:
         return n_action_steps
     return math.lcm(n_action_steps, intent_refresh_steps)
 
@@ -190,7 +190,7 @@ class InferenceLoop:
         self.encode = encode
         self.generate = generate
         self.schedule = InferenceSchedule(schedule)
-        if async_refresh and self.schedule is not InferenceSchedule.TIDAL:
+        if async_refresh and self.schedule != InferenceSchedule.TIDAL:
             raise ValueError(
                 f"async_refresh needs schedule='tidal', got {self.schedule.value!r}: open_loop and "
                 "replan use a new intent on the call that computes it"

@@ -126,13 +126,13 @@ class TidalPolicy(PreTrainedPolicy):
 
     @staticmethod
     def _make_motion_predictor(config: TidalConfig) -> MotionPredictor | None:
-        if config.motion_source is not MotionSource.PREDICTED:
+        if config.motion_source != MotionSource.PREDICTED:
             return None
         motion = MotionPredictor(
             config.motion_dim,
             config.motion_image_size,
             len(config.privileged_motion_indices),
-            with_frame=config.motion_input is MotionInput.DIFFERENCE_AND_FRAME,
+            with_frame=config.motion_input == MotionInput.DIFFERENCE_AND_FRAME,
         )
         if config.motion_pretrained_path:
             load_motion_weights(motion, config.motion_pretrained_path)
@@ -146,9 +146,9 @@ class TidalPolicy(PreTrainedPolicy):
 
     def fuse_state(self, obs: dict[str, Tensor]) -> Tensor:
         cfg = self.config
-        if cfg.motion_source is MotionSource.NONE:
+        if cfg.motion_source == MotionSource.NONE:
             return obs[OBS_STATE]  # (B, D_s)
-        if cfg.motion_source is MotionSource.PRIVILEGED:
+        if cfg.motion_source == MotionSource.PRIVILEGED:
             if OBS_ENV_STATE not in obs:
                 raise KeyError(
                     "motion_source='privileged' reads `observation.environment_state`, which this env/batch "
@@ -163,7 +163,7 @@ class TidalPolicy(PreTrainedPolicy):
         else:
             current = obs[cfg.motion_camera_key]
             motion = self.motion(obs.get(MOTION_PREV_FRAME, current), current)  # no buffered frame: ΔI = 0
-            if cfg.motion_representation is MotionRepresentation.DECODED:
+            if cfg.motion_representation == MotionRepresentation.DECODED:
                 motion = self.motion.pretrain_head(motion)  # the target's normalised position and velocity
         contact = None
         if cfg.contact_key:
@@ -352,7 +352,7 @@ class TidalPolicy(PreTrainedPolicy):
         step = sched.counts.steps
         if (
             sched.intent is None
-            or cfg.inference_schedule is not InferenceSchedule.TIDAL
+            or cfg.inference_schedule != InferenceSchedule.TIDAL
             or step - sched.intent_step >= cfg.resolved_refresh_steps
         ):
             sched.intent, sched.intent_step = self.encode_intent(batch), step
@@ -370,7 +370,7 @@ class TidalPolicy(PreTrainedPolicy):
         """Actions a chunk request executes: the whole chunk for open_loop, N for tidal and replan."""
         return (
             self.config.chunk_size
-            if self.config.inference_schedule is InferenceSchedule.OPEN_LOOP
+            if self.config.inference_schedule == InferenceSchedule.OPEN_LOOP
             else self.config.n_action_steps
         )
 

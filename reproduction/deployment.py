@@ -280,7 +280,7 @@ def measure(run: Path, out: Path, seconds: float, env: dict) -> tuple[list[dict]
         image_size = config.input_features[CAMERA_KEY].shape[-1]
         executed = (
             config.chunk_size
-            if config.inference_schedule is InferenceSchedule.OPEN_LOOP
+            if config.inference_schedule == InferenceSchedule.OPEN_LOOP
             else config.n_action_steps
         )
         model = f"{method[1]}-{method[2]}"

@@ -118,7 +118,7 @@ def test_choice_fields_are_enums_that_write_their_values(tmp_path):
     cfg = TidalConfig(device="cpu", motion_source="privileged", inference_schedule="replan")
     for name, kind in CHOICE_FIELDS.items():
         assert type(getattr(cfg, name)) is kind, name
-    assert cfg.motion_source is MotionSource.PRIVILEGED and f"{cfg.inference_schedule}" == "replan"
+    assert cfg.motion_source == MotionSource.PRIVILEGED and f"{cfg.inference_schedule}" == "replan"
 
     with draccus.config_type("json"), (tmp_path / "config.json").open("w") as f:
         draccus.dump(cfg, f)

@@ -129,7 +129,7 @@ def check_n_action_steps(config, steps: int | None) -> None:
     again)."""
     if steps is None:
         return
-    if config.inference_schedule is InferenceSchedule.OPEN_LOOP and steps != config.chunk_size:
+    if config.inference_schedule == InferenceSchedule.OPEN_LOOP and steps != config.chunk_size:
         raise ServerConfigError(
             f"--n-action-steps {steps}: an open_loop checkpoint executes its whole chunk (chunk_size "
             f"{config.chunk_size}) per request; leave --n-action-steps out."
