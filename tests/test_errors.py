@@ -776,6 +776,8 @@ def test_ctrl_c_during_lerobot_eval_keeps_the_finished_episodes_and_ends_in_one_
 
     checkpoint = Path(__file__).parent / "fixtures" / "replay" / "checkpoint"
     out = tmp_path / "eval"
+    # Output to files, not pipes: a child that fills a pipe nobody reads while the test polls would block.
+    stdout_file, stderr_file = (tmp_path / "stdout.txt").open("w"), (tmp_path / "stderr.txt").open("w")
     proc = subprocess.Popen(
         [
             str(BIN / "lerobot-eval"),
@@ -789,16 +791,19 @@ def test_ctrl_c_during_lerobot_eval_keeps_the_finished_episodes_and_ends_in_one_
             "--eval.batch_size=1",
             f"--output_dir={out}",
         ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
+        stdout=stdout_file,
+        stderr=stderr_file,
         text=True,
     )
     log = out / "episodes.jsonl"
     deadline = time.monotonic() + 240
     while time.monotonic() < deadline and not (log.is_file() and len(log.read_text().splitlines()) >= 2):
-        time.sleep(0.5)
+        assert proc.poll() is None, "lerobot-eval ended before two episodes were logged"
+        time.sleep(0.1)
     proc.send_signal(signal.SIGINT)
-    stdout, stderr = proc.communicate(timeout=120)
+    proc.wait(timeout=120)
+    stdout_file.close(), stderr_file.close()
+    stderr = (tmp_path / "stderr.txt").read_text()
     assert proc.returncode == 130, stderr[-3000:]
     records = [r for r in map(json.loads, log.read_text().splitlines()) if r["end"] != "interrupted"]
     assert len(records) >= 2 and all(r["end"] in ("terminated", "truncated") for r in records)
