@@ -768,6 +768,13 @@ def test_a_saved_policy_records_its_tensors_checksums_and_a_file_without_them_is
     assert not [r for r in caplog.records if "checksum" in r.getMessage()]
 
 
+def _default_sigint() -> None:
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, [signal.SIGINT])
+
+
 def test_ctrl_c_during_lerobot_eval_keeps_the_finished_episodes_and_ends_in_one_line(tmp_path):
     import signal
     import time
@@ -794,6 +801,9 @@ def test_ctrl_c_during_lerobot_eval_keeps_the_finished_episodes_and_ends_in_one_
         stdout=stdout_file,
         stderr=stderr_file,
         text=True,
+        # A terminal's Ctrl-C reaches a process whose SIGINT is neither ignored nor blocked; a child inherits
+        # both from the test's process, where code run earlier in the same worker may have set them.
+        preexec_fn=_default_sigint,
     )
     log = out / "episodes.jsonl"
     deadline = time.monotonic() + 240
