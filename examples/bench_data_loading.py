@@ -58,9 +58,8 @@ def main() -> None:
         config.output_features = {"action": features["action"]}
         windows = resolve_delta_timestamps(config, meta)
         dataset = LeRobotDataset(args.repo_id, root=args.root, delta_timestamps=windows, video_backend="pyav")
-        rows_read = 1 + sum(
-            len(v) for v in (windows or {}).values()
-        )  # the sample's own row, then each window
+        # the sample's own row, then each window
+        rows_read = 1 + sum(len(v) for v in (windows or {}).values())
         rows.append((label, len(windows or {}), rows_read, per_sample_ms(dataset, indices, args.repeats)))
     print(
         f"{meta.total_frames} frames, {args.samples} random samples, median of {args.repeats} passes, "

@@ -102,9 +102,8 @@ class TidalConfig(PreTrainedConfig):
     chunk_size: int = 16  # H: actions predicted per chunk
     n_action_steps: int = 4  # N: actions executed before the next micro update
     latency_stages: int = 4  # K: micro updates under one cached intent (training stages k = 0..K-1)
-    inference_schedule: InferenceSchedule = (
-        InferenceSchedule.TIDAL
-    )  # tidal | open_loop | replan: when the backbone and the head run
+    # tidal | open_loop | replan: when the backbone and the head run
+    inference_schedule: InferenceSchedule = InferenceSchedule.TIDAL
     intent_refresh_steps: int | None = None  # control steps per macro cycle; None means chunk_size
     num_flow_steps: int | None = None  # Euler steps per chunk; None: 1 for tidal, 4 for the baselines
     # tidal only: the backbone runs in a background thread from each macro boundary while micro steps use the
@@ -139,24 +138,21 @@ class TidalConfig(PreTrainedConfig):
     backbone_compute_repeats: int = 1
 
     # Training (§III-B).
-    training_alignment: TrainingAlignment = (
-        TrainingAlignment.MISALIGNED
-    )  # misaligned (k ~ U{0..K-1}) | aligned (k = 0)
+    # misaligned (k ~ U{0..K-1}) | aligned (k = 0)
+    training_alignment: TrainingAlignment = TrainingAlignment.MISALIGNED
     # Stages drawn, without replacement, from each loaded window: the backbone encodes the window's image once
     # and the head trains on every drawn stage. 1 is the paper's one k per sample; up to latency_stages.
     stages_per_window: int = 1
-    flow_time_sampling: FlowTimeSampling = (
-        FlowTimeSampling.BETA
-    )  # beta: tau = 1 - u, u ~ Beta(alpha, beta) | uniform
+    # beta: tau = 1 - u, u ~ Beta(alpha, beta) | uniform
+    flow_time_sampling: FlowTimeSampling = FlowTimeSampling.BETA
     flow_beta_alpha: float = 5.0
     flow_beta_beta: float = 1.0
     horizon_prefix_weight: float = 2.0  # loss weight w_i for i < N
     horizon_tail_weight: float = 1.0  # loss weight w_i for i >= N
 
     # Intent backbone (images + task text -> intent tokens).
-    backbone: Backbone = (
-        Backbone.CONV_TRANSFORMER
-    )  # conv_transformer (trains from scratch) | transformers (docs/backbones.md)
+    # conv_transformer (trains from scratch) | transformers (docs/backbones.md)
+    backbone: Backbone = Backbone.CONV_TRANSFORMER
     backbone_dim: int = 128
     backbone_layers: int = 3
     backbone_heads: int = 4
@@ -180,9 +176,8 @@ class TidalConfig(PreTrainedConfig):
     dropout: float = 0.0
 
     # Motion cue fused into the state (§III-C, Eq. 5): s~ = concat(s_prop, (1 - c) m).
-    motion_source: MotionSource = (
-        MotionSource.NONE
-    )  # none | predicted (φ_motion on frame differences) | privileged (true target)
+    # none | predicted (φ_motion on frame differences) | privileged (true target)
+    motion_source: MotionSource = MotionSource.NONE
     motion_dim: int = 64  # size of m for `predicted`
     # `predicted` only: embedding feeds m (the paper); decoded feeds φ_motion's estimate of the target's
     # position and velocity (its pretraining head), in the privileged cue's units and normalisation.
@@ -202,9 +197,8 @@ class TidalConfig(PreTrainedConfig):
     motion_trainable: bool | None = (
         None  # train φ_motion through the flow loss; None: only without pretrained weights
     )
-    privileged_motion_indices: list[int] = field(
-        default_factory=lambda: [0, 1, 2, 3, 4, 5]
-    )  # env-state entries
+    # env-state entries
+    privileged_motion_indices: list[int] = field(default_factory=lambda: [0, 1, 2, 3, 4, 5])
     contact_key: str | None = "observation.contact"  # binary gripper contact c; None disables the gate
 
     # Real-time chunking (LeRobot's RTC guidance on the chunk's frozen prefix); set by

@@ -81,9 +81,8 @@ class TidalPolicy(PreTrainedPolicy):
             config.training_tasks = (
                 sorted(map(str, tasks.index)) if len(tasks) <= MAX_RECORDED_TASKS else None
             )
-            config.motion_frame_lag = (
-                config.n_action_steps
-            )  # the frame pairs of the training windows span N calls
+            # the frame pairs of the training windows span N calls
+            config.motion_frame_lag = config.n_action_steps
         self._unseen_prompts: set[str] = set()
         self.config = config
         self.image_keys = config.visual_keys
@@ -92,9 +91,8 @@ class TidalPolicy(PreTrainedPolicy):
         self.backbone = make_backbone(config, num_cameras=len(self.image_keys))
         self.intent_proj = nn.Linear(self.backbone.out_dim, config.dim_model)
         self.motion = self._make_motion_predictor(config)
-        self._micro_cam = MicroCamBuffer(
-            config.resolved_motion_frame_lag
-        )  # select_action: one call per control step
+        # select_action: one call per control step
+        self._micro_cam = MicroCamBuffer(config.resolved_motion_frame_lag)
         self._request_cam = MicroCamBuffer(1)  # predict_action_chunk: one chunk request per executed prefix
         self.register_buffer(
             "privileged_index",
@@ -178,9 +176,8 @@ class TidalPolicy(PreTrainedPolicy):
         tasks = _task_strings(obs.get("task"), images[0].shape[0])
         if not self.training:
             self._warn_on_unseen_prompts(tasks)
-            for _ in range(
-                self.config.backbone_compute_repeats - 1
-            ):  # a heavier backbone's cost, result unused
+            # a heavier backbone's cost, result unused
+            for _ in range(self.config.backbone_compute_repeats - 1):
                 self.backbone(images, tasks)
         return self.intent_proj(self.backbone(images, tasks))  # (B, S, D)
 

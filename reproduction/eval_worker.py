@@ -20,9 +20,8 @@ def main(spec: Path) -> None:
     from lerobot.scripts import lerobot_eval
 
     for argv in tqdm(json.loads(spec.read_text()), desc="eval"):
-        shutil.rmtree(
-            flag(argv, "output_dir"), ignore_errors=True
-        )  # a cell interrupted midway is redone whole
+        # a cell interrupted midway is redone whole
+        shutil.rmtree(flag(argv, "output_dir"), ignore_errors=True)
         held = flag(argv, "env.held_log_path")
         if held:
             Path(held).unlink(missing_ok=True)

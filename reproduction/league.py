@@ -466,9 +466,8 @@ def eval_argv(
         f"--policy.{field}={str(value).lower() if isinstance(value, bool) else value}"
         for field, value in cell.policy_settings().items()
     ]
-    if (
-        spec.rtc and spec.rtc_mode == "trained"
-    ):  # LeRobot's admission bound: max delay <= horizon <= H - max delay
+    # LeRobot's admission bound: max delay <= horizon <= H - max delay
+    if spec.rtc and spec.rtc_mode == "trained":
         argv += [
             "--policy.rtc_config.enabled=true",
             "--policy.rtc_config.mode=trained",

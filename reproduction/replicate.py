@@ -225,9 +225,8 @@ def render(results: dict, dest: Path) -> None:
         if not a["seeds"] or not b["seeds"]:
             lines.append(f"| {label} | – | – | – | not evaluated |")
             continue
-        if not _same_episodes(
-            a["seeds"], b["seeds"]
-        ):  # e.g. a --recipe the run evaluated on fewer seeds or episodes
+        # e.g. a --recipe the run evaluated on fewer seeds or episodes
+        if not _same_episodes(a["seeds"], b["seeds"]):
             lines.append(f"| {label} | {fmt(a)} | {fmt(b)} | – | not on the same episodes |")
             continue
         v = stats.verdict("within", a["seeds"], b["seeds"], claim["margin"], resamples=RESAMPLES)

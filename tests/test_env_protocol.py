@@ -194,9 +194,8 @@ def test_async_delay_hands_each_call_the_observation_its_delay_old_and_never_hol
     assert held == [3] + [0] * 23  # only the first call holds
     reference = InterceptEnv(task="hard", image_size=32)
     first, _ = reference.reset(seed=4)
-    home = np.array(
-        [*reference.layout.hand_home, -1.0]
-    )  # what the arm holds before an episode's first command
+    # what the arm holds before an episode's first command
+    home = np.array([*reference.layout.hand_home, -1.0])
     steps = [first] + [reference.step(a)[0] for a in [home] * 3 + actions]  # steps[k]: after k control steps
     for i in range(1, len(actions)):
         applied_at = delays[0] + i  # call i's action is applied in control step applied_at + 1
@@ -224,9 +223,8 @@ def test_async_delay_logs_each_calls_delay_and_refuses_measured_latency(tmp_path
     record = json.loads(log.read_text())
     expected = CONTROL.steps_during  # the orin profile's steps per call kind
     assert record["held"][:8] == [expected(63), 0, 0, 0, expected(19), 0, 0, 0]
-    assert (
-        sum(record["held"][:1]) + len(record["held"]) == 20
-    )  # one step per call, plus the first call's hold
+    # one step per call, plus the first call's hold
+    assert sum(record["held"][:1]) + len(record["held"]) == 20
     with pytest.raises(ValueError, match="async_delay.*latency_source='declared'"):
         InterceptEnv(task="easy", pixels=False, protocol="async_delay", latency_source="measured")
 

@@ -107,9 +107,8 @@ def run(
     env.reset(seed=0)
     timeline, observed_at, delay, steps = [], {}, None, 0  # steps: control steps done before this call
     for _ in range(calls):
-        c, j = policy.act(
-            steps if protocol == "non_paused" or delay is None else steps - delay
-        )  # obs: its step
+        # obs: its step
+        c, j = policy.act(steps if protocol == "non_paused" or delay is None else steps - delay)
         _, _, _, _, info = env.step(PARK)
         ran_in = info["sim_steps"]  # the call's own action is the last control step of its env.step
         chunk = math.ceil(c)
@@ -145,9 +144,8 @@ def test_under_async_delay_a_chunk_takes_over_d_steps_after_its_observation_and_
         j, ran_in, t = starts[c]
         d = 3 if c % 4 == 0 else 1  # a macro call every 4 chunks (H = 16, N = 4)
         assert (j, ran_in - 1 - t) == (d, d)
-    assert [ran for *_, ran, _ in timeline] == list(
-        range(4, 4 + 32)
-    )  # one control step per call after the first
+    # one control step per call after the first
+    assert [ran for *_, ran, _ in timeline] == list(range(4, 4 + 32))
 
 
 def test_async_chunking_with_an_execution_horizon_of_8_plays_each_chunk_from_d_for_8_steps():
@@ -261,6 +259,5 @@ def test_lerobot_eval_runs_a_tidal_checkpoint_under_async_delay_with_rtc(tmp_pat
     (episode,) = [json.loads(line) for line in held_log.read_text().splitlines()]
     delays = held_pattern(parse_call_pattern("tidal"), LATENCY_PROFILES["orin"])
     assert episode["held"] == [delays[i % len(delays)] for i in range(len(episode["held"]))]
-    assert (
-        episode["held"][0] + len(episode["held"]) == 40
-    )  # only the first call held; one step per call after it
+    # only the first call held; one step per call after it
+    assert episode["held"][0] + len(episode["held"]) == 40

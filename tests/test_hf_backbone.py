@@ -146,9 +146,8 @@ def test_checkpoint_is_self_contained_and_reloads_without_backbone_path(tiny, tm
     policy.save_pretrained(tmp_path / "ckpt")
     assets = {p.name for p in (tmp_path / "ckpt" / "backbone").iterdir()}
     assert {"config.json", "tokenizer.json", "tokenizer_config.json", "preprocessor_config.json"} <= assets
-    assert not any(
-        name.endswith((".safetensors", ".bin")) for name in assets
-    )  # weights: model.safetensors only
+    # weights: model.safetensors only
+    assert not any(name.endswith((".safetensors", ".bin")) for name in assets)
     shutil.rmtree(backbone_dir)  # the training machine's model dir is gone
     loaded = TidalPolicy.from_pretrained(tmp_path / "ckpt")
     assert loaded.backbone.source == str(tmp_path / "ckpt" / "backbone")

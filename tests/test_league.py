@@ -310,9 +310,8 @@ def test_the_plateau_check_sets_the_longer_budget_beside_the_league_and_reads_th
         out = []
         for s in league.seeds_of(preset, cell):
             base, n = league.league_seed_base(split, s, preset), league.episodes(preset, cell, split)
-            k = round(
-                (rate + 0.1 * (s % 3)) * 10
-            )  # seeds differ, the same way in both runs; every 10 episodes alike
+            # seeds differ, the same way in both runs; every 10 episodes alike
+            k = round((rate + 0.1 * (s % 3)) * 10)
             out.append(
                 {
                     "seed": s,
@@ -355,9 +354,8 @@ def test_the_plateau_check_sets_the_longer_budget_beside_the_league_and_reads_th
     assert rows["open_loop"]["verdict"] == "holds" and not rows["open_loop"]["excludes_zero"]
     assert rows["tidal"]["verdict"] == "fails" and rows["tidal"]["excludes_zero"]
     assert rows["tidal"]["difference"]["mean"] == pytest.approx(0.3)
-    assert (
-        rows["tidal"]["difference"]["seeds"] == 5 and len(rows["tidal"]["all"][0]["successes"]) == 10
-    )  # paired
+    # paired
+    assert rows["tidal"]["difference"]["seeds"] == 5 and len(rows["tidal"]["all"][0]["successes"]) == 10
     verdicts = {v["text"]: v["verdict"] for v in league.claim_verdicts(results, "validation")}
     paused = "paused, hard: TIDAL within 0.1 of replan"  # TIDAL's cells gain 0.3, TIDAL + skip's nothing
     assert verdicts[paused] == "fails" and verdicts["sync orin, hard: TIDAL beats replan"] == "holds"

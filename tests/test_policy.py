@@ -107,9 +107,8 @@ def test_one_euler_step_from_noise_lands_on_an_overfit_chunk():
     state = torch.randn(batch_size, 2, generator=g)
     t = torch.linspace(0, 1, horizon)
     shape = torch.stack([torch.sin(3 * t), torch.cos(2 * t)], -1)  # (H, 2), a curved chunk
-    chunks = (
-        state[:, None] + shape[None] * torch.tensor([1.0, -1.0, 0.5, -0.5])[:, None, None]
-    )  # one per state
+    # one per state
+    chunks = state[:, None] + shape[None] * torch.tensor([1.0, -1.0, 0.5, -0.5])[:, None, None]
     batch = {
         "observation.image": torch.rand(batch_size, 3, 32, 32, generator=g),
         "observation.state": state,

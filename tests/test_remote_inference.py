@@ -106,9 +106,8 @@ def test_intercept_sim_reports_the_chosen_floats_and_holds_its_command(tmp_path)
     finally:
         robot.disconnect()
     full = InterceptSim(InterceptSimConfig(calibration_dir=tmp_path / "calibration"))
-    assert {"contact", "cube_vx", "drawer_opening"} <= set(
-        full.observation_features
-    )  # the default: every float
+    # the default: every float
+    assert {"contact", "cube_vx", "drawer_opening"} <= set(full.observation_features)
 
 
 def test_the_generator_writes_the_server_config_and_refuses_what_cannot_be_served(
@@ -221,9 +220,8 @@ def test_a_remote_rollout_drives_the_robot_on_the_policy_schedule(checkpoint, tm
             timeout=180,
         )
         assert rollout.returncode == 0, rollout.stderr[-4000:]
-        deadline = (
-            time.monotonic() + 20
-        )  # the server releases the session once its close has reset the policy
+        # the server releases the session once its close has reset the policy
+        deadline = time.monotonic() + 20
         while "Session released" not in log.read_text() and time.monotonic() < deadline:
             time.sleep(0.2)
     finally:

@@ -125,9 +125,8 @@ def test_a_model_stopped_after_a_midway_checkpoint_is_trained_again(tiny_run, tm
     (recipe, seed), *others = jobs
     checkpoints = stages.checkpoint(run, recipe, seed).parents[1]
     final = (checkpoints / "last").resolve().name
-    (checkpoints / final).rename(
-        checkpoints / "000005"
-    )  # as lerobot leaves a run stopped after update 5 of 10
+    # as lerobot leaves a run stopped after update 5 of 10
+    (checkpoints / final).rename(checkpoints / "000005")
     (checkpoints / "last").unlink()
     (checkpoints / "last").symlink_to("000005")
     assert stages.checkpoint(run, recipe, seed).exists() and not stages.finished(preset, run, recipe, seed)

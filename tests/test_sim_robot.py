@@ -84,9 +84,8 @@ def test_holds_the_last_command_and_rejects_foreign_actions(tmp_path):
     try:
         before = robot.get_observation()
         time.sleep(0.2)
-        assert (
-            robot.get_observation()["workspace"] is before["workspace"]
-        )  # the world waits for a first command
+        # the world waits for a first command
+        assert robot.get_observation()["workspace"] is before["workspace"]
         home = np.array([before[k] for k in STATE_KEYS[:3]])
         target = home + np.array([0.10, -0.05, -0.08])
         sent = robot.send_action({**dict(zip(ACTION_KEYS[:3], target.tolist())), "gripper.pos": 5.0})

@@ -202,9 +202,8 @@ def test_the_chunk_contract_offers_trained_rtc_for_a_checkpoint_trained_with_pre
     spec = TidalPolicy(config).chunk_inference_spec()
     assert {m.value for m in spec.modes} == modes and spec.training_max_delay == max_delay
     if max_delay:
-        validate_trained_rtc_horizon(
-            8, spec.prediction_steps, spec.training_max_delay
-        )  # LeRobot's admission bound
+        # LeRobot's admission bound
+        validate_trained_rtc_horizon(8, spec.prediction_steps, spec.training_max_delay)
 
 
 def test_lerobot_eval_runs_trained_rtc_under_async_delay_with_the_prefix_each_call_declares(tmp_path):

@@ -233,9 +233,8 @@ def _end_an_interrupted_eval_in_one_line() -> None:
             from tqdm import tqdm
 
             bars = list(getattr(tqdm, "_instances", ()))
-            for bar in (
-                bars
-            ):  # the rollout's bars would print after the line; closed, they leave the cursor mid-line
+            # the rollout's bars would print after the line; closed, they leave the cursor mid-line
+            for bar in bars:
                 bar.close()
             print("\n" if bars else "", end="", file=sys.stderr)
             print(

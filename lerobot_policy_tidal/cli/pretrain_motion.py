@@ -209,9 +209,8 @@ def pretrain(args: argparse.Namespace) -> dict:
                 errors[name] += F.mse_loss(p, target, reduction="sum").item() / target.shape[1]
     report = {name: err / count for name, err in errors.items()}
     names = meta.features["observation.environment_state"].get("names") or []
-    names = (
-        next(iter(names.values())) if isinstance(names, dict) else names
-    )  # {"axes": [...]} in some datasets
+    # {"axes": [...]} in some datasets
+    names = next(iter(names.values())) if isinstance(names, dict) else names
     names = [names[i] if i < len(names) else f"entry {i}" for i in args.label_indices]
     # Root mean squared error of each entry in the dataset's units (m, m/s), the velocity's next to the speeds
     # the target moves at: what the normalised mean above averages away.

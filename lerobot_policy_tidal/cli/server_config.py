@@ -28,9 +28,8 @@ DEFAULT_PORT = 7447
 # executes the whole served slice, which is what TIDAL's schedule counts it as (LeRobot's aligned default
 # requests every tick).
 SCHEDULE_FLAGS = ("--inference.chunk_merge=append", f"--inference.refill_seconds={CONTROL.dt:g}")
-DEPLOYMENT_NAME = re.compile(
-    r"[A-Za-z0-9][A-Za-z0-9_.-]{0,127}"
-)  # one Zenoh key segment, as LeRobot checks it
+# one Zenoh key segment, as LeRobot checks it
+DEPLOYMENT_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,127}")
 
 
 class ServerConfigError(ValueError):
