@@ -224,17 +224,21 @@ def _check_the_server_action_shape() -> None:
 
         config_file = Path(str(cfg.model.repo_or_path)).expanduser() / "config.json"
         served = None if cfg.action_feature is None else list(cfg.action_feature.shape)
-        if served is not None and config_file.is_file():
-            outputs = json.loads(config_file.read_text()).get("output_features", {})
-            trained = outputs.get("action", {}).get("shape")
-            if trained is not None and list(trained) != served:
-                raise ValueError(
-                    f"The server config's action_feature has shape {served}, and the checkpoint "
-                    f"{config_file.parent} outputs actions of shape {list(trained)} (output_features.action "
-                    f"in its config.json): give action_feature the shape {list(trained)} with one name per "
-                    "component (python -m lerobot_policy_tidal.cli.server_config writes it for a TIDAL "
-                    "checkpoint), or serve a checkpoint trained on this robot's actions."
-                )
+        try:
+            saved = (
+                json.loads(config_file.read_text()) if served is not None and config_file.is_file() else {}
+            )
+        except (UnicodeDecodeError, json.JSONDecodeError):
+            saved = {}  # a corrupt config.json is named by the checkpoint hook, when LeRobot reads it
+        trained = saved.get("output_features", {}).get("action", {}).get("shape")
+        if trained is not None and list(trained) != served:
+            raise ValueError(
+                f"The server config's action_feature has shape {served}, and the checkpoint "
+                f"{config_file.parent} outputs actions of shape {list(trained)} (output_features.action "
+                f"in its config.json): give action_feature the shape {list(trained)} with one name per "
+                "component (python -m lerobot_policy_tidal.cli.server_config writes it for a TIDAL "
+                "checkpoint), or serve a checkpoint trained on this robot's actions."
+            )
         return original(cfg)
 
     for module in ("lerobot.remote_inference.deployment", "lerobot.remote_inference", SERVER_SCRIPT):

@@ -79,7 +79,7 @@ def _decode_choice(kind: type[StrEnum]):
     # draccus's own enum decoder raises a bare KeyError for an unknown value; this one hands it on unchanged
     # to TidalConfig.__post_init__, whose message names the field and the choices.
     def decode(raw, path):
-        return kind(raw) if raw in kind._value2member_map_ else raw
+        return kind(raw) if raw in kind else raw
 
     return decode
 
@@ -234,7 +234,7 @@ class TidalConfig(PreTrainedConfig):
         for name, kind in CHOICE_FIELDS.items():
             value = getattr(self, name)
             _require(
-                value in kind._value2member_map_,
+                value in kind,
                 name,
                 f"must be one of {[member.value for member in kind]}, got {value!r}",
             )
