@@ -134,14 +134,14 @@ def t_paired(a, b, *, scale_b: float = 1.0, level: float = 0.95) -> dict:
         raise ValueError(f"a t interval needs at least 2 training seeds, got {per_seed.size}")
     return {
         "mean": float(per_seed.mean()),
-        "ci95": _t_interval(per_seed, level),
+        "ci95": t_interval(per_seed, level),
         "per_seed": per_seed.tolist(),
         "seeds": int(per_seed.size),
         "interval": "t",
     }
 
 
-def _t_interval(values: np.ndarray, level: float) -> list[float]:
+def t_interval(values: np.ndarray, level: float) -> list[float]:
     """Student t interval of the mean of `values` (at least 2), n - 1 degrees of freedom."""
     mean, se = float(values.mean()), float(values.std(ddof=1) / np.sqrt(values.size))
     half = float(scipy_stats.t.ppf(0.5 + level / 2, values.size - 1)) * se
@@ -153,7 +153,7 @@ def t_rate(cell, *, level: float = 0.95) -> dict:
     rates = np.array(seed_rates(cell))
     return {
         "mean": float(rates.mean()),
-        "ci95": _t_interval(rates, level) if rates.size >= 2 else None,
+        "ci95": t_interval(rates, level) if rates.size >= 2 else None,
         "per_seed": rates.tolist(),
         "seeds": int(rates.size),
         "episodes": int(sum(len(r["successes"]) for r in cell)),
