@@ -236,3 +236,97 @@ def test_lerobot_eval_runs_trained_rtc_under_async_delay_with_the_prefix_each_ca
     (episode,) = [json.loads(line) for line in held_log.read_text().splitlines()]
     delays = held_pattern(parse_call_pattern("tidal"), LATENCY_PROFILES["orin"])
     assert episode["held"] == [delays[i % len(delays)] for i in range(len(episode["held"]))]
+
+
+def test_training_time_rtc_matches_lerobots_pi05_on_one_shared_case(synthetic_dataset):
+    """One shared small case through this policy's training-time RTC and LeRobot 0.7's pi0.5 implementation
+    (its private helpers, which follow the paper): the same prefix lengths from the same generator, the same
+    noised chunk and per-action flow time (pi0.5 runs noise at flow time 1, so its time is 1 - ours and its
+    velocity target the negative of ours), the same loss mask, and at inference the same clamped prefix and
+    chunk. The public reference code of the training-time RTC paper is not released; pi0.5's is LeRobot's
+    port of it."""
+    from lerobot.policies.common.flow_matching import FlowConvention, make_flow_matching_inputs
+    from lerobot.policies.pi05 import modeling_pi05 as pi05
+
+    from lerobot_policy_tidal.flow_matching import clean_prefix, euler_integrate
+
+    batch, chunk, dims, max_delay = 64, 16, 4, 8
+    # Prefix lengths: the same rule, draw for draw.
+    torch.manual_seed(3)
+    ours = sample_prefix_mask(batch, chunk, max_delay)
+    torch.manual_seed(3)
+    theirs = pi05._sample_training_rtc_prefix_mask(batch, chunk, max_delay, torch.device("cpu"))
+    assert torch.equal(ours, theirs) and set(ours.sum(1).tolist()) == set(range(max_delay + 1))
+
+    # Training inputs: noised chunk, per-action flow time and target in both conventions.
+    actions, noise, tau = torch.randn(batch, chunk, dims), torch.randn(batch, chunk, dims), torch.rand(batch)
+    x, target, time = make_flow_matching_inputs(
+        actions, noise, tau, convention=FlowConvention.NOISE_AT_ZERO, prefix_mask=ours
+    )
+    x_pi, target_pi, time_pi = make_flow_matching_inputs(
+        actions, noise, 1 - tau, convention=FlowConvention.NOISE_AT_ONE, prefix_mask=theirs
+    )
+    torch.testing.assert_close(x, x_pi)
+    torch.testing.assert_close(time, 1 - time_pi)
+    torch.testing.assert_close(target, -target_pi)
+    torch.testing.assert_close(x[ours], actions[ours])  # the prefix enters clean
+
+    # The loss mask, from this policy's forward on the baseline recipe (aligned chunks, flat weights) over an
+    # episode's last frames: its loss is pi0.5's masked mean of the same errors, prefix and padding left out.
+    from lerobot_policy_tidal import modeling_tidal
+
+    torch.manual_seed(0)
+    _, policy, dataset, pre, _ = make_policy_and_data(
+        synthetic_dataset,
+        rtc_training_max_delay=max_delay,
+        training_alignment="aligned",
+        horizon_prefix_weight=1.0,
+        flow_time_sampling="uniform",
+    )
+    last = torch.utils.data.Subset(dataset, range(len(dataset) - 16, len(dataset)))
+    data = pre(next(iter(torch.utils.data.DataLoader(last, batch_size=16))))
+    seen = {}
+    policy.head.register_forward_hook(lambda module, args, out: seen.update(tau=args[1]))
+    loss_function = modeling_tidal.flow_matching_loss
+
+    def spy(v, x0, x1, weights, **kwargs):
+        seen.update(v=v, x0=x0, x1=x1)
+        return loss_function(v, x0, x1, weights, **kwargs)
+
+    modeling_tidal.flow_matching_loss = spy
+    try:
+        loss, _ = policy.forward(data)
+    finally:
+        modeling_tidal.flow_matching_loss = loss_function
+    prefix_mask = seen["tau"] == 1.0
+    loss_mask = prefix_mask | data["action_is_pad"][:, :chunk]  # pi0.5: prefix or padded
+    assert prefix_mask.any() and data["action_is_pad"][:, :chunk].any()  # both kinds occur in this case
+    errors = (seen["v"] - (seen["x1"] - seen["x0"])).pow(2)
+    valid = (~loss_mask).unsqueeze(-1).expand_as(errors)
+    pi05_loss = ((errors * valid).sum(dim=(0, 1)) / valid.sum(dim=(0, 1)).clamp(min=1)).mean()
+    torch.testing.assert_close(loss, pi05_loss, rtol=1e-5, atol=1e-6)
+
+    # Inference: the clamped prefix and the integrated chunk.
+    previous, delay = torch.randn(1, 12, dims), 5
+    x0 = torch.randn(2, chunk, dims)
+    prefix = clean_prefix(previous, delay, max_delay, x0)
+    prefix_pi, mask_pi = pi05._prepare_trained_rtc_prefix(x0, previous, delay, max_delay)
+    torch.testing.assert_close(prefix["hard_prefix"], prefix_pi)
+    assert torch.equal(prefix["hard_prefix_mask"], mask_pi)
+    field = torch.nn.Linear(dims, dims)  # a velocity field that reads the flow time per action
+
+    def velocity(x, t):
+        return field(x) * (1 + (t if t.dim() == 2 else t[:, None]).unsqueeze(-1))
+
+    with torch.no_grad():
+        chunk_ours = euler_integrate(velocity, x0, 4, **prefix)
+        chunk_pi = pi05.euler_integrate(
+            lambda x, t: -velocity(x, 1 - t),
+            x0,
+            4,
+            convention=FlowConvention.NOISE_AT_ONE,
+            hard_prefix=prefix_pi,
+            hard_prefix_mask=mask_pi,
+        )
+    torch.testing.assert_close(chunk_ours, chunk_pi, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(chunk_ours[:, :delay], previous[:, :delay].expand(2, -1, -1))
