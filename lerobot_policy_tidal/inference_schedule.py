@@ -47,7 +47,9 @@ class StepPlan:
     def kind(self) -> CallKind:
         if not self.resample:
             return CallKind.QUEUED
-        if not self.refresh_intent or self.background:
+        if self.background:
+            return CallKind.REFRESH
+        if not self.refresh_intent:
             return CallKind.MICRO
         return CallKind.MACRO if self.flow_steps == 1 else CallKind.FULL
 
@@ -125,7 +127,7 @@ def first_plan(schedule: InferenceSchedule | str, **plan) -> StepPlan:
 
 def call_pattern(schedule: InferenceSchedule | str, **plan) -> str:
     """The env's `call_pattern` string: `call_kinds`, e.g. "macro,queued*3,micro,queued*3,...", after the
-    first call's kind where it differs ("macro|micro,queued*3" with `async_refresh`)."""
+    first call's kind where it differs ("macro|refresh,queued*3,..." with `async_refresh`)."""
     period = call_kinds(schedule, **plan)
     first = first_plan(schedule, **plan).kind.value
     return str(CallPattern((first,) if first != period[0] else (), period))

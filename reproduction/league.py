@@ -197,6 +197,8 @@ class LeagueCell:
     # the claims that pair it with a method new in that run: retraining is not bit for bit, so a claim reads
     # the episodes of one run's models on both sides.
     retrained: bool = False
+    # async: one accelerator that runs one computation at a time (`--env.serial_calls`), not one per call
+    serial: bool = False
 
     @property
     def name(self) -> str:
@@ -211,6 +213,8 @@ class LeagueCell:
             parts.append(f"w{self.rtc_weight:g}")
         if self.retrained:
             parts.append("retrained")
+        if self.serial:
+            parts.append("serial")
         return "-".join(parts)
 
     @property
@@ -263,8 +267,10 @@ class Claim:
     threshold: float = 0.0
 
 
-def _async(method: str, tier: str = "hard", delay: int = CLAIM_DELAY, retrained: bool = False) -> LeagueCell:
-    return LeagueCell(method, tier, "async", delay=delay, retrained=retrained)
+def _async(
+    method: str, tier: str = "hard", delay: int = CLAIM_DELAY, retrained: bool = False, serial: bool = False
+) -> LeagueCell:
+    return LeagueCell(method, tier, "async", delay=delay, retrained=retrained, serial=serial)
 
 
 # Written before the test episodes ran (the commit that adds them precedes the run's); verdicts are read off
@@ -345,7 +351,27 @@ CLAIMS = (
         _async("tidal_async_refresh", delay=8, retrained=True),
         _async("ttrtc", delay=8),
     ),
+    # The claims on TIDAL's overlap and asynchronous refresh on one accelerator (`serial`). The baseline's
+    # calls never overlap, so its cells are the same on one accelerator (tests/test_execution_timeline.py).
+    Claim(
+        "async d=8, hard, one accelerator: TIDAL + skip beats RTC",
+        _async("tidal_skip", delay=8, serial=True),
+        _async("rtc", delay=8),
+    ),
+    Claim(
+        "async d=8, hard, one accelerator: TIDAL + async intent refresh + skip beats TIDAL + skip",
+        _async("tidal_async_refresh", delay=8, serial=True),
+        _async("tidal_skip", delay=8, serial=True),
+    ),
+    Claim(
+        "async d=8, hard, one accelerator: TIDAL + async intent refresh + skip beats training-time RTC",
+        _async("tidal_async_refresh", delay=8, serial=True),
+        _async("ttrtc", delay=8),
+    ),
 )
+# Methods whose calls overlap on the async protocol (a head call during a backbone call, a background
+# refresh), run again on one accelerator at every delay.
+SERIAL_METHODS = ("tidal_skip", "tidal_async_refresh")
 
 
 def league_cells() -> list[LeagueCell]:
@@ -361,6 +387,8 @@ def league_cells() -> list[LeagueCell]:
             if "async" in method.protocols:
                 delays = DELAYS if tier == "hard" else (CLAIM_DELAY,)
                 cells += [LeagueCell(name, tier, "async", delay=d) for d in delays]
+                if name in SERIAL_METHODS and tier == "hard":
+                    cells += [LeagueCell(name, tier, "async", delay=d, serial=True) for d in DELAYS if d]
     claimed = [c for claim in CLAIMS for c in (claim.a, claim.b)]
     return list(dict.fromkeys(claimed + cells))
 
@@ -485,6 +513,7 @@ def eval_argv(
         f"--env.task={cell.tier}",
         f"--env.image_size={preset.image_size}",
         f"--env.protocol={ENV_PROTOCOL[cell.protocol]}",
+        *(["--env.serial_calls=true"] if cell.serial else []),
         "--env.latency_source=declared",
         f"--env.latency_profile={cell.latency}",
         f"--env.call_pattern={call_pattern(cell)}",
@@ -687,19 +716,27 @@ def seed_record(preset: Preset, out: Path, cell: LeagueCell, seed: int, split: s
 
 def held_summary(episodes: list[dict], argv: list[str]) -> dict:
     """The env's held-step log of one seed's episodes, checked against the latency the cell declared: per
-    episode its seed, end and calls, and whether every call held (sync) or was delayed (async) the steps its
-    kind declares (a sync episode's last call may hold less: the episode ended during it)."""
-    from chunk_timing import CallPattern, LatencyProfile
+    episode its seed, end and calls, and whether every call held (sync) or was delayed (async) the steps the
+    env's declared latency gives it (its kind's; on one accelerator, `--env.serial_calls`, with its wait),
+    a sync episode's last call allowed to hold less (the episode ended during it)."""
+    from gym_intercept.protocol import make_latency_model
 
     from reproduction.eval_worker import flag
 
-    declared = CallPattern.parse(flag(argv, "env.call_pattern")).held(
-        LatencyProfile.parse(flag(argv, "env.latency_profile"))
+    protocol = flag(argv, "env.protocol")
+    declared = make_latency_model(
+        protocol,
+        "declared",
+        latency_profile=flag(argv, "env.latency_profile"),
+        call_pattern=flag(argv, "env.call_pattern"),
+        latency_scale=1.0,
+        replay_log_path=None,
+        serial_calls=flag(argv, "env.serial_calls") == "true",
     )
-    exact = flag(argv, "env.protocol") == "async_delay"
+    exact = protocol == "async_delay"
 
     def matches(held: list[int]) -> bool:
-        expected = [declared.kind(i) for i in range(len(held))]
+        expected = [declared.held_steps(i) for i in range(len(held))]
         return held == expected if exact else held[:-1] == expected[:-1] and held[-1] <= expected[-1]
 
     return {
@@ -987,6 +1024,19 @@ def render_league(results: dict, dest: Path) -> None:
                     )
                     + " |"
                 )
+                serial = [
+                    cells.get(LeagueCell(name, tier, "async", delay=d, serial=True).name) for d in delays
+                ]
+                if any(serial):  # at d = 0 no call computes: one accelerator is the same cell
+                    row = [
+                        c or (cells.get(LeagueCell(name, tier, "async", delay=0).name) if d == 0 else None)
+                        for d, c in zip(delays, serial)
+                    ]
+                    lines.append(
+                        f"| {method.row}, one accelerator | "
+                        + " | ".join(_fmt_rate((c or {}).get("seeds")) for c in row)
+                        + " |"
+                    )
         lines.append("")
     if results.get("stage_times"):
         lines += [*_stage_time_lines(results["stage_times"]), ""]
@@ -1085,13 +1135,16 @@ PLATEAU_MIN_SEEDS = 3  # a t interval's coverage holds at any seed count; with 3
 def budget_claims(preset: Preset) -> list[Claim]:
     """A plateau check's claims: the league's claims whose two sides are models of two recipes `preset` trains
     (none for a preset that repeats no budget check), on its own models (no cell `retrained`: every model of
-    the check is trained in it)."""
+    the check is trained in it). The claims on one accelerator are not among them: the check repeats the
+    budget of the league's run made before they were written."""
     if preset.budget_of is None:
         return []
     return [
         replace(c, a=replace(c.a, retrained=False), b=replace(c.b, retrained=False))
         for c in CLAIMS
-        if c.a.spec.recipe != c.b.spec.recipe and {c.a.spec.recipe, c.b.spec.recipe} <= set(preset.recipes)
+        if c.a.spec.recipe != c.b.spec.recipe
+        and {c.a.spec.recipe, c.b.spec.recipe} <= set(preset.recipes)
+        and not (c.a.serial or c.b.serial)
     ]
 
 

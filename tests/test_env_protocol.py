@@ -230,9 +230,9 @@ def test_async_delay_logs_each_calls_delay_and_refuses_measured_latency(tmp_path
 
 
 def test_a_pattern_with_first_calls_charges_them_once_then_the_period_from_where_it_stands():
-    """ "macro|micro,queued*3" (TIDAL with asynchronous intent refresh): call 0 holds a macro call's 3 steps,
-    every later call by the period at its own index (a micro call's 1 every fourth), in this episode and the
-    next."""
+    """ "macro|micro,queued*3" (a macro first call, then head calls only): call 0 holds a macro call's 3
+    steps, every later call by the period at its own index (a micro call's 1 every fourth), in this episode
+    and the next."""
     env = InterceptEnv(
         task="easy",
         pixels=False,

@@ -37,11 +37,12 @@ class ScriptedPolicy:
         blend_steps: int = 0,
         blend_weight: float = 0.5,
         async_swap: int | None = None,
+        profile: str = PROFILE,
     ):
         config = TidalConfig(
             device="cpu",
             inference_schedule=schedule,
-            deployment_latency=PROFILE,
+            deployment_latency=profile,
             skip_elapsed_actions=True,
             n_action_steps=n_action_steps,
             chunk_blend_steps=blend_steps,
@@ -91,17 +92,20 @@ def run(
     blend_steps: int = 0,
     blend_weight: float = 0.5,
     async_swap: int | None = None,
+    profile: str = PROFILE,
+    serial_calls: bool = False,
 ):
     """Per call: (chunk, action index, control step its action ran in, observation step of that chunk). A
     blended action carries the blend of both chunks' (chunk, index): its chunk is the newer one, its
     ceiling."""
-    policy = ScriptedPolicy(schedule, guided, n_action_steps, blend_steps, blend_weight, async_swap)
+    policy = ScriptedPolicy(schedule, guided, n_action_steps, blend_steps, blend_weight, async_swap, profile)
     env = InterceptEnv(
         task="easy",
         pixels=False,
         protocol=protocol,
-        latency_profile=PROFILE,
+        latency_profile=profile,
         call_pattern=policy.config.call_pattern,
+        serial_calls=serial_calls,
         episode_steps=400,
     )
     env.reset(seed=0)
@@ -187,11 +191,11 @@ def test_async_chunking_with_blending_merges_the_overlap_with_the_previous_chunk
 def test_async_intent_refresh_is_a_micro_call_and_its_intent_is_used_once_the_backbone_time_has_passed():
     """TIDAL with asynchronous intent refresh under `async_delay` (macro 3 / micro 1 steps, swap 4 calls after
     the launch): the first call computes the first intent itself and holds 3 steps; every later refresh call
-    is a micro call (its chunk takes over 1 step after its observation) that starts the backbone on its own
-    observation, and each intent is used from the first chunk observed at least the backbone's 3 steps after
-    that observation."""
+    (kind `refresh`) is charged as a micro call (its chunk takes over 1 step after its observation) and starts
+    the backbone on its own observation, and each intent is used from the first chunk observed at least the
+    backbone's 3 steps after that observation."""
     policy, timeline = run("tidal", "async_delay", calls=56, async_swap=4)
-    assert policy.config.call_pattern.startswith("macro|micro,queued*3")
+    assert policy.config.call_pattern.startswith("macro|refresh,queued*3,micro,queued*3")
     starts = {c: (j, ran_in, t) for c, j, ran_in, t in reversed(timeline)}
     assert starts[0] == (3, 4, 0)  # held 3 steps, then action 3 in control step 4
     for c in range(1, 13):
@@ -208,6 +212,83 @@ def test_async_intent_refresh_is_a_micro_call_and_its_intent_is_used_once_the_ba
     for c, k in enumerate(policy.intents[:13]):
         if k:
             assert observed[c] >= policy.encoded[k] + 3, (c, k)  # not before the backbone could have finished
+
+
+SLOW_BACKBONE = (
+    "full=160,macro=120,micro=20,queued=0"  # 8, 6 and 1 control steps: a backbone call spans a head call
+)
+
+
+def chunk_starts(timeline) -> dict[int, tuple[int, int]]:
+    """Per chunk: how many control steps old its observation was when the call that computed it was made
+    (the env's delay for that call), and the action index it was played from (the policy's skip)."""
+    starts = {}
+    for c, j, ran_in, t in timeline:
+        starts.setdefault(c, (ran_in - 1 - t, j))  # the computing call's action ran in the step after it
+    return starts
+
+
+def test_on_one_accelerator_the_head_call_during_a_backbone_call_waits_for_it():
+    """TIDAL under `async_delay` with a 6-step backbone call and 1-step head calls: with an accelerator a call
+    (today's protocol) every head call's chunk is observed 1 step before it takes over. With `serial_calls`
+    the backbone call that takes over at call 16 starts at step 10, so the head call due at call 12 (wanting
+    the accelerator from step 11) runs after it, at step 16: its observation is 6 steps old. The head calls
+    after the backbone call do not wait."""
+    for serial, waited in ((False, 1), (True, 6)):
+        _, timeline = run("tidal", "async_delay", calls=40, profile=SLOW_BACKBONE, serial_calls=serial)
+        starts = chunk_starts(timeline)
+        assert [starts[c][0] for c in range(1, 9)] == [1, 1, waited, 6, 1, 1, waited, 6], (serial, starts)
+        # The policy plans its skip from each call's kind: a chunk that waited is played from action 1, as
+        # though its observation were 1 step old (TIDAL's schedule does not plan for one accelerator).
+        assert [starts[c][1] for c in range(1, 9)] == [1, 1, 1, 6, 1, 1, 1, 6]
+
+
+def test_on_one_accelerator_a_background_refresh_delays_the_head_calls_it_overlaps():
+    """Asynchronous intent refresh with the 6-step backbone, adopted 8 calls after the launch: with an
+    accelerator a call every head call is 1 step old. On one accelerator the refresh at call 16 starts the
+    backbone after its own head call, at step 16, for 6 steps: the head call due at call 20, which wanted the
+    accelerator from step 19, runs at step 22 (4 steps old); the one at call 24 that adopts the new intent is
+    on time again."""
+    for serial, waited in ((False, 1), (True, 4)):
+        policy, timeline = run(
+            "tidal", "async_delay", calls=48, profile=SLOW_BACKBONE, serial_calls=serial, async_swap=8
+        )
+        ages = [age for c, (age, _) in sorted(chunk_starts(timeline).items()) if 1 <= c < 12]
+        assert ages == [1, 1, 1, 1, waited, 1, 1, 1, waited, 1, 1], (serial, ages)
+        assert policy.intents[4:11] == [0] * 2 + [1] * 4 + [2], (
+            policy.intents
+        )  # refreshes at chunks 4 and 8, adopted 2 chunks later either way
+
+
+def test_one_accelerator_leaves_a_schedule_whose_calls_never_overlap_as_it_is():
+    """Asynchronous chunking (replan, 8 actions a chunk, 8-step calls): each call computes while the previous
+    chunk plays, one at a time already, so one accelerator changes no delay."""
+    for serial in (False, True):
+        policy, timeline = run(
+            "replan", "async_delay", calls=40, n_action_steps=8, profile=SLOW_BACKBONE, serial_calls=serial
+        )
+        starts = chunk_starts(timeline)
+        assert [starts[c] for c in range(1, 5)] == [(8, 8)] * 4, serial  # 8 steps old, played from action 8
+
+
+def test_one_accelerator_refuses_calls_it_cannot_keep_up_with_and_protocols_it_does_not_model():
+    with pytest.raises(
+        ValueError, match=r"computes for 8 control steps a period .* longer than the period's 4"
+    ):
+        InterceptEnv(
+            task="easy",
+            pixels=False,
+            protocol="async_delay",
+            latency_profile=SLOW_BACKBONE,
+            call_pattern="full,queued*3",
+            serial_calls=True,
+        )
+    with pytest.raises(
+        ValueError, match=r"serial_calls=true models one accelerator under protocol='async_delay'"
+    ):
+        InterceptEnv(
+            task="easy", pixels=False, protocol="non_paused", call_pattern="tidal", serial_calls=True
+        )
 
 
 @pytest.mark.parametrize("schedule,n_action_steps", [("tidal", 4), ("replan", 8)])

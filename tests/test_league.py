@@ -87,12 +87,12 @@ def test_each_recipe_reads_32_samples_per_update():
                 "--policy.skip_elapsed_actions=true",
             ],
         ),
-        # The intent swaps at the first micro call the backbone's d steps have reached: 8 calls at d = 8, 4 at
+        # The intent swaps at the first head call the backbone's d steps have reached: 8 calls at d = 8, 4 at
         # d = 2.
         (
             "tidal_async_refresh",
             8,
-            "macro|micro,queued*3,micro,queued*3,micro,queued*3,micro,queued*3",
+            "macro|refresh,queued*3,micro,queued*3,micro,queued*3,micro,queued*3",
             [
                 "--policy.async_intent_refresh=true",
                 "--policy.async_intent_swap_calls=8",
@@ -102,7 +102,7 @@ def test_each_recipe_reads_32_samples_per_update():
         (
             "tidal_async_refresh",
             2,
-            "macro|micro,queued*3,micro,queued*3,micro,queued*3,micro,queued*3",
+            "macro|refresh,queued*3,micro,queued*3,micro,queued*3,micro,queued*3",
             ["--policy.async_intent_swap_calls=4"],
         ),
     ],
@@ -228,23 +228,29 @@ def test_verdicts_follow_the_t_interval_and_the_report_renders(tmp_path):
 
 
 def test_a_run_carried_from_a_published_one_evaluates_only_what_it_lacks(tmp_path):
-    """The published run lacks training-time RTC and the last three claims: a run carried from it has those
-    methods' cells and the retrained cells those claims read left to evaluate, reports every published cell as
-    published, and sets each retrained cell beside its published original."""
+    """The published run lacks training-time RTC, its three claims and the cells on one accelerator: a run
+    carried from it has those methods' cells, the retrained cells those claims read and the one-accelerator
+    cells left to evaluate, reports every published cell as published, and sets each retrained cell beside its
+    published original."""
     new = ("ttrtc", "ttrtc_no_prefix")
+    ttrtc_claims = [c for c in league.CLAIMS if "ttrtc" in (c.a.method, c.b.method) and not c.a.serial]
+    assert len(ttrtc_claims) == 3
     published = _synthetic_results(lambda cell, seed: 0.3)
-    published["claims"] = published["claims"][:-3]
+    published["claims"] = [c for c in published["claims"] if c["text"] not in {t.text for t in ttrtc_claims}]
     for key in ("cells", "validation_cells"):
         published[key] = [
-            c for c in published[key] if not c["name"].startswith(new) and "retrained" not in c["name"]
+            c
+            for c in published[key]
+            if not c["name"].startswith(new) and "retrained" not in c["name"] and "serial" not in c["name"]
         ]
     (tmp_path / "published.json").write_text(json.dumps(published))
     out = tmp_path / "run"
     league.carry(out, tmp_path / "published.json")
 
-    retrained = {c for claim in league.CLAIMS[-3:] for c in (claim.a, claim.b) if c.retrained}
+    retrained = {c for claim in ttrtc_claims for c in (claim.a, claim.b) if c.retrained}
     assert {c.method for c in retrained} == {"rtc", "tidal_skip", "tidal_async_refresh"}
-    lacking = {c for c in league.league_cells() if c.method in new} | retrained
+    serial = {c for c in league.league_cells() if c.serial}  # one accelerator: new since too
+    lacking = {c for c in league.league_cells() if c.method in new} | retrained | serial
     assert {c for c, _ in league.pending(PRESET, out, "test")} == lacking
     assert {c for c, _ in league.pending(PRESET, out, "validation")} == {
         c for c in league.tuning_cells() if c.method in new
@@ -413,6 +419,13 @@ def test_the_committed_run_rebuilds_byte_for_byte_through_report_only(tmp_path, 
         assert (tmp_path / name).read_bytes() == (committed / name).read_bytes(), name
 
 
+def as_recorded(argv: list[str]) -> list[str]:
+    """The argv as the committed runs recorded it: they ran before the `refresh` call kind, naming an
+    asynchronous intent refresh call `micro`, which an accelerator a call charges alike."""
+    pattern = "--env.call_pattern="
+    return [a.replace("refresh", "micro") if a.startswith(pattern) else a for a in argv]
+
+
 def test_the_committed_plateau_check_ran_its_cells_on_the_league_s_validation_and_its_own_test_episodes():
     """The plateau check's validation and test cells with every seed and episode, run with the argv the league
     builds for them (the test cells on the check's own episode range), and the
@@ -435,7 +448,7 @@ def test_the_committed_plateau_check_ran_its_cells_on_the_league_s_validation_an
                         plateau, Path("<out>"), cell, r["seed"], "cpu", split, results["rtc_weights"]
                     ),
                 ]
-                assert r["argv"] == argv, cell.name
+                assert r["argv"] == as_recorded(argv), cell.name
                 assert len(r["successes"]) == league.episodes(plateau, cell, split), cell.name
                 assert r["episode_seeds"][0] == league.league_seed_base(split, r["seed"], plateau)
     published = {
@@ -452,8 +465,9 @@ def test_the_committed_run_ran_each_cell_as_the_league_defines_it():
     results = json.loads((COMMITTED / "results.json").read_text())
     cells = {c["name"]: c for c in results["cells"]}
     weights = results["tuning"]["rtc_weights"]
-    assert set(cells) == {c.name for c in league.league_cells()}
-    for cell in league.league_cells():
+    # the cells on one accelerator were written after this run
+    assert set(cells) == {c.name for c in league.league_cells() if not c.serial}
+    for cell in (c for c in league.league_cells() if not c.serial):
         records = cells[cell.name]["seeds"]
         assert [r["seed"] for r in records] == list(league.seeds_of(PRESET, cell))
         for r in records:
@@ -461,7 +475,7 @@ def test_the_committed_run_ran_each_cell_as_the_league_defines_it():
                 "lerobot-eval",
                 *league.eval_argv(PRESET, Path("<out>"), cell, r["seed"], "cpu", "test", weights),
             ]
-            assert r["argv"] == argv, cell.name
+            assert r["argv"] == as_recorded(argv), cell.name
             assert len(r["successes"]) == league.episodes(PRESET, cell, "test")
             assert cell.protocol == "paused" or r["held"]["as_declared"]
 

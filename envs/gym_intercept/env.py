@@ -93,6 +93,7 @@ class InterceptEnv(gym.Env):
     | `latency_profile` | `orin` | `orin`, `heavy`, `zero` or "full=..,macro=..,micro=..,queued=.." |
     | `call_pattern` | None | the policy's pattern: a name (`tidal`) or "full,queued*15"; for `declared` |
     | `latency_scale` | 1.0 | multiplies measured latency |
+    | `serial_calls` | False | `async_delay` on one accelerator: computations one at a time (protocol.py) |
     | `held_log_path` | None | append each episode's held steps (JSONL) |
     | `replay_log_path` | None | the log `replay` reads |
 
@@ -120,6 +121,7 @@ class InterceptEnv(gym.Env):
         latency_profile="orin",
         call_pattern: str | None = None,
         latency_scale: float = 1.0,
+        serial_calls: bool = False,
         held_log_path: str | None = None,
         replay_log_path: str | None = None,
     ):
@@ -138,6 +140,7 @@ class InterceptEnv(gym.Env):
             call_pattern=call_pattern,
             latency_scale=latency_scale,
             replay_log_path=replay_log_path,
+            serial_calls=serial_calls,
         )
         self.protocol = protocol
         self.image_size = image_size

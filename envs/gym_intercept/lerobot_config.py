@@ -50,9 +50,11 @@ class InterceptEnvConfig(EnvConfig):
     latency_profile: str = "orin"  # orin | heavy | zero | "full=93,macro=63,micro=19,queued=0"
     # What the evaluated policy computes in each call, which `declared` latency charges: a registered name
     # (lerobot_policy_tidal registers tidal | open_loop | replan) or one period "full,queued*15", after an
-    # episode's first calls and "|" where they differ ("macro|micro,queued*3").
+    # episode's first calls and "|" where they differ ("macro|refresh,queued*3,micro,queued*3").
     call_pattern: str | None = None
     latency_scale: float = 1.0  # multiplies measured latency
+    # async_delay on one accelerator: the calls' computations run one at a time (gym_intercept/protocol.py)
+    serial_calls: bool = False
     held_log_path: str | None = None  # append each episode's held steps here (JSONL)
     replay_log_path: str | None = None  # the log `latency_source=replay` replays
     features: dict[str, PolicyFeature] = field(
@@ -104,6 +106,7 @@ class InterceptEnvConfig(EnvConfig):
             call_pattern=self.call_pattern,
             latency_scale=self.latency_scale,
             replay_log_path=self.replay_log_path,
+            serial_calls=self.serial_calls,
         )
 
     def sim_settings(self) -> dict[str, Any]:

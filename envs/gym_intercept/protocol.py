@@ -25,6 +25,13 @@ comes from (`latency_source`):
   also pays one-off warm-up. Use `declared` for reported numbers.
 - `replay`: the held steps of a log written by an earlier run (`held_log_path`), replayed exactly.
 
+Under `async_delay` every call computes on an accelerator of its own (a call's delay is its kind's, whatever
+else computes meanwhile: TIDAL's head calls go on while its backbone call computes). With `serial_calls`
+(one accelerator, declared latency) computations run one at a time, in the order the calls start them: call
+i starts computing at step i - c_i (c_i its kind's steps), waits while an earlier computation still runs,
+and its chunk arrives that much later; the env hands it an observation as old as its chunk is when it
+arrives, c_i plus the wait (`chunk_timing.CallPattern.serial_held`).
+
 The env checks success and the time budget after every held step (it stops holding when the
 episode ends), renders only the final state of a call, counts the budget in simulated control
 steps (so `_max_episode_steps` policy calls is an upper bound), reports `info["held_steps"]` per
@@ -73,11 +80,12 @@ class Paused(LatencyModel):
 
 
 class DeclaredLatency(LatencyModel):
-    """Held steps from the policy's declared call pattern and a latency profile."""
+    """Held steps from the policy's declared call pattern and a latency profile; `serial` (one accelerator):
+    the delays of its calls' computations run one at a time (`CallPattern.serial_held`)."""
 
-    def __init__(self, profile: LatencyProfile, call_pattern: CallPattern):
+    def __init__(self, profile: LatencyProfile, call_pattern: CallPattern, serial: bool = False):
         self.profile, self.pattern = profile, call_pattern
-        self._held = call_pattern.held(profile)
+        self._held = call_pattern.serial_held(profile) if serial else call_pattern.held(profile)
 
     def kind(self, call: int) -> str:
         return self.pattern.kind(call)
@@ -177,6 +185,7 @@ def make_latency_model(
     call_pattern: str | None,
     latency_scale: float,
     replay_log_path: str | None,
+    serial_calls: bool = False,
     require_call_pattern: bool = True,
 ) -> LatencyModel | None:
     """The protocol's latency model; with `require_call_pattern=False` only the settings are checked where the
@@ -194,6 +203,13 @@ def make_latency_model(
         raise ValueError(
             "latency_source='replay' needs replay_log_path= (a log written with held_log_path=)."
         )
+    if serial_calls and (protocol != "async_delay" or latency_source != "declared"):
+        raise ValueError(
+            f"serial_calls=true models one accelerator under protocol='async_delay' with latency_source="
+            f"'declared'; this env has protocol={protocol!r}, latency_source={latency_source!r}. Under "
+            "non_paused every call already holds the arm alone, and a replayed or measured latency has its "
+            "delays already: leave serial_calls out."
+        )
     if protocol == "paused":
         return Paused()
     if latency_source == "declared":
@@ -210,7 +226,7 @@ def make_latency_model(
                 "lerobot-eval "
                 "fills in a TIDAL policy's own pattern (import lerobot_policy_tidal)."
             )
-        return DeclaredLatency(latency_profile, call_pattern)
+        return DeclaredLatency(latency_profile, call_pattern, serial=serial_calls)
     if latency_source == "measured":
         if protocol == "async_delay":
             raise ValueError(

@@ -53,9 +53,14 @@ class CallKind(str, Enum):
     MACRO = "macro"  # backbone + one flow step (the start of a TIDAL macro cycle)
     MICRO = "micro"  # action head only, on a cached intent
     QUEUED = "queued"  # pop an action computed earlier, no network
+    # A micro call that also starts the backbone in the background on its observation (asynchronous intent
+    # refresh): charged as a micro call, its backbone as a macro call's that runs beside the later calls on
+    # an accelerator of its own, or after its own call on one accelerator (`CallPattern.serial_held`).
+    REFRESH = "refresh"
 
 
 CALL_KINDS = tuple(kind.value for kind in CallKind)
+PROFILE_KINDS = tuple(k for k in CALL_KINDS if k != CallKind.REFRESH)  # what a latency profile prices
 
 
 class LatencyProfile(Mapping):
@@ -63,7 +68,7 @@ class LatencyProfile(Mapping):
     the command-line form "full=93,macro=63,micro=19,queued=0"."""
 
     def __init__(self, ms: Mapping[str, float]):
-        self._ms = {kind: float(ms[kind]) for kind in CALL_KINDS}
+        self._ms = {kind: float(ms[kind]) for kind in PROFILE_KINDS}
 
     @classmethod
     def parse(cls, profile: str | Mapping[str, float], field: str = "latency_profile") -> LatencyProfile:
@@ -79,7 +84,8 @@ class LatencyProfile(Mapping):
                 profile = dict(item.split("=", 1) for item in profile.replace(" ", "").split(","))
             except ValueError:
                 raise ValueError(_profile_help(field, typed, "each item must be kind=ms")) from None
-        missing, unknown = [k for k in CALL_KINDS if k not in profile], sorted(set(profile) - set(CALL_KINDS))
+        missing = [k for k in PROFILE_KINDS if k not in profile]
+        unknown = sorted(set(profile) - set(PROFILE_KINDS))
         if missing or unknown:
             problem = "; ".join(
                 part
@@ -101,7 +107,8 @@ class LatencyProfile(Mapping):
         return cls(parsed)
 
     def __getitem__(self, kind: str) -> float:
-        return self._ms[CallKind(kind).value]
+        kind = CallKind(kind)
+        return self._ms[(CallKind.MICRO if kind == CallKind.REFRESH else kind).value]
 
     def __iter__(self) -> Iterator[str]:
         return iter(self._ms)
@@ -128,7 +135,7 @@ def _profile_help(field: str, typed: str, problem: str) -> str:
     return (
         f"Bad {field}={typed!r} ({problem}): give a preset ({', '.join(LATENCY_PROFILES)}) or ms for every "
         "call "
-        f"kind ({', '.join(CALL_KINDS)}), e.g. 'full=93,macro=63,micro=19,queued=0'."
+        f"kind ({', '.join(PROFILE_KINDS)}), e.g. 'full=93,macro=63,micro=19,queued=0'."
     )
 
 
@@ -138,10 +145,11 @@ LATENCY_PROFILES: dict[str, LatencyProfile] = {
     "orin": LatencyProfile({"full": 93.0, "macro": 63.0, "micro": 19.0, "queued": 0.0}),
     # A 200 ms backbone.
     "heavy": LatencyProfile({"full": 200.0, "macro": 170.0, "micro": 19.0, "queued": 0.0}),
-    "zero": LatencyProfile({kind: 0.0 for kind in CALL_KINDS}),
+    "zero": LatencyProfile({kind: 0.0 for kind in PROFILE_KINDS}),
 }
 
 
+SERIAL_PERIODS = 64  # periods `CallPattern.serial_held` simulates to find the settled delays
 FIRST_CALLS = "|"  # "first|period": the calls an episode opens with, in place of the period's first ones
 # Named call patterns; policy packages register theirs (lerobot_policy_tidal: tidal, open_loop, replan), as
 # text or as a function that gives it, called when the name is first read.
@@ -184,6 +192,47 @@ class CallPattern(NamedTuple):
             tuple(profile.held(k, clock) for k in self.first),
             tuple(profile.held(k, clock) for k in self.period),
         )
+
+    def serial_held(self, profile: LatencyProfile, clock: ControlClock = CONTROL) -> CallPattern:
+        """`held` on one accelerator, as delays: the calls' computations run one at a time.
+
+        Call i computes for c_i = `held` control steps and, with an accelerator to itself, would start at step
+        i - c_i, on that step's observation, with its chunk due at step i. Here it starts once the accelerator
+        is free (a computation runs to its end; computations wanting the same step run in call order), and
+        its delay is c_i plus its wait: the age its chunk has on arrival. A `refresh` call's background
+        backbone (a macro call's steps) wants the accelerator from the refresh call's step on, so it delays
+        the calls that come while it runs, the one that adopts its intent included. The delays repeat once
+        the first calls have passed; they are read off the middle of `SERIAL_PERIODS` simulated periods. A
+        period whose computations take more steps than it has falls further behind every period and is
+        refused.
+        """
+        held = self.held(profile, clock)
+        background = profile.held(CallKind.MACRO, clock)
+        period = len(held.period)
+        busy = sum(held.period) + background * self.period.count(CallKind.REFRESH.value)
+        if busy > period:
+            raise ValueError(
+                f"On one accelerator the call pattern {self} computes for {busy} control steps a period "
+                f"under latency profile {profile}, longer than the period's {period} steps: it would fall "
+                "further behind every period. Declare shorter calls or give each call an accelerator of its "
+                "own."
+            )
+        calls = len(held.first) + SERIAL_PERIODS * period
+        steps = [held.kind(i) for i in range(calls)]
+        jobs = [(i - c, i, c) for i, c in enumerate(steps) if c > 0]  # (step it wants, call, steps)
+        # the background backbone: a job of no call's own (its delay is the refresh call's, recorded above)
+        jobs += [(i, None, background) for i in range(calls) if self.kind(i) == CallKind.REFRESH.value]
+        delays, free = [0] * calls, -math.inf
+        for start, call, length in sorted(jobs, key=lambda job: (job[0], job[1] is None, job[1] or 0)):
+            free = max(start, free) + length
+            if call is not None:
+                delays[call] = int(free - start)
+        settled = len(held.first) + (SERIAL_PERIODS // 2) * period
+        repeated = tuple(delays[settled + (r - settled) % period] for r in range(period))  # by call % period
+        first = settled
+        while first > len(held.first) and delays[first - 1] == repeated[(first - 1) % period]:
+            first -= 1
+        return CallPattern(tuple(delays[:first]), repeated)
 
     def __str__(self) -> str:
         return (format_call_pattern(self.first) + FIRST_CALLS if self.first else "") + format_call_pattern(
