@@ -39,7 +39,8 @@ class InterceptEnvConfig(EnvConfig):
     fps: int = int(CONTROL.fps)  # the env's control rate, chunk_timing.CONTROL: not a free setting
     episode_length: int | None = None  # budget in simulated control steps; None = the tier's (300/400/400)
     image_size: int = 64
-    render_size: int | None = None  # video frames; None = image_size
+    # env.render()'s frames; None = image_size (lerobot-eval 0.7's videos are the observation frames instead)
+    render_size: int | None = None
     # The language prompt the policy is given (`task_description`); None = the tier's description, the task
     # string the collector records with every demonstration. LeRobot's own sim configs (pusht, aloha) name it
     # alike.
