@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 from enum import StrEnum
 
 import draccus
-from chunk_timing import CALL_KINDS, CONTROL, ControlClock, LatencyProfile
+from chunk_timing import CALL_KINDS, CONTROL, CallPattern, ControlClock, LatencyProfile
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.configs.types import FeatureType
 from lerobot.optim import AdamWConfig
@@ -126,6 +126,10 @@ class TidalConfig(PreTrainedConfig):
         False  # stage k's state/targets/motion pair at the deployment timeline's offsets, not kN
     )
     skip_elapsed_actions: bool = False  # execute a chunk from action d, d = control steps its call took
+    # With skip_elapsed_actions: the deployment runs one computation at a time (one accelerator; the intercept
+    # env's --env.serial_calls), so d is each call's delay there, its wait included
+    # (chunk_timing.CallPattern.serial_held), not its kind's alone.
+    deployment_serial_calls: bool = False
     # Asynchronous chunking's blending, as LeRobot 0.7's remote client merges an aligned chunk: the first
     # chunk_blend_steps executed actions of a new chunk that the previous chunk also predicted for the same
     # control step become (1 - chunk_blend_weight) * previous + chunk_blend_weight * new. 0: the new chunk
@@ -340,6 +344,12 @@ class TidalConfig(PreTrainedConfig):
                 self.deployment_profile
             except ValueError as err:
                 raise ValueError(str(err)) from None
+        _require(
+            not self.deployment_serial_calls or self.skip_elapsed_actions,
+            "deployment_serial_calls",
+            "sets the actions skip_elapsed_actions skips on one accelerator; set "
+            "--policy.skip_elapsed_actions=true with it",
+        )
         for name in ("latency_matched_training", "skip_elapsed_actions"):
             _require(
                 not getattr(self, name) or self.deployment_latency is not None,
@@ -404,8 +414,9 @@ class TidalConfig(PreTrainedConfig):
                 *call_kinds(self.inference_schedule, **plan),
                 first_plan(self.inference_schedule, **plan).kind.value,
             }
+            longest = self.longest_elapsed
             for kind in sorted(kinds - {"queued"}):
-                d = self.elapsed_steps[kind]
+                d = max(self.elapsed_steps[kind], longest if self.deployment_serial_calls else 0)
                 _require(
                     d + self.n_action_steps <= self.chunk_size,
                     "skip_elapsed_actions",
@@ -447,9 +458,30 @@ class TidalConfig(PreTrainedConfig):
         )
 
     @property
+    def elapsed_calls(self) -> CallPattern | None:
+        """With `deployment_serial_calls`: each call's delay on one accelerator (None otherwise)."""
+        if not (self.skip_elapsed_actions and self.deployment_serial_calls):
+            return None
+        pattern = CallPattern.parse(
+            call_pattern(self.inference_schedule, **self._plan_kwargs(self.elapsed_steps))
+        )
+        return pattern.serial_held(self.deployment_profile, self.control_clock)
+
+    @property
+    def longest_elapsed(self) -> int:
+        """The most control steps any call skips (0 without `skip_elapsed_actions`)."""
+        if not self.skip_elapsed_actions:
+            return 0
+        calls = self.elapsed_calls
+        if calls is not None:
+            return max(calls.first + calls.period)
+        return max(self.elapsed_steps.values())
+
+    @property
     def plan_kwargs(self) -> dict:
         """The inference loop's settings, with the skipped actions of `skip_elapsed_actions`."""
-        return self._plan_kwargs(self.elapsed_steps if self.skip_elapsed_actions else None)
+        plan = self._plan_kwargs(self.elapsed_steps if self.skip_elapsed_actions else None)
+        return {**plan, "elapsed_calls": self.elapsed_calls}
 
     @property
     def call_pattern(self) -> str:

@@ -64,12 +64,15 @@ def plan_step(
     flow_steps: int,
     elapsed: Mapping[str, int] | None = None,
     async_refresh: bool = False,
+    elapsed_calls: CallPattern | None = None,
 ) -> StepPlan:
     """The plan for control step `step` (0-based, counted from `reset`).
 
     `elapsed` maps a call kind to the control steps that pass while such a call computes (d); a chunk
     from that call is then executed from its action d: `tidal` and `replan` execute actions d..d+N-1,
     `open_loop` the remaining H - d (so its cycle is H - d calls). None executes from action 0.
+    `elapsed_calls` (one accelerator, `CallPattern.serial_held`): each call's d by its index in place of its
+    kind's, for `tidal` and `replan` (an open-loop schedule's calls never overlap).
     `async_refresh` (`tidal`): a refresh starts the backbone in the background, so its call is a micro call
     (an episode's first call, which has no intent to use meanwhile, is planned without it).
     """
@@ -83,14 +86,8 @@ def plan_step(
     refresh = resample if schedule == InferenceSchedule.REPLAN else step % intent_refresh_steps == 0
     background = async_refresh and refresh
     plan = StepPlan(refresh, resample, flow_steps, n_action_steps, background=background)
-    return StepPlan(
-        refresh,
-        resample,
-        flow_steps,
-        n_action_steps,
-        elapsed.get(plan.kind.value, 0) if resample else 0,
-        background,
-    )
+    skip = elapsed.get(plan.kind.value, 0) if elapsed_calls is None else elapsed_calls.kind(step)
+    return StepPlan(refresh, resample, flow_steps, n_action_steps, skip if resample else 0, background)
 
 
 def call_period(
@@ -102,8 +99,9 @@ def call_period(
     elapsed: Mapping[str, int] | None = None,
     flow_steps: int = 1,
     async_refresh: bool = False,
+    elapsed_calls: CallPattern | None = None,
 ) -> int:
-    """Calls after which the plans repeat."""
+    """Calls after which the plans repeat (past `elapsed_calls`' first calls, where given)."""
     if InferenceSchedule(schedule) == InferenceSchedule.OPEN_LOOP:
         skip = (elapsed or {}).get(CallKind.FULL.value if flow_steps > 1 else CallKind.MACRO.value, 0)
         return chunk_size - skip
@@ -185,6 +183,7 @@ class InferenceLoop:
         flow_steps: int,
         elapsed: Mapping[str, int] | None = None,
         async_refresh: bool = False,
+        elapsed_calls: CallPattern | None = None,
         async_swap_calls: int | None = None,
         blend_steps: int = 0,
         blend_weight: float = 0.5,
@@ -221,11 +220,15 @@ class InferenceLoop:
             flow_steps=flow_steps,
             elapsed=elapsed,
             async_refresh=async_refresh,
+            elapsed_calls=elapsed_calls,
         )
-        # Plans repeat with this period; precomputing them keeps queued steps nearly free.
-        self._plans = [
-            plan_step(self.schedule, step, **plan) for step in range(call_period(self.schedule, **plan))
-        ]
+        # Plans repeat with this period once `elapsed_calls`' first calls have passed; precomputing them keeps
+        # queued steps nearly free.
+        period = call_period(self.schedule, **plan)
+        settled = len(elapsed_calls.first) if elapsed_calls is not None else 0
+        self._early = [plan_step(self.schedule, step, **plan) for step in range(settled)]
+        base = period * math.ceil(settled / period)
+        self._plans = [plan_step(self.schedule, base + step, **plan) for step in range(period)]
         self._first = first_plan(self.schedule, **plan)
         self._executor: ThreadPoolExecutor | None = None
         self._pending: Future | None = None
@@ -247,7 +250,7 @@ class InferenceLoop:
         self._previous: tuple[Any, StepPlan] | None = None  # the last chunk and the plan that executed it
 
     def plan(self, step: int) -> StepPlan:
-        return self._plans[step % len(self._plans)]
+        return self._early[step] if step < len(self._early) else self._plans[step % len(self._plans)]
 
     def step(self, obs: Any) -> Any:
         step = self.counts.steps

@@ -469,7 +469,7 @@ class TidalPolicy(PreTrainedPolicy):
                 "'guided', or train with --policy.rtc_training_max_delay=D (D >= the deployment's delay in "
                 "steps)."
             )
-        longest = max(self.config.elapsed_steps.values()) if self.config.skip_elapsed_actions else 0
+        longest = self.config.longest_elapsed
         if rtc.mode == "trained" and longest > trained:
             raise ValueError(
                 f"RTC mode 'trained' with deployment_latency={self.config.deployment_latency!r}: a call "

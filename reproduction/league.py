@@ -252,6 +252,8 @@ class LeagueCell:
             settings |= dict(chunk_blend_steps=spec.blend_steps, chunk_blend_weight=0.5)
         if spec.async_refresh:
             settings |= dict(async_intent_refresh=True, async_intent_swap_calls=self.swap_calls)
+        if self.serial:  # the actions it skips planned for one accelerator, as the env models it
+            settings["deployment_serial_calls"] = True
         return settings
 
 

@@ -217,7 +217,7 @@ def _executed(policy: TidalPolicy, calls: int) -> tuple[list[int], list[int]]:
 
 def test_orin_elapsed_steps():
     elapsed = TidalConfig(device="cpu", deployment_latency="orin").elapsed_steps
-    assert elapsed == dict(full=5, macro=3, micro=1, queued=0)
+    assert elapsed == dict(full=5, macro=3, micro=1, queued=0, refresh=1)  # a refresh call is priced as micro
 
 
 def test_tidal_skips_3_actions_on_the_macro_call_and_1_on_micro_calls():

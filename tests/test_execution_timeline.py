@@ -38,11 +38,13 @@ class ScriptedPolicy:
         blend_weight: float = 0.5,
         async_swap: int | None = None,
         profile: str = PROFILE,
+        serial_calls: bool = False,
     ):
         config = TidalConfig(
             device="cpu",
             inference_schedule=schedule,
             deployment_latency=profile,
+            deployment_serial_calls=serial_calls,
             skip_elapsed_actions=True,
             n_action_steps=n_action_steps,
             chunk_blend_steps=blend_steps,
@@ -98,7 +100,9 @@ def run(
     """Per call: (chunk, action index, control step its action ran in, observation step of that chunk). A
     blended action carries the blend of both chunks' (chunk, index): its chunk is the newer one, its
     ceiling."""
-    policy = ScriptedPolicy(schedule, guided, n_action_steps, blend_steps, blend_weight, async_swap, profile)
+    policy = ScriptedPolicy(
+        schedule, guided, n_action_steps, blend_steps, blend_weight, async_swap, profile, serial_calls
+    )
     env = InterceptEnv(
         task="easy",
         pixels=False,
@@ -233,14 +237,17 @@ def test_on_one_accelerator_the_head_call_during_a_backbone_call_waits_for_it():
     (today's protocol) every head call's chunk is observed 1 step before it takes over. With `serial_calls`
     the backbone call that takes over at call 16 starts at step 10, so the head call due at call 12 (wanting
     the accelerator from step 11) runs after it, at step 16: its observation is 6 steps old. The head calls
-    after the backbone call do not wait."""
+    after the backbone call do not wait. A policy planned for one accelerator (`deployment_serial_calls`)
+    skips each chunk's own delay, so every action still runs in the control step it was computed for."""
     for serial, waited in ((False, 1), (True, 6)):
         _, timeline = run("tidal", "async_delay", calls=40, profile=SLOW_BACKBONE, serial_calls=serial)
         starts = chunk_starts(timeline)
-        assert [starts[c][0] for c in range(1, 9)] == [1, 1, waited, 6, 1, 1, waited, 6], (serial, starts)
-        # The policy plans its skip from each call's kind: a chunk that waited is played from action 1, as
-        # though its observation were 1 step old (TIDAL's schedule does not plan for one accelerator).
-        assert [starts[c][1] for c in range(1, 9)] == [1, 1, 1, 6, 1, 1, 1, 6]
+        assert [starts[c] for c in range(1, 9)] == [(d, d) for d in (1, 1, waited, 6, 1, 1, waited, 6)], (
+            serial,
+            starts,
+        )
+        for c, j, ran_in, t in timeline:
+            assert ran_in == t + 1 + j, (serial, c, j, ran_in, t)
 
 
 def test_on_one_accelerator_a_background_refresh_delays_the_head_calls_it_overlaps():
@@ -253,8 +260,9 @@ def test_on_one_accelerator_a_background_refresh_delays_the_head_calls_it_overla
         policy, timeline = run(
             "tidal", "async_delay", calls=48, profile=SLOW_BACKBONE, serial_calls=serial, async_swap=8
         )
-        ages = [age for c, (age, _) in sorted(chunk_starts(timeline).items()) if 1 <= c < 12]
-        assert ages == [1, 1, 1, 1, waited, 1, 1, 1, waited, 1, 1], (serial, ages)
+        starts = [start for c, start in sorted(chunk_starts(timeline).items()) if 1 <= c < 12]
+        assert starts == [(d, d) for d in (1, 1, 1, 1, waited, 1, 1, 1, waited, 1, 1)], (serial, starts)
+        assert all(ran_in == t + 1 + j for c, j, ran_in, t in timeline)
         assert policy.intents[4:11] == [0] * 2 + [1] * 4 + [2], (
             policy.intents
         )  # refreshes at chunks 4 and 8, adopted 2 chunks later either way
@@ -269,6 +277,29 @@ def test_one_accelerator_leaves_a_schedule_whose_calls_never_overlap_as_it_is():
         )
         starts = chunk_starts(timeline)
         assert [starts[c] for c in range(1, 5)] == [(8, 8)] * 4, serial  # 8 steps old, played from action 8
+
+
+def test_a_policy_planned_for_other_accelerators_than_the_env_models_is_refused():
+    """Under `async_delay` a TIDAL policy that skips elapsed actions must plan them for the accelerators the
+    env models: otherwise a chunk that waited plays shifted by the wait, with exit 0."""
+    from gym_intercept.eval_hooks import AcceleratorMismatchError, resolve_call_pattern
+    from gym_intercept.lerobot_config import InterceptEnvConfig
+
+    policy = TidalConfig(device="cpu", deployment_latency=SLOW_BACKBONE, skip_elapsed_actions=True)
+    env = InterceptEnvConfig(protocol="async_delay", latency_profile=SLOW_BACKBONE, serial_calls=True)
+    with pytest.raises(AcceleratorMismatchError) as refused:
+        resolve_call_pattern(policy, env)
+    assert str(refused.value) == (
+        "--env.serial_calls=true models one accelerator, and this policy plans the actions it skips for an "
+        "accelerator a call (deployment_serial_calls=false): a chunk would play shifted by its call's wait. "
+        "Set --policy.deployment_serial_calls=true."
+    )
+    policy.deployment_serial_calls = True
+    resolve_call_pattern(policy, env)  # planned alike: accepted
+    with pytest.raises(AcceleratorMismatchError, match="Set --policy.deployment_serial_calls=false"):
+        resolve_call_pattern(
+            policy, InterceptEnvConfig(protocol="async_delay", latency_profile=SLOW_BACKBONE)
+        )
 
 
 def test_one_accelerator_refuses_calls_it_cannot_keep_up_with_and_protocols_it_does_not_model():

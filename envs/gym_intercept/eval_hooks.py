@@ -49,6 +49,10 @@ class DelayBeyondChunkError(EvalSettingsError):
     """Under `async_delay` a call takes as long as the policy's whole chunk or longer."""
 
 
+class AcceleratorMismatchError(EvalSettingsError):
+    """The policy plans the actions it skips for other accelerators than `--env.serial_calls` models."""
+
+
 @dataclass(frozen=True)
 class PolicyCalls:
     """What an evaluated policy computes per call: its call pattern, chunk length, and where they come
@@ -114,6 +118,29 @@ def resolve_call_pattern(policy_cfg, env_cfg) -> None:
     if needs_pattern:
         _fill_or_check(calls, env_cfg)
     check_delay_fits_the_chunk(calls, env_cfg)
+    check_accelerators(policy_cfg, env_cfg)
+
+
+def check_accelerators(policy_cfg, env_cfg) -> None:
+    """A policy that skips the actions whose time passed while its call computed (TIDAL's
+    `skip_elapsed_actions`) plans them for one accelerator or one a call (`deployment_serial_calls`):
+    under `async_delay` that must be what the env models (`serial_calls`), or its chunks play shifted."""
+    planned = getattr(policy_cfg, "deployment_serial_calls", None)
+    if (
+        env_cfg.protocol != "async_delay"
+        or planned is None
+        or not getattr(policy_cfg, "skip_elapsed_actions")
+    ):
+        return
+    if bool(planned) != bool(env_cfg.serial_calls):
+        hardware = {True: "one accelerator", False: "an accelerator a call"}
+        env, policy = bool(env_cfg.serial_calls), bool(planned)
+        raise AcceleratorMismatchError(
+            f"--env.serial_calls={str(env).lower()} models {hardware[env]}, and this policy plans the "
+            f"actions it skips for {hardware[policy]} (deployment_serial_calls={str(policy).lower()}): a "
+            f"chunk would play shifted by its call's wait. Set "
+            f"--policy.deployment_serial_calls={str(env).lower()}."
+        )
 
 
 def check_control_rate(policy_cfg, env_cfg) -> None:

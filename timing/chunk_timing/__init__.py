@@ -278,16 +278,16 @@ def _parse_kinds(pattern: str, text: str, field: str) -> tuple[str, ...]:
     return tuple(kinds)
 
 
-def format_call_pattern(kinds: Sequence[str]) -> str:
+def format_call_pattern(kinds: Sequence[str | int]) -> str:
     """The inverse of `parse_call_pattern`, with runs compressed: ("full", "queued", "queued") ->
-    "full,queued*2"."""
+    "full,queued*2" (a pattern of held steps prints alike: "3,0*3")."""
     items: list[str] = []
     i = 0
     while i < len(kinds):
         j = i
         while j < len(kinds) and kinds[j] == kinds[i]:
             j += 1
-        items.append(kinds[i] if j - i == 1 else f"{kinds[i]}*{j - i}")
+        items.append(f"{kinds[i]}" if j - i == 1 else f"{kinds[i]}*{j - i}")
         i = j
     return ",".join(items)
 
