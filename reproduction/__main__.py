@@ -59,6 +59,12 @@ def main(argv: list[str] | None = None) -> None:
         help="comma-separated subset of the preset's recipes to train and evaluate (default: all of them)",
     )
     parser.add_argument(
+        "--seeds",
+        default=None,
+        help="comma-separated subset of the preset's training seeds to train and evaluate (default: all of "
+        "them), for a check on fewer seeds",
+    )
+    parser.add_argument(
         "--carry-from",
         type=Path,
         default=None,
@@ -96,6 +102,14 @@ def main(argv: list[str] | None = None) -> None:
                 f"{args.preset!r}, which trains {list(preset.recipes)}"
             )
         preset = dataclasses.replace(preset, recipes=recipes)
+    if args.seeds is not None:
+        seeds = tuple(args.seeds.split(","))
+        if not all(s.isdigit() for s in seeds) or set(map(int, seeds)) - set(preset.seeds):
+            parser.error(
+                f"--seeds {args.seeds}: give a comma-separated subset of preset {args.preset!r}'s training "
+                f"seeds {list(preset.seeds)}, e.g. --seeds {','.join(map(str, preset.seeds[:3]))}"
+            )
+        preset = dataclasses.replace(preset, seeds=tuple(map(int, seeds)))
     out = (args.out or Path("results") / args.preset).resolve()
     suffix = "" if args.split == "test" else f"-{args.split}"
     publish = (args.publish or Path("docs") / "results" / f"{args.preset}{suffix}").resolve()

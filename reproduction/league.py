@@ -143,6 +143,27 @@ METHODS = {
         n_action_steps=ASYNC_HORIZON,
         tiers=("hard",),
     ),
+    # The baseline's weights under TIDAL's schedule (one Euler step a head call), so that each execution
+    # method runs on both recipes' weights and claims on a method are read within one weight set.
+    "baseline_tidal_skip": Method(
+        "Baseline's weights, TIDAL's schedule + skip (1 step)",
+        "baseline_motion",
+        "tidal",
+        ("sync", "async"),
+        skip=True,
+        flow_steps=1,
+        tiers=("hard",),
+    ),
+    "baseline_tidal_async_refresh": Method(
+        "Baseline's weights, TIDAL + async intent refresh + skip (1 step)",
+        "baseline_motion",
+        "tidal",
+        ("sync", "async"),
+        skip=True,
+        flow_steps=1,
+        async_refresh=True,
+        tiers=("hard",),
+    ),
     "tidal": Method("TIDAL", "tidal", "tidal", ("paused", "sync", "async")),
     "tidal_skip": Method("TIDAL + skip", "tidal", "tidal", ("sync", "async"), skip=True),
     "tidal_rtc": Method("TIDAL + RTC", "tidal", "tidal", ("async",), skip=True, rtc=True),
@@ -153,6 +174,36 @@ METHODS = {
         ("sync", "async"),
         skip=True,
         async_refresh=True,
+    ),
+    # TIDAL's weights under the baseline's asynchronous methods.
+    "tidal_async_chunking": Method(
+        "TIDAL's weights, async chunking (s = 8)",
+        "tidal",
+        "replan",
+        ("async",),
+        skip=True,
+        n_action_steps=ASYNC_HORIZON,
+        tiers=("hard",),
+    ),
+    "tidal_async_blend": Method(
+        "TIDAL's weights, async chunking + blending (s = 8)",
+        "tidal",
+        "replan",
+        ("async",),
+        skip=True,
+        n_action_steps=ASYNC_HORIZON,
+        blend_steps=ASYNC_HORIZON,
+        tiers=("hard",),
+    ),
+    "tidal_rtc_s8": Method(
+        "TIDAL's weights, RTC (s = 8)",
+        "tidal",
+        "replan",
+        ("async",),
+        skip=True,
+        rtc=True,
+        n_action_steps=ASYNC_HORIZON,
+        tiers=("hard",),
     ),
     "tidal_matched": Method(
         "TIDAL, latency-matched training + skip", "tidal_matched_orin", "tidal", ("sync",), skip=True
@@ -182,6 +233,18 @@ METHODS = {
     ),
 }
 ENV_PROTOCOL = {"paused": "paused", "sync": "non_paused", "async": "async_delay"}
+# The methods RTC's guidance weight is tuned for (RTC_WEIGHTS, on validation episodes).
+RTC_METHODS = tuple(name for name, m in METHODS.items() if m.rtc and m.rtc_mode == "guided")
+# The methods each recipe's weights were first run with only on the other's: the `tune` stage runs each once
+# on validation episodes (hard, d = CLAIM_DELAY; sync orin for the schedules that run sync), to show that it
+# runs and learns as intended before any test episode.
+SAME_WEIGHTS_METHODS = (
+    "baseline_tidal_skip",
+    "baseline_tidal_async_refresh",
+    "tidal_async_chunking",
+    "tidal_async_blend",
+    "tidal_rtc_s8",
+)
 
 
 @dataclass(frozen=True)
@@ -353,6 +416,18 @@ CLAIMS = (
         _async("tidal_async_refresh", delay=8, retrained=True),
         _async("ttrtc", delay=8),
     ),
+    # The execution method with the weights fixed, on each recipe's weights.
+    Claim(
+        "async d=4, hard, TIDAL's weights: TIDAL + skip beats async chunking (the method, weights fixed)",
+        _async("tidal_skip"),
+        _async("tidal_async_chunking"),
+    ),
+    Claim(
+        "async d=4, hard, the baseline's weights: TIDAL's schedule + skip beats async chunking (the method, "
+        "weights fixed)",
+        _async("baseline_tidal_skip"),
+        _async("async_chunking"),
+    ),
     # The claims on TIDAL's overlap and asynchronous refresh on one accelerator (`serial`). The baseline's
     # calls never overlap, so its cells are the same on one accelerator (tests/test_execution_timeline.py).
     Claim(
@@ -427,9 +502,22 @@ def tuning_cells(preset: Preset = LEAGUE) -> list[LeagueCell]:
     ]
     if preset.budget_of is not None:
         return cells
-    for method in ("rtc", "tidal_rtc"):
+    for method in RTC_METHODS:
         cells += [LeagueCell(method, "hard", "async", delay=CLAIM_DELAY, rtc_weight=w) for w in RTC_WEIGHTS]
-    return cells
+    return cells + check_cells()
+
+
+def check_cells() -> list[LeagueCell]:
+    """The validation run of the rows new since the committed league run: each same-weights method at the
+    claims' delay (and sync orin where it runs sync), and the one-accelerator cells at d = 8, where TIDAL's
+    calls overlap most (the guided RTC row at its weight cells above)."""
+    cells = []
+    for method in SAME_WEIGHTS_METHODS:
+        if not METHODS[method].rtc:
+            cells.append(_async(method))
+        if "sync" in METHODS[method].protocols:
+            cells.append(LeagueCell(method, "hard", "sync", "orin"))
+    return cells + [_async(method, delay=8, serial=True) for method in SERIAL_METHODS]
 
 
 TUNING_EPISODES = 10  # per training seed in a validation cell
@@ -682,7 +770,7 @@ def tune(preset: Preset, out: Path, device: str) -> None:
         return
     results = collect_cells(preset, out, "validation")
     weights = {}
-    for method in ("rtc", "tidal_rtc"):
+    for method in RTC_METHODS:
         means = {
             w: _mean(results[LeagueCell(method, "hard", "async", delay=CLAIM_DELAY, rtc_weight=w).name])
             for w in RTC_WEIGHTS
@@ -977,7 +1065,7 @@ def render_league(results: dict, dest: Path) -> None:
             "| method | " + " | ".join(f"max_guidance_weight {w:g}" for w in RTC_WEIGHTS) + " |",
             "|---|" + "---|" * len(RTC_WEIGHTS),
         ]
-        for method in ("rtc", "tidal_rtc"):
+        for method in (m for m in RTC_METHODS if m in results["tuning"]["rtc_weights"]):
             lines.append(
                 f"| {METHODS[method].row} | "
                 + " | ".join(
@@ -1000,6 +1088,8 @@ def render_league(results: dict, dest: Path) -> None:
                 continue
             row = [cells.get(LeagueCell(name, tier, "paused").name)]
             row += [cells.get(LeagueCell(name, tier, "sync", p).name) for p in SYNC_PROFILES]
+            if not any(row):  # a method the run did not evaluate
+                continue
             lines.append(
                 f"| {method.row} | " + " | ".join(_fmt_rate(c["seeds"] if c else None) for c in row) + " |"
             )
@@ -1015,7 +1105,8 @@ def render_league(results: dict, dest: Path) -> None:
             "|---|" + "---|" * len(delays),
         ]
         for name, method in METHODS.items():
-            if "async" in method.protocols and tier in method.tiers:
+            evaluated = any(cells.get(LeagueCell(name, tier, "async", delay=d).name) for d in delays)
+            if "async" in method.protocols and tier in method.tiers and evaluated:
                 lines.append(
                     f"| {method.row} | "
                     + " | ".join(
@@ -1089,7 +1180,13 @@ def _plot(cells: dict, target: Path) -> None:
 
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
     top = 0.0
-    plotted = [n for n, m in METHODS.items() if "async" in m.protocols and n not in UNPLOTTED]
+    plotted = [  # the methods the run evaluated
+        n
+        for n, m in METHODS.items()
+        if "async" in m.protocols
+        and n not in UNPLOTTED
+        and any(cells.get(LeagueCell(n, "hard", "async", delay=d).name) for d in DELAYS)
+    ]
     for i, name in enumerate(plotted):
         method = METHODS[name]
         points = [

@@ -241,7 +241,10 @@ def test_a_run_carried_from_a_published_one_evaluates_only_what_it_lacks(tmp_pat
         published[key] = [
             c
             for c in published[key]
-            if not c["name"].startswith(new) and "retrained" not in c["name"] and "serial" not in c["name"]
+            if not c["name"].startswith(new)
+            and "retrained" not in c["name"]
+            and "serial" not in c["name"]
+            and c["name"].split("-")[0] not in league.SAME_WEIGHTS_METHODS
         ]
     (tmp_path / "published.json").write_text(json.dumps(published))
     out = tmp_path / "run"
@@ -249,12 +252,14 @@ def test_a_run_carried_from_a_published_one_evaluates_only_what_it_lacks(tmp_pat
 
     retrained = {c for claim in ttrtc_claims for c in (claim.a, claim.b) if c.retrained}
     assert {c.method for c in retrained} == {"rtc", "tidal_skip", "tidal_async_refresh"}
-    serial = {c for c in league.league_cells() if c.serial}  # one accelerator: new since too
-    lacking = {c for c in league.league_cells() if c.method in new} | retrained | serial
+    later = {  # one accelerator and the same-weights methods: new since, too
+        c for c in league.league_cells() if c.serial or c.method in league.SAME_WEIGHTS_METHODS
+    }
+    lacking = {c for c in league.league_cells() if c.method in new} | retrained | later
     assert {c for c, _ in league.pending(PRESET, out, "test")} == lacking
     assert {c for c, _ in league.pending(PRESET, out, "validation")} == {
-        c for c in league.tuning_cells() if c.method in new
-    }
+        c for c in league.tuning_cells() if c.method in new or c in later or c in league.check_cells()
+    } | {c for c in league.tuning_cells() if c.method in league.SAME_WEIGHTS_METHODS}
     by_name = {c["name"]: c["seeds"] for c in published["cells"]}
     for name, records in league.collect_cells(PRESET, out, "test").items():
         assert records == by_name.get(name, []), name
@@ -465,9 +470,11 @@ def test_the_committed_run_ran_each_cell_as_the_league_defines_it():
     results = json.loads((COMMITTED / "results.json").read_text())
     cells = {c["name"]: c for c in results["cells"]}
     weights = results["tuning"]["rtc_weights"]
-    # the cells on one accelerator were written after this run
-    assert set(cells) == {c.name for c in league.league_cells() if not c.serial}
-    for cell in (c for c in league.league_cells() if not c.serial):
+    # The cells on one accelerator and the same-weights methods were written after this run: it ran every
+    # other cell of the league.
+    ran = [c for c in league.league_cells() if not c.serial and c.method not in league.SAME_WEIGHTS_METHODS]
+    assert set(cells) == {c.name for c in ran}
+    for cell in ran:
         records = cells[cell.name]["seeds"]
         assert [r["seed"] for r in records] == list(league.seeds_of(PRESET, cell))
         for r in records:
