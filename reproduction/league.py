@@ -58,9 +58,9 @@ CLAIM_DELAY = 4  # the delay the async claims read on both tiers (orin's backbon
 # league at 1,000 updates: 3000000..).
 LEAGUE_TEST_BASE = 4_000_000
 PLATEAU_TEST_BASE = 5_000_000  # a plateau check's test episodes: above the league's
-# max_guidance_weight, tuned on validation: 1 (TIDAL's one-step head then reproduces the frozen prefix),
-# LeRobot's 10
-RTC_WEIGHTS = (1.0, 10.0)
+# max_guidance_weight, tuned on validation over KNOB_TRIALS values from 0.5 to LeRobot's 10 (with TIDAL's
+# one-step head 1 reproduces the frozen prefix)
+RTC_WEIGHTS = (0.5, 1.0, 2.0, 5.0, 10.0)
 LEAGUE = PRESETS["league"]
 
 
@@ -71,6 +71,34 @@ def delay_profile(d: int) -> str:
     return str(
         LatencyProfile({"full": backbone, "macro": backbone, "micro": min(backbone, HEAD_MS), "queued": 0})
     )
+
+
+@dataclass(frozen=True)
+class Knob:
+    """A method's free setting: the TidalConfig field it sets, its mark in a cell's name, the values the
+    `tune` stage tries on validation episodes (KNOB_TRIALS for every knob, as RTC_WEIGHTS), and the value
+    used where no tuning is recorded (the league's committed run, which ran every knob at it)."""
+
+    field: str
+    short: str
+    values: tuple[int, ...] | tuple[float, ...]
+    default: int | float
+
+
+KNOB_TRIALS = 5
+KNOBS = {
+    # asynchronous chunking's execution horizon s at the tuning delay d = 4: LeRobot's bound d <= s <= H - d;
+    # a cell at another delay clamps the tuned s into its own bound
+    "execution_horizon": Knob("n_action_steps", "s", (4, 6, 8, 10, 12), 8),
+    # blending's incoming weight over every overlapping action (at d = 4 and s = 8 four actions overlap, so
+    # the blend weight, not the blend length, is what can change)
+    "blend_weight": Knob("chunk_blend_weight", "bw", (0.1, 0.3, 0.5, 0.7, 0.9), 0.5),
+    # TIDAL's refresh period (control steps a macro cycle); with asynchronous refresh it must exceed the
+    # swap's 8 calls at d = 8
+    "refresh": Knob("intent_refresh_steps", "r", (8, 12, 16, 20, 24), 16),
+    "refresh_async": Knob("intent_refresh_steps", "r", (12, 16, 20, 24, 28), 16),
+}
+CHUNK = 16  # H of the league's models (TidalConfig's default chunk_size)
 
 
 @dataclass(frozen=True)
@@ -91,6 +119,7 @@ class Method:
     async_refresh: bool = (
         False  # asynchronous intent refresh, swapped once the cell's backbone time has passed
     )
+    knob: str | None = None  # its free setting (KNOBS), tuned on validation episodes
 
 
 METHODS = {
@@ -103,6 +132,7 @@ METHODS = {
         ("async",),
         skip=True,
         n_action_steps=ASYNC_HORIZON,
+        knob="execution_horizon",
     ),
     "async_blend": Method(
         "Async chunking + blending (s = 8)",
@@ -112,6 +142,7 @@ METHODS = {
         skip=True,
         n_action_steps=ASYNC_HORIZON,
         blend_steps=ASYNC_HORIZON,
+        knob="blend_weight",
     ),
     "rtc": Method(
         "RTC (s = 8)",
@@ -153,6 +184,7 @@ METHODS = {
         skip=True,
         flow_steps=1,
         tiers=("hard",),
+        knob="refresh",
     ),
     "baseline_tidal_async_refresh": Method(
         "Baseline's weights, TIDAL + async intent refresh + skip (1 step)",
@@ -163,9 +195,10 @@ METHODS = {
         flow_steps=1,
         async_refresh=True,
         tiers=("hard",),
+        knob="refresh_async",
     ),
     "tidal": Method("TIDAL", "tidal", "tidal", ("paused", "sync", "async")),
-    "tidal_skip": Method("TIDAL + skip", "tidal", "tidal", ("sync", "async"), skip=True),
+    "tidal_skip": Method("TIDAL + skip", "tidal", "tidal", ("sync", "async"), skip=True, knob="refresh"),
     "tidal_rtc": Method("TIDAL + RTC", "tidal", "tidal", ("async",), skip=True, rtc=True),
     "tidal_async_refresh": Method(
         "TIDAL + async intent refresh + skip",
@@ -174,6 +207,7 @@ METHODS = {
         ("sync", "async"),
         skip=True,
         async_refresh=True,
+        knob="refresh_async",
     ),
     # TIDAL's weights under the baseline's asynchronous methods.
     "tidal_async_chunking": Method(
@@ -184,6 +218,7 @@ METHODS = {
         skip=True,
         n_action_steps=ASYNC_HORIZON,
         tiers=("hard",),
+        knob="execution_horizon",
     ),
     "tidal_async_blend": Method(
         "TIDAL's weights, async chunking + blending (s = 8)",
@@ -194,6 +229,7 @@ METHODS = {
         n_action_steps=ASYNC_HORIZON,
         blend_steps=ASYNC_HORIZON,
         tiers=("hard",),
+        knob="blend_weight",
     ),
     "tidal_rtc_s8": Method(
         "TIDAL's weights, RTC (s = 8)",
@@ -233,8 +269,10 @@ METHODS = {
     ),
 }
 ENV_PROTOCOL = {"paused": "paused", "sync": "non_paused", "async": "async_delay"}
-# The methods RTC's guidance weight is tuned for (RTC_WEIGHTS, on validation episodes).
+# The methods RTC's guidance weight is tuned for (RTC_WEIGHTS, on validation episodes), and those whose
+# other knob is (KNOBS): as many trials each.
 RTC_METHODS = tuple(name for name, m in METHODS.items() if m.rtc and m.rtc_mode == "guided")
+KNOB_METHODS = tuple(name for name, m in METHODS.items() if m.knob is not None)
 # The methods each recipe's weights were first run with only on the other's: the `tune` stage runs each once
 # on validation episodes (hard, d = CLAIM_DELAY; sync orin for the schedules that run sync), to show that it
 # runs and learns as intended before any test episode.
@@ -256,6 +294,7 @@ class LeagueCell:
     delay: int | None = None  # async: control steps of a backbone call
     checkpoint: str = "last"  # lerobot-train's checkpoint directory: last | half_budget (the budget check)
     rtc_weight: float | None = None  # RTC's max_guidance_weight; None: the tuned one
+    knob: float | None = None  # the method's knob (Method.knob); None: the tuned one
     # The cell evaluated again on the models retrained by a run carried from a published one (`carry`), for
     # the claims that pair it with a method new in that run: retraining is not bit for bit, so a claim reads
     # the episodes of one run's models on both sides.
@@ -274,6 +313,8 @@ class LeagueCell:
             parts.append(f"step{self.checkpoint}")
         if self.rtc_weight is not None:
             parts.append(f"w{self.rtc_weight:g}")
+        if self.knob is not None:
+            parts.append(f"{KNOBS[self.spec.knob].short}{self.knob:g}")
         if self.retrained:
             parts.append("retrained")
         if self.serial:
@@ -301,8 +342,9 @@ class LeagueCell:
         backbone = LatencyProfile.parse(self.latency).held("macro")
         return N_ACTION_STEPS * max(1, math.ceil(backbone / N_ACTION_STEPS))
 
-    def policy_settings(self) -> dict:
-        """The TidalConfig fields the cell sets beyond the model's own (its argv and its call pattern)."""
+    def policy_settings(self, tuned: dict[str, float] | None = None) -> dict:
+        """The TidalConfig fields the cell sets beyond the model's own (its argv and its call pattern); its
+        knob at the cell's value, else the `tuned` one, else the knob's default."""
         spec = self.spec
         settings = dict(inference_schedule=spec.schedule, intent_refresh_steps=NATIVE_REFRESH)
         if spec.n_action_steps is not None:
@@ -317,6 +359,12 @@ class LeagueCell:
             settings |= dict(async_intent_refresh=True, async_intent_swap_calls=self.swap_calls)
         if self.serial:  # the actions it skips planned for one accelerator, as the env models it
             settings["deployment_serial_calls"] = True
+        if spec.knob is not None:
+            knob = KNOBS[spec.knob]
+            value = self.knob if self.knob is not None else (tuned or {}).get(self.method, knob.default)
+            if knob.field == "n_action_steps" and self.delay is not None:  # LeRobot's d <= s <= H - d
+                value = min(max(value, self.delay), CHUNK - self.delay)
+            settings[knob.field] = int(value) if isinstance(knob.default, int) else float(value)
         return settings
 
 
@@ -504,19 +552,26 @@ def tuning_cells(preset: Preset = LEAGUE) -> list[LeagueCell]:
         return cells
     for method in RTC_METHODS:
         cells += [LeagueCell(method, "hard", "async", delay=CLAIM_DELAY, rtc_weight=w) for w in RTC_WEIGHTS]
+    cells += [
+        knob_cell(method, value) for method in KNOB_METHODS for value in KNOBS[METHODS[method].knob].values
+    ]
     return cells + check_cells()
 
 
+def knob_cell(method: str, value: float) -> LeagueCell:
+    """A validation cell of a method's knob: hard, async at the claims' delay."""
+    return LeagueCell(method, "hard", "async", delay=CLAIM_DELAY, knob=value)
+
+
 def check_cells() -> list[LeagueCell]:
-    """The validation run of the rows new since the committed league run: each same-weights method at the
-    claims' delay (and sync orin where it runs sync), and the one-accelerator cells at d = 8, where TIDAL's
-    calls overlap most (the guided RTC row at its weight cells above)."""
-    cells = []
-    for method in SAME_WEIGHTS_METHODS:
-        if not METHODS[method].rtc:
-            cells.append(_async(method))
-        if "sync" in METHODS[method].protocols:
-            cells.append(LeagueCell(method, "hard", "sync", "orin"))
+    """The validation run of the rows new since the committed league run beyond their knob and RTC weight
+    cells: each same-weights method that runs sync under sync orin, and the one-accelerator cells at d = 8,
+    where TIDAL's calls overlap most (at their knobs' defaults)."""
+    cells = [
+        LeagueCell(method, "hard", "sync", "orin")
+        for method in SAME_WEIGHTS_METHODS
+        if "sync" in METHODS[method].protocols
+    ]
     return cells + [_async(method, delay=8, serial=True) for method in SERIAL_METHODS]
 
 
@@ -559,11 +614,11 @@ def model_path(out: Path, recipe: str, seed: int, checkpoint: str = "last") -> P
     return last_checkpoint(out, recipe, seed).parents[1] / checkpoint / "pretrained_model"
 
 
-def call_pattern(cell: LeagueCell) -> str:
+def call_pattern(cell: LeagueCell, knobs: dict[str, float] | None = None) -> str:
     """What the evaluated policy computes per call, from the policy's own definition of its schedule."""
     from lerobot_policy_tidal import TidalConfig
 
-    return TidalConfig(device="cpu", **cell.policy_settings()).call_pattern
+    return TidalConfig(device="cpu", **cell.policy_settings(knobs)).call_pattern
 
 
 def eval_argv(
@@ -574,7 +629,9 @@ def eval_argv(
     device: str,
     split: str,
     rtc_weights: dict[str, float] | None = None,
+    knobs: dict[str, float] | None = None,
 ) -> list[str]:
+    """`knobs`: each method's tuned knob (the `tune` stage's), where the cell names none."""
     spec = cell.spec
     argv = [
         f"--policy.path={model_path(out, spec.recipe, seed, cell.checkpoint)}",
@@ -582,7 +639,7 @@ def eval_argv(
     ]
     argv += [
         f"--policy.{field}={str(value).lower() if isinstance(value, bool) else value}"
-        for field, value in cell.policy_settings().items()
+        for field, value in cell.policy_settings(knobs).items()
     ]
     # LeRobot's admission bound: max delay <= horizon <= H - max delay
     if spec.rtc and spec.rtc_mode == "trained":
@@ -606,7 +663,7 @@ def eval_argv(
         *(["--env.serial_calls=true"] if cell.serial else []),
         "--env.latency_source=declared",
         f"--env.latency_profile={cell.latency}",
-        f"--env.call_pattern={call_pattern(cell)}",
+        f"--env.call_pattern={call_pattern(cell, knobs)}",
         f"--eval.n_episodes={episodes(preset, cell, split)}",
         f"--eval.batch_size={preset.eval_batch}",
         f"--seed={league_seed_base(split, seed, preset)}",
@@ -724,7 +781,7 @@ def evaluate(
     (reproduction.eval_worker); the test split needs the tuned RTC weights."""
     from reproduction.stages import finished, run_eval_workers
 
-    rtc_weights = None
+    rtc_weights, knobs = None, None
     if preset.budget_of is not None:
         if split == "test" and (checked := pending(preset, out, "validation")):
             raise RuntimeError(
@@ -738,7 +795,14 @@ def evaluate(
             raise RuntimeError(
                 f"eval: {tuning_file(out)} is missing; run the tune stage first (validation episodes)"
             )
-        rtc_weights = json.loads(tuning_file(out).read_text())["rtc_weights"]
+        tuning = json.loads(tuning_file(out).read_text())
+        rtc_weights, knobs = tuning["rtc_weights"], tuning.get("knobs", {})
+        untuned = sorted({m for m in METHODS if METHODS[m].knob} - set(knobs))
+        if untuned:
+            raise RuntimeError(
+                f"eval: {tuning_file(out)} has no tuned knob for {untuned}; run the tune stage again "
+                "(validation episodes) before the test episodes"
+            )
     todo = pending(preset, out, split, cells)
     missing = sorted(
         {
@@ -756,15 +820,16 @@ def evaluate(
     if todo:
         queues = [todo[w :: preset.eval_workers] for w in range(min(preset.eval_workers, len(todo)))]
         run_eval_workers(
-            [[eval_argv(preset, out, c, s, device, split, rtc_weights) for c, s in q] for q in queues],
+            [[eval_argv(preset, out, c, s, device, split, rtc_weights, knobs) for c, s in q] for q in queues],
             out / "logs",
             f"league_{split}_todo",
         )
 
 
 def tune(preset: Preset, out: Path, device: str) -> None:
-    """Validation episodes: the budget check's cells and RTC's guidance weights; writes the weight with the
-    higher validation success (mean over training seeds; ties: 1, the exact prefix) for each RTC method."""
+    """Validation episodes: the budget check's cells, RTC's guidance weights and every method's knob; writes,
+    for each method, the weight or knob value with the highest validation success (mean over training seeds;
+    ties: the smaller weight; the knob's default, then the smaller value)."""
     evaluate(preset, out, device, "validation")
     if preset.budget_of is not None:
         return
@@ -776,7 +841,13 @@ def tune(preset: Preset, out: Path, device: str) -> None:
             for w in RTC_WEIGHTS
         }
         weights[method] = max(RTC_WEIGHTS, key=lambda w: (means[w], -w))
-    tuning_file(out).write_text(json.dumps({"rtc_weights": weights}, indent=1) + "\n")
+    knobs = {}
+    for method in KNOB_METHODS:
+        knob = KNOBS[METHODS[method].knob]
+        means = {v: _mean(results[knob_cell(method, v).name]) for v in knob.values}
+        # ties: the default, then the smaller value
+        knobs[method] = max(knob.values, key=lambda v: (means[v], v == knob.default, -v))
+    tuning_file(out).write_text(json.dumps({"rtc_weights": weights, "knobs": knobs}, indent=1) + "\n")
 
 
 # ------------------------------------------------------------------------------------------------ results
@@ -1018,6 +1089,31 @@ def budget_label(method: str) -> str:
     return f"{METHODS[method].row}, {cell.protocol}" + (f" d={cell.delay}" if cell.delay is not None else "")
 
 
+def _knob_lines(knobs: dict | None, val: dict) -> list[str]:
+    """The knob tables: each method's validation success at each value it tried, and the value used."""
+    if not knobs:
+        return []
+    lines = []
+    for name, knob in KNOBS.items():
+        methods = [m for m in KNOB_METHODS if METHODS[m].knob == name and m in knobs]
+        if not methods:
+            continue
+        lines += [
+            "",
+            f"## {knob.field} (validation episodes, hard, async d={CLAIM_DELAY})",
+            "",
+            "| method | " + " | ".join(f"{v:g}" for v in knob.values) + " | used |",
+            "|---|" + "---|" * (len(knob.values) + 1),
+        ]
+        lines += [
+            f"| {METHODS[m].row} | "
+            + " | ".join(_fmt_rate(val.get(knob_cell(m, v).name)) for v in knob.values)
+            + f" | {knobs[m]:g} |"
+            for m in methods
+        ]
+    return lines
+
+
 def render_league(results: dict, dest: Path) -> None:
     """tables.md and success_vs_delay.png from results.json alone."""
     cells = {c["name"]: c for c in results["cells"]}
@@ -1058,23 +1154,29 @@ def render_league(results: dict, dest: Path) -> None:
     if results.get("tuning"):
         weights = ", ".join(f"{METHODS[m].row}: {w:g}" for m, w in results["tuning"]["rtc_weights"].items())
         val = {c["name"]: c["seeds"] for c in results["validation_cells"]}
+        tried = [  # the weights the run tried
+            w
+            for w in RTC_WEIGHTS
+            if LeagueCell("rtc", "hard", "async", delay=CLAIM_DELAY, rtc_weight=w).name in val
+        ]
         lines += [
             "",
             "## RTC's guidance weight (validation episodes, hard, async d=4)",
             "",
-            "| method | " + " | ".join(f"max_guidance_weight {w:g}" for w in RTC_WEIGHTS) + " |",
-            "|---|" + "---|" * len(RTC_WEIGHTS),
+            "| method | " + " | ".join(f"max_guidance_weight {w:g}" for w in tried) + " |",
+            "|---|" + "---|" * len(tried),
         ]
         for method in (m for m in RTC_METHODS if m in results["tuning"]["rtc_weights"]):
             lines.append(
                 f"| {METHODS[method].row} | "
                 + " | ".join(
                     _fmt_rate(val[LeagueCell(method, "hard", "async", delay=CLAIM_DELAY, rtc_weight=w).name])
-                    for w in RTC_WEIGHTS
+                    for w in tried
                 )
                 + " |"
             )
         lines += ["", f"Used on the test episodes: {weights}."]
+        lines += _knob_lines(results["tuning"].get("knobs"), val)
     for tier in TIERS:
         lines += [
             "",

@@ -141,7 +141,13 @@ def test_a_few_cells_run_through_lerobot_eval_and_the_report_reads_what_ran(tmp_
     ]
     with pytest.raises(RuntimeError, match="tune stage"):
         league.evaluate(preset, out, "cpu", "test", cells)
-    league.tuning_file(out).write_text(json.dumps({"rtc_weights": {"rtc": 1.0, "tidal_rtc": 1.0}}))
+    weights = {"rtc": 1.0, "tidal_rtc": 1.0}
+    league.tuning_file(out).write_text(json.dumps({"rtc_weights": weights}))
+    with pytest.raises(RuntimeError, match="no tuned knob for .*'tidal_skip'"):
+        league.evaluate(preset, out, "cpu", "test", cells)
+    # TIDAL + skip tuned to a backbone every 8 steps; every other knob at its default
+    knobs = {m: league.KNOBS[league.METHODS[m].knob].default for m in league.KNOB_METHODS} | {"tidal_skip": 8}
+    league.tuning_file(out).write_text(json.dumps({"rtc_weights": weights, "knobs": knobs}))
     league.evaluate(preset, out, "cpu", "test", cells)
     found = league.collect_cells(preset, out, "test")
     for cell in cells:
@@ -150,7 +156,7 @@ def test_a_few_cells_run_through_lerobot_eval_and_the_report_reads_what_ran(tmp_
         for r in records:
             assert r["argv"] == [
                 "lerobot-eval",
-                *league.eval_argv(preset, out, cell, r["seed"], "cpu", "test", {"rtc": 1.0}),
+                *league.eval_argv(preset, out, cell, r["seed"], "cpu", "test", weights, knobs),
             ]
             assert r["episode_seeds"] == [league.LEAGUE_TEST_BASE + 1000 * r["seed"]]
             (episode,) = r["held"]["episodes"]
@@ -158,7 +164,8 @@ def test_a_few_cells_run_through_lerobot_eval_and_the_report_reads_what_ran(tmp_
         (log,) = [
             json.loads(line) for line in league.held_log_file(out, cell, 0, "test").read_text().splitlines()
         ]
-        period = 8 if cell.method == "rtc" else 16  # a backbone call every s = 8 calls, TIDAL's every 16
+        # a backbone call every s = 8 calls, TIDAL's every 16, TIDAL + skip's every 8 as tuned
+        period = 16 if cell.method == "tidal_async_refresh" else 8
         backbone = log["held"][::period]
         if cell.method == "tidal_async_refresh":  # the first call's backbone only; the later ones run beside
             assert backbone == [4] + [1] * (len(backbone) - 1)
@@ -511,3 +518,25 @@ def test_carry_from_a_missing_file_is_refused_naming_the_flag_before_anything_is
         "run's results.json (e.g. docs/results/league/results.json)"
     )
     assert not out.exists()
+
+
+def test_every_method_s_knob_is_tuned_over_as_many_values_at_the_claims_delay_before_any_test_episode():
+    """RTC's guidance weight and each other method's knob get KNOB_TRIALS validation cells each (hard, async
+    d = 4); a test cell runs the tuned value, asynchronous chunking's execution horizon clamped into LeRobot's
+    bound d <= s <= H - d at its own delay."""
+    tuning = league.tuning_cells()
+    assert len(league.RTC_WEIGHTS) == league.KNOB_TRIALS
+    assert all(len(k.values) == league.KNOB_TRIALS for k in league.KNOBS.values())
+    assert {c.method for c in tuning if c.knob is not None} == set(league.KNOB_METHODS)
+    for method in league.KNOB_METHODS:
+        cells = [c for c in tuning if c.method == method and c.knob is not None]
+        assert len(cells) == league.KNOB_TRIALS and {c.delay for c in cells} == {league.CLAIM_DELAY}
+    for method in league.RTC_METHODS:
+        assert len([c for c in tuning if c.method == method and c.rtc_weight is not None]) == league.KNOB_TRIALS
+    assert league.knob_cell("async_chunking", 12).name == "async_chunking-hard-async-d4-s12"
+    tuned = {"async_chunking": 4, "tidal_skip": 8}
+    assert _async("async_chunking", delay=2).policy_settings(tuned)["n_action_steps"] == 4
+    assert _async("async_chunking", delay=8).policy_settings(tuned)["n_action_steps"] == 8  # s >= d
+    assert _async("async_chunking", delay=6).policy_settings({"async_chunking": 12})["n_action_steps"] == 10
+    assert _async("tidal_skip").policy_settings(tuned)["intent_refresh_steps"] == 8
+    assert _async("tidal_skip").policy_settings()["intent_refresh_steps"] == 16  # untuned: the default
