@@ -6,6 +6,8 @@ rebuilt byte for byte."""
 import dataclasses
 import json
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -532,7 +534,9 @@ def test_every_method_s_knob_is_tuned_over_as_many_values_at_the_claims_delay_be
         cells = [c for c in tuning if c.method == method and c.knob is not None]
         assert len(cells) == league.KNOB_TRIALS and {c.delay for c in cells} == {league.CLAIM_DELAY}
     for method in league.RTC_METHODS:
-        assert len([c for c in tuning if c.method == method and c.rtc_weight is not None]) == league.KNOB_TRIALS
+        assert (
+            len([c for c in tuning if c.method == method and c.rtc_weight is not None]) == league.KNOB_TRIALS
+        )
     assert league.knob_cell("async_chunking", 12).name == "async_chunking-hard-async-d4-s12"
     tuned = {"async_chunking": 4, "tidal_skip": 8}
     assert _async("async_chunking", delay=2).policy_settings(tuned)["n_action_steps"] == 4
@@ -540,3 +544,21 @@ def test_every_method_s_knob_is_tuned_over_as_many_values_at_the_claims_delay_be
     assert _async("async_chunking", delay=6).policy_settings({"async_chunking": 12})["n_action_steps"] == 10
     assert _async("tidal_skip").policy_settings(tuned)["intent_refresh_steps"] == 8
     assert _async("tidal_skip").policy_settings()["intent_refresh_steps"] == 16  # untuned: the default
+
+
+def test_the_committed_prefix_cost_table_is_what_its_command_makes_of_the_committed_run(tmp_path):
+    """docs/results/league/prefix_cost.md (training-time RTC with and without its clamped prefix) rebuilds
+    from the committed results.json, and pairs the two cells episode for episode."""
+    from reproduction import prefix_cost
+
+    shutil.copy(COMMITTED / "results.json", tmp_path / "results.json")
+    subprocess.run(
+        [sys.executable, "-m", "reproduction.prefix_cost", str(tmp_path / "results.json")],
+        check=True,
+        capture_output=True,
+        cwd=Path(__file__).parents[1],
+    )
+    assert (tmp_path / "prefix_cost.md").read_text() == (COMMITTED / "prefix_cost.md").read_text()
+    a = [{"seed": 0, "episode_seeds": [1, 2, 3], "successes": [1, 0, 1]}]
+    b = [{"seed": 0, "episode_seeds": [2, 3], "successes": [1, 1]}]
+    assert prefix_cost.paired(a, b).tolist() == [-0.5]  # episodes 2 and 3 only
