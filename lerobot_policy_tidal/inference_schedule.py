@@ -73,8 +73,9 @@ def plan_step(
     `open_loop` the remaining H - d (so its cycle is H - d calls). None executes from action 0.
     `elapsed_calls` (one accelerator, `CallPattern.serial_held`): each call's d by its index in place of its
     kind's, for `tidal` and `replan` (an open-loop schedule's calls never overlap).
-    `async_refresh` (`tidal`): a refresh starts the backbone in the background, so its call is a micro call
-    (an episode's first call, which has no intent to use meanwhile, is planned without it).
+    `async_refresh` (`tidal`): a refresh starts the backbone in the background, so its call is a `refresh`
+    call, the action head's alone in the foreground (an episode's first call, which has no intent to use
+    meanwhile, is planned without it).
     """
     schedule = InferenceSchedule(schedule)
     elapsed = elapsed or {}

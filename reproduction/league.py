@@ -273,9 +273,9 @@ ENV_PROTOCOL = {"paused": "paused", "sync": "non_paused", "async": "async_delay"
 # other knob is (KNOBS): as many trials each.
 RTC_METHODS = tuple(name for name, m in METHODS.items() if m.rtc and m.rtc_mode == "guided")
 KNOB_METHODS = tuple(name for name, m in METHODS.items() if m.knob is not None)
-# The methods each recipe's weights were first run with only on the other's: the `tune` stage runs each once
-# on validation episodes (hard, d = CLAIM_DELAY; sync orin for the schedules that run sync), to show that it
-# runs and learns as intended before any test episode.
+# The execution methods each recipe's weights also run with, first run on the other recipe's weights only:
+# their knob or guidance-weight cells in the `tune` stage (and `check_cells`) show, before any test episode,
+# that each runs and learns as intended.
 SAME_WEIGHTS_METHODS = (
     "baseline_tidal_skip",
     "baseline_tidal_async_refresh",
