@@ -559,8 +559,10 @@ def tuning_cells(preset: Preset = LEAGUE) -> list[LeagueCell]:
 
 
 def knob_cell(method: str, value: float) -> LeagueCell:
-    """A validation cell of a method's knob: hard, async at the claims' delay."""
-    return LeagueCell(method, "hard", "async", delay=CLAIM_DELAY, knob=value)
+    """A validation cell of a method's knob: hard, async at the claims' delay; at the knob's default, the
+    method's own cell there (which the budget check may run already)."""
+    default = value == KNOBS[METHODS[method].knob].default
+    return LeagueCell(method, "hard", "async", delay=CLAIM_DELAY, knob=None if default else value)
 
 
 def check_cells() -> list[LeagueCell]:

@@ -531,13 +531,16 @@ def test_every_method_s_knob_is_tuned_over_as_many_values_at_the_claims_delay_be
     assert all(len(k.values) == league.KNOB_TRIALS for k in league.KNOBS.values())
     assert {c.method for c in tuning if c.knob is not None} == set(league.KNOB_METHODS)
     for method in league.KNOB_METHODS:
-        cells = [c for c in tuning if c.method == method and c.knob is not None]
-        assert len(cells) == league.KNOB_TRIALS and {c.delay for c in cells} == {league.CLAIM_DELAY}
+        values = league.KNOBS[league.METHODS[method].knob].values
+        cells = {league.knob_cell(method, v) for v in values}
+        assert len(cells) == league.KNOB_TRIALS and cells <= set(tuning)
+        assert {c.delay for c in cells} == {league.CLAIM_DELAY}
     for method in league.RTC_METHODS:
         assert (
             len([c for c in tuning if c.method == method and c.rtc_weight is not None]) == league.KNOB_TRIALS
         )
     assert league.knob_cell("async_chunking", 12).name == "async_chunking-hard-async-d4-s12"
+    assert league.knob_cell("async_chunking", 8) == _async("async_chunking")  # the default: its own cell
     tuned = {"async_chunking": 4, "tidal_skip": 8}
     assert _async("async_chunking", delay=2).policy_settings(tuned)["n_action_steps"] == 4
     assert _async("async_chunking", delay=8).policy_settings(tuned)["n_action_steps"] == 8  # s >= d
