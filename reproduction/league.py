@@ -540,8 +540,8 @@ def budget_cell(method: str, checkpoint: str = "last") -> LeagueCell:
 
 
 def tuning_cells(preset: Preset = LEAGUE) -> list[LeagueCell]:
-    """The budget check's cells of the methods whose recipe `preset` trains, and RTC's guidance weights (a
-    preset that only repeats another's budget check runs no RTC)."""
+    """The budget check's cells, RTC's guidance weights, every knob's values and `check_cells`, of the methods
+    whose recipe `preset` trains (a preset that only repeats another's budget check runs the first only)."""
     cells = [
         budget_cell(method, checkpoint)
         for method in BUDGET_METHODS
@@ -555,7 +555,7 @@ def tuning_cells(preset: Preset = LEAGUE) -> list[LeagueCell]:
     cells += [
         knob_cell(method, value) for method in KNOB_METHODS for value in KNOBS[METHODS[method].knob].values
     ]
-    return cells + check_cells()
+    return [c for c in cells + check_cells() if c.spec.recipe in preset.recipes]
 
 
 def knob_cell(method: str, value: float) -> LeagueCell:
@@ -799,7 +799,9 @@ def evaluate(
             )
         tuning = json.loads(tuning_file(out).read_text())
         rtc_weights, knobs = tuning["rtc_weights"], tuning.get("knobs", {})
-        untuned = sorted({m for m in METHODS if METHODS[m].knob} - set(knobs))
+        untuned = sorted(
+            {c.method for c, _ in pending(preset, out, split, cells) if c.spec.knob} - set(knobs)
+        )
         if untuned:
             raise RuntimeError(
                 f"eval: {tuning_file(out)} has no tuned knob for {untuned}; run the tune stage again "
@@ -836,15 +838,16 @@ def tune(preset: Preset, out: Path, device: str) -> None:
     if preset.budget_of is not None:
         return
     results = collect_cells(preset, out, "validation")
+    trained = [m for m in METHODS if METHODS[m].recipe in preset.recipes]
     weights = {}
-    for method in RTC_METHODS:
+    for method in (m for m in RTC_METHODS if m in trained):
         means = {
             w: _mean(results[LeagueCell(method, "hard", "async", delay=CLAIM_DELAY, rtc_weight=w).name])
             for w in RTC_WEIGHTS
         }
         weights[method] = max(RTC_WEIGHTS, key=lambda w: (means[w], -w))
     knobs = {}
-    for method in KNOB_METHODS:
+    for method in (m for m in KNOB_METHODS if m in trained):
         knob = KNOBS[METHODS[method].knob]
         means = {v: _mean(results[knob_cell(method, v).name]) for v in knob.values}
         # ties: the default, then the smaller value
