@@ -214,6 +214,17 @@ class TidalConfig(PreTrainedConfig):
     # out of the loss, so that the model continues a prefix it is given (`--policy.rtc_config.mode=trained`
     # clamps the previous chunk's actions there). 0: off.
     rtc_training_max_delay: int = 0
+    # VLASH's future-state awareness (state roll-forward): each training chunk starts o ~
+    # U{0..roll_forward_max_delay} steps after its image, with the state's roll_forward_state_dims replaced
+    # by roll_forward_action_dims of action o - 1, the command the arm has reached when the chunk starts
+    # (position control; o = 0: the state as recorded). At select_action a chunk is then computed on the state
+    # so advanced by the previous chunk's last executed action, and played from its action 0 (the policy
+    # predicts from the step it takes over, so skip_elapsed_actions does not apply). 0: off.
+    roll_forward_max_delay: int = 0
+    # The state elements the roll-forward replaces and the action elements that command them: the intercept
+    # env's tool-centre-point x, y, z and their targets.
+    roll_forward_state_dims: list[int] = field(default_factory=lambda: [0, 1, 2])
+    roll_forward_action_dims: list[int] = field(default_factory=lambda: [0, 1, 2])
 
     normalization_mapping: dict[str, NormalizationMode] = field(
         default_factory=lambda: {
@@ -292,6 +303,31 @@ class TidalConfig(PreTrainedConfig):
             "= "
             f"[0, {self.chunk_size}), got {self.rtc_training_max_delay} (0: off)",
         )
+        _require(
+            0 <= self.roll_forward_max_delay < self.chunk_size,
+            "roll_forward_max_delay",
+            "is the longest offset between a training chunk's image and its first action and must be in "
+            f"[0, chunk_size) = [0, {self.chunk_size}), got {self.roll_forward_max_delay} (0: off)",
+        )
+        if self.roll_forward_max_delay:
+            _require(
+                self.training_alignment == TrainingAlignment.ALIGNED,
+                "roll_forward_max_delay",
+                "draws its own offset of each chunk from its image; set --policy.training_alignment=aligned "
+                "(TIDAL's misaligned stages are another offset scheme)",
+            )
+            _require(
+                not self.skip_elapsed_actions,
+                "roll_forward_max_delay",
+                "trains the policy to predict from the step a chunk takes over, so its chunks play from "
+                "action 0; turn skip_elapsed_actions off",
+            )
+            _require(
+                len(self.roll_forward_state_dims) == len(self.roll_forward_action_dims) > 0,
+                "roll_forward_state_dims/roll_forward_action_dims",
+                f"must pair state and action elements one to one, got {self.roll_forward_state_dims} and "
+                f"{self.roll_forward_action_dims}",
+            )
         _require(
             self.flow_beta_alpha > 0 and self.flow_beta_beta > 0,
             "flow_beta_alpha/flow_beta_beta",
@@ -513,9 +549,9 @@ class TidalConfig(PreTrainedConfig):
 
     @property
     def window_size(self) -> int:
-        """L = H + max_k offset_k (paused: H + (K - 1) N): the action window that gives every stage an H-step
-        target."""
-        return self.chunk_size + max(self.stage_offsets[0])
+        """L = H + max_k offset_k (paused: H + (K - 1) N), plus roll_forward_max_delay: the action window that
+        gives every stage and roll-forward offset an H-step target."""
+        return self.chunk_size + max(self.stage_offsets[0]) + self.roll_forward_max_delay
 
     @property
     def sampled_stages(self) -> int:
@@ -591,6 +627,18 @@ class TidalConfig(PreTrainedConfig):
             )
         if self.action_feature is None:
             raise ValueError("TIDAL needs an `action` output feature.")
+        if self.roll_forward_max_delay:
+            sizes = {"state": self.robot_state_feature.shape[0], "action": self.action_feature.shape[0]}
+            for kind, dims in (
+                ("state", self.roll_forward_state_dims),
+                ("action", self.roll_forward_action_dims),
+            ):
+                if not all(0 <= d < sizes[kind] for d in dims):
+                    raise ValueError(
+                        f"roll_forward_{kind}_dims={dims} must index the {sizes[kind]} elements of "
+                        f"{'observation.state' if kind == 'state' else 'action'}; set "
+                        f"--policy.roll_forward_{kind}_dims to the elements that the position command sets."
+                    )
         if self.motion_source == MotionSource.PRIVILEGED:
             if self.env_state_feature is None:
                 raise ValueError(

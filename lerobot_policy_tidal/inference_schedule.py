@@ -170,6 +170,10 @@ class InferenceLoop:
     LeRobot 0.7's remote client merges an aligned chunk (`--inference.blend_steps`,
     `--inference.blend_weight`). That merge lives in LeRobot's wall-clock chunk runtime, so the same rule is
     restated here for `select_action`'s queue, where a chunk's control steps are known exactly.
+
+    `roll_forward(obs, action)` (VLASH's future-state awareness): a chunk after the first is computed on
+    `roll_forward(obs, a)`, a the previous chunk's last executed action (the command the arm has reached when
+    the new chunk takes over).
     """
 
     def __init__(
@@ -188,8 +192,10 @@ class InferenceLoop:
         async_swap_calls: int | None = None,
         blend_steps: int = 0,
         blend_weight: float = 0.5,
+        roll_forward: Callable[[Any, Any], Any] | None = None,
     ):
         self.encode = encode
+        self.roll_forward = roll_forward
         self.generate = generate
         self.schedule = InferenceSchedule(schedule)
         if async_refresh and self.schedule != InferenceSchedule.TIDAL:
@@ -256,6 +262,11 @@ class InferenceLoop:
     def step(self, obs: Any) -> Any:
         step = self.counts.steps
         plan = self._first if self.intent is None else self.plan(step)
+        if self.roll_forward is not None and self._previous is not None and (plan.resample or not self.queue):
+            previous, done = self._previous
+            obs = self.roll_forward(
+                obs, previous[:, done.start + done.execute - 1]
+            )  # its last executed action
         if self.intent is None:
             self._set_intent(self.encode(obs), step)
             self.counts.backbone_calls += 1

@@ -10,8 +10,8 @@ Trained for a deployment latency, o_k and p_k are the frames that deployment obs
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
 
 import torch
 from chunk_timing import observation_steps
@@ -113,3 +113,35 @@ def pick_misaligned(
     pad = batch.get(f"{action_key}_is_pad")
     valid = torch.ones_like(idx, dtype=torch.bool) if pad is None else ~pad[rows[:, None], idx]
     return MisalignedSample(stage, rows, intent, state, motion, actions, valid)
+
+
+def roll_forward_offsets(batch_size: int, max_delay: int, device=None) -> Tensor:
+    """VLASH's training offsets: o ~ U{0..max_delay} per sample, the steps from a chunk's image to its first
+    action. (B,)"""
+    return torch.randint(0, max_delay + 1, (batch_size,), device=device)
+
+
+def roll_forward(
+    sample: MisalignedSample,
+    actions: Tensor,
+    pad: Tensor | None,
+    offsets: Tensor,
+    *,
+    chunk_size: int,
+    state_key: str,
+    state_dims: Sequence[int],
+    action_dims: Sequence[int],
+    to_state: Callable[[Tensor], Tensor],
+) -> MisalignedSample:
+    """`sample` (stage 0) with VLASH's roll-forward: targets a[o, o + H) of its window, and the state's
+    `state_dims` replaced by `to_state(a[o - 1][action_dims])` (the command in the state's normalised units)
+    where o > 0. `actions`, `pad`: the batch's (B, L, A) window and its padding."""
+    rows = sample.window
+    idx = offsets[:, None] + torch.arange(chunk_size, device=offsets.device)[None]  # (M, H)
+    targets = actions[rows[:, None], idx]
+    valid = torch.ones_like(idx, dtype=torch.bool) if pad is None else ~pad[rows[:, None], idx]
+    state = sample.state[state_key].clone()
+    dims = torch.tensor(list(state_dims), device=state.device)
+    command = to_state(actions[rows, (offsets - 1).clamp_min(0)][:, list(action_dims)])  # (M, len(dims))
+    state[:, dims] = torch.where((offsets > 0)[:, None], command.to(state), state[:, dims])
+    return replace(sample, state={**sample.state, state_key: state}, actions=targets, valid=valid)

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import torch
 import torch.nn.functional as F  # noqa: N812
-from lerobot.configs import PreTrainedConfig
+from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.configs.types import FeatureType
 from lerobot.policies.chunk import ChunkPolicySpec, ExecutionMode
 from lerobot.policies.common.flow_matching import FlowConvention, make_flow_matching_inputs
@@ -45,7 +45,12 @@ from lerobot_policy_tidal.flow_matching import (
     sample_prefix_mask,
 )
 from lerobot_policy_tidal.inference_schedule import CallCounts, InferenceLoop, InferenceSchedule
-from lerobot_policy_tidal.latency_sampler import pick_misaligned, sample_stages
+from lerobot_policy_tidal.latency_sampler import (
+    pick_misaligned,
+    roll_forward,
+    roll_forward_offsets,
+    sample_stages,
+)
 from lerobot_policy_tidal.motion import MicroCamBuffer, MotionPredictor, fuse_state, load_motion_weights
 
 # Batch key of the micro-cam frame N steps back, paired with the current frame for ΔI.
@@ -110,6 +115,11 @@ class TidalPolicy(PreTrainedPolicy):
             ),
             persistent=False,
         )
+        if config.roll_forward_max_delay:
+            # a command's normalised action units -> the state's: state = command * scale + shift
+            scale, shift = roll_forward_map(config, dataset_stats)
+            self.register_buffer("roll_forward_scale", scale)
+            self.register_buffer("roll_forward_shift", shift)
         # Bound methods, so that copy.deepcopy(policy) gets an inference loop that runs the copy's weights.
         self._loop = InferenceLoop(
             self._infer_intent,
@@ -119,6 +129,7 @@ class TidalPolicy(PreTrainedPolicy):
             async_swap_calls=config.async_intent_swap_calls,
             blend_steps=config.chunk_blend_steps,
             blend_weight=config.chunk_blend_weight,
+            roll_forward=self._rolled_forward if config.roll_forward_max_delay else None,
         )
         self.init_rtc_processor()
 
@@ -204,6 +215,20 @@ class TidalPolicy(PreTrainedPolicy):
     def _infer_intent(self, obs: dict) -> Tensor:
         return self.encode_intent(obs)
 
+    def _command_as_state(self, command: Tensor) -> Tensor:
+        """roll_forward_action_dims of normalised actions (..., k) as roll_forward_state_dims of the
+        normalised state."""
+        return command * self.roll_forward_scale + self.roll_forward_shift
+
+    def _rolled_forward(self, obs: dict, last_action: Tensor) -> dict:
+        """The observation with its state advanced to `last_action`'s command (VLASH's roll-forward)."""
+        cfg = self.config
+        state = obs[OBS_STATE].clone()
+        state[:, cfg.roll_forward_state_dims] = self._command_as_state(
+            last_action[:, cfg.roll_forward_action_dims]
+        ).to(state)
+        return {**obs, OBS_STATE: state}
+
     def _infer_chunk(
         self,
         intent: Tensor,
@@ -267,6 +292,20 @@ class TidalPolicy(PreTrainedPolicy):
             state_keys=cfg.state_keys,
             motion_keys=(cfg.motion_camera_key,) if self.motion is not None else (),
         )
+        if (
+            cfg.roll_forward_max_delay
+        ):  # VLASH: targets from o steps after the image, the state rolled forward
+            sample = roll_forward(
+                sample,
+                actions,
+                batch.get(f"{ACTION}_is_pad"),
+                roll_forward_offsets(actions.shape[0], cfg.roll_forward_max_delay, device=actions.device),
+                chunk_size=cfg.chunk_size,
+                state_key=OBS_STATE,
+                state_dims=cfg.roll_forward_state_dims,
+                action_dims=cfg.roll_forward_action_dims,
+                to_state=self._command_as_state,
+            )
         intent = self.encode_intent({**sample.intent, "task": batch.get("task")})  # E_0 from the image at 0
         intent = intent[sample.window]  # one backbone pass per window, shared by its stages
         micro_obs = dict(sample.state)
@@ -615,6 +654,38 @@ class TidalPolicy(PreTrainedPolicy):
             )
         model.load_state_dict(state, strict=True)
         return model
+
+
+def roll_forward_map(config: TidalConfig, dataset_stats) -> tuple[Tensor, Tensor]:
+    """(scale, shift) taking roll_forward_action_dims of a normalised action to roll_forward_state_dims of the
+    normalised state, from the dataset's statistics and each feature's normalisation mode (ones and zeros
+    without statistics: a checkpoint's saved values replace them)."""
+    k = len(config.roll_forward_state_dims)
+    if dataset_stats is None:
+        return torch.ones(k), torch.zeros(k)
+
+    def affine(key: str, kind: str, dims: list[int]) -> tuple[Tensor, Tensor]:  # normalised = m * raw + c
+        mode = config.normalization_mapping[kind]
+        stats = {
+            name: torch.as_tensor(value, dtype=torch.float32) for name, value in dataset_stats[key].items()
+        }
+        if mode == NormalizationMode.MEAN_STD:
+            std = stats["std"][dims]
+            return 1.0 / std, -stats["mean"][dims] / std
+        if mode == NormalizationMode.MIN_MAX:
+            span = stats["max"][dims] - stats["min"][dims]
+            return 2.0 / span, -2.0 * stats["min"][dims] / span - 1.0
+        if mode == NormalizationMode.IDENTITY:
+            return torch.ones(len(dims)), torch.zeros(len(dims))
+        raise ValueError(
+            f"roll_forward_max_delay maps actions into the state's units, and "
+            f"normalization_mapping[{kind!r}] is {mode}; use MEAN_STD, MIN_MAX or IDENTITY for STATE and "
+            "ACTION."
+        )
+
+    m_a, c_a = affine(ACTION, "ACTION", config.roll_forward_action_dims)
+    m_s, c_s = affine(OBS_STATE, "STATE", config.roll_forward_state_dims)
+    return m_s / m_a, c_s - m_s * c_a / m_a
 
 
 class FlowActionHead(nn.Module):

@@ -209,6 +209,17 @@ METHODS = {
         async_refresh=True,
         knob="refresh_async",
     ),
+    # VLASH: asynchronous chunking on the state rolled forward to the command the previous chunk reaches,
+    # trained with matching offsets (played from action 0: the model predicts from the step it takes over).
+    "vlash": Method(
+        "VLASH: state roll-forward (s = 8)",
+        "baseline_vlash",
+        "replan",
+        ("async",),
+        n_action_steps=ASYNC_HORIZON,
+        tiers=("hard",),
+        knob="execution_horizon",
+    ),
     # TIDAL's weights under the baseline's asynchronous methods.
     "tidal_async_chunking": Method(
         "TIDAL's weights, async chunking (s = 8)",
@@ -464,6 +475,13 @@ CLAIMS = (
         _async("tidal_async_refresh", delay=8, retrained=True),
         _async("ttrtc", delay=8),
     ),
+    # VLASH's own claim, and TIDAL against it.
+    Claim(
+        "async d=4, hard: VLASH beats async chunking (its paper's claim)",
+        _async("vlash"),
+        _async("async_chunking"),
+    ),
+    Claim("async d=4, hard: TIDAL + skip beats VLASH", _async("tidal_skip"), _async("vlash")),
     # The execution method with the weights fixed, on each recipe's weights.
     Claim(
         "async d=4, hard, TIDAL's weights: TIDAL + skip beats async chunking (the method, weights fixed)",

@@ -48,6 +48,9 @@ RECIPES = {
     # Training-time RTC on the baseline recipe: clean prefixes of up to 8 actions (the league's longest
     # delay).
     "baseline_ttrtc": Recipe(BASELINE + ("--policy.rtc_training_max_delay=8",), "learned"),
+    # VLASH's future-state awareness on the baseline recipe: chunks that start up to 8 steps (the league's
+    # longest delay) after their image, the state rolled forward to the command reached.
+    "baseline_vlash": Recipe(BASELINE + ("--policy.roll_forward_max_delay=8",), "learned"),
     "tidal_privileged": Recipe(TIDAL, "privileged"),
     "tidal_privileged_decoded": Recipe(TIDAL, "privileged", all_seeds=False, trained_as="tidal_privileged"),
     "tidal_embedding": Recipe(TIDAL, "embedding", all_seeds=False),
@@ -268,7 +271,14 @@ PRESETS = {
         num_workers=1,
         side_by_side=2,
         eval_workers=2,
-        recipes=("tidal", "baseline_motion", "tidal_matched_orin", "tidal_privileged", "baseline_ttrtc"),
+        recipes=(
+            "tidal",
+            "baseline_motion",
+            "tidal_matched_orin",
+            "tidal_privileged",
+            "baseline_ttrtc",
+            "baseline_vlash",
+        ),
         first_seed_recipes=("tidal_privileged",),
         stages_per_window=4,
         aligned_batch_size=32,

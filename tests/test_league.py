@@ -16,6 +16,9 @@ from reproduction import league
 from reproduction.presets import PRESETS
 from reproduction.seeds import MAX_EPISODES, POLICY_BASE, TEST_BASE, VALIDATION_BASE
 
+# The league's methods written after its committed run (which the next run evaluates first).
+NEW_METHODS = {*league.SAME_WEIGHTS_METHODS, "vlash"}
+
 FIXTURE = Path(__file__).parent / "fixtures" / "replay" / "checkpoint"
 PRESET = PRESETS["league"]
 
@@ -253,7 +256,7 @@ def test_a_run_carried_from_a_published_one_evaluates_only_what_it_lacks(tmp_pat
             if not c["name"].startswith(new)
             and "retrained" not in c["name"]
             and "serial" not in c["name"]
-            and c["name"].split("-")[0] not in league.SAME_WEIGHTS_METHODS
+            and c["name"].split("-")[0] not in NEW_METHODS
         ]
     (tmp_path / "published.json").write_text(json.dumps(published))
     out = tmp_path / "run"
@@ -261,14 +264,14 @@ def test_a_run_carried_from_a_published_one_evaluates_only_what_it_lacks(tmp_pat
 
     retrained = {c for claim in ttrtc_claims for c in (claim.a, claim.b) if c.retrained}
     assert {c.method for c in retrained} == {"rtc", "tidal_skip", "tidal_async_refresh"}
-    later = {  # one accelerator and the same-weights methods: new since, too
-        c for c in league.league_cells() if c.serial or c.method in league.SAME_WEIGHTS_METHODS
+    later = {  # one accelerator and the methods new since the published run, too
+        c for c in league.league_cells() if c.serial or c.method in NEW_METHODS
     }
     lacking = {c for c in league.league_cells() if c.method in new} | retrained | later
     assert {c for c, _ in league.pending(PRESET, out, "test")} == lacking
     assert {c for c, _ in league.pending(PRESET, out, "validation")} == {
         c for c in league.tuning_cells() if c.method in new or c in later or c in league.check_cells()
-    } | {c for c in league.tuning_cells() if c.method in league.SAME_WEIGHTS_METHODS}
+    } | {c for c in league.tuning_cells() if c.method in NEW_METHODS}
     by_name = {c["name"]: c["seeds"] for c in published["cells"]}
     for name, records in league.collect_cells(PRESET, out, "test").items():
         assert records == by_name.get(name, []), name
@@ -479,9 +482,9 @@ def test_the_committed_run_ran_each_cell_as_the_league_defines_it():
     results = json.loads((COMMITTED / "results.json").read_text())
     cells = {c["name"]: c for c in results["cells"]}
     weights = results["tuning"]["rtc_weights"]
-    # The cells on one accelerator and the same-weights methods were written after this run: it ran every
-    # other cell of the league.
-    ran = [c for c in league.league_cells() if not c.serial and c.method not in league.SAME_WEIGHTS_METHODS]
+    # The cells on one accelerator and the methods new since were written after this run: it ran every other
+    # cell of the league.
+    ran = [c for c in league.league_cells() if not c.serial and c.method not in NEW_METHODS]
     assert set(cells) == {c.name for c in ran}
     for cell in ran:
         records = cells[cell.name]["seeds"]
