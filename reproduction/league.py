@@ -1123,7 +1123,7 @@ def _knob_lines(knobs: dict | None, val: dict) -> list[str]:
             continue
         lines += [
             "",
-            f"## {knob.field} (validation episodes, hard, async d={CLAIM_DELAY})",
+            f"## {knob.field}, {name.replace('_', ' ')} (validation episodes, hard, async d={CLAIM_DELAY})",
             "",
             "| method | " + " | ".join(f"{v:g}" for v in knob.values) + " | used |",
             "|---|" + "---|" * (len(knob.values) + 1),
@@ -1200,6 +1200,10 @@ def render_league(results: dict, dest: Path) -> None:
             )
         lines += ["", f"Used on the test episodes: {weights}."]
         lines += _knob_lines(results["tuning"].get("knobs"), val)
+        checked = [c for c in check_cells() if val.get(c.name)]
+        if checked:
+            lines += ["", "## The new rows' other validation cells", "", "| cell | success |", "|---|---|"]
+            lines += [f"| `{c.name}` | {_fmt_rate(val[c.name])} |" for c in checked]
     for tier in TIERS:
         lines += [
             "",
