@@ -35,6 +35,7 @@ def test_a_latency_profile_is_one_entry_in_chunk_timing(monkeypatch):
         "macro": 2,
         "micro": 1,
         "queued": 0,
+        "refresh": 1,  # a refresh call is priced as a micro call
     }
 
 
