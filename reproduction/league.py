@@ -353,6 +353,24 @@ class LeagueCell:
         backbone = LatencyProfile.parse(self.latency).held("macro")
         return N_ACTION_STEPS * max(1, math.ceil(backbone / N_ACTION_STEPS))
 
+    def _runnable_refresh(self, settings: dict) -> int:
+        """The refresh period of `settings`, raised by N until the cell can run it: above the asynchronous
+        refresh's swap at the cell's latency, and within what one accelerator keeps up with (`serial`)."""
+        from chunk_timing import CallPattern
+
+        from lerobot_policy_tidal import TidalConfig
+
+        refresh = settings["intent_refresh_steps"]
+        for _ in range(CHUNK):
+            try:
+                config = TidalConfig(device="cpu", **{**settings, "intent_refresh_steps": refresh})
+                if self.serial:
+                    CallPattern.parse(config.call_pattern).serial_held(LatencyProfile.parse(self.latency))
+                return refresh
+            except ValueError:
+                refresh += N_ACTION_STEPS
+        raise ValueError(f"{self.name}: no refresh period up to {refresh} steps runs")
+
     def policy_settings(self, tuned: dict[str, float] | None = None) -> dict:
         """The TidalConfig fields the cell sets beyond the model's own (its argv and its call pattern); its
         knob at the cell's value, else the `tuned` one, else the knob's default."""
@@ -376,6 +394,13 @@ class LeagueCell:
             if knob.field == "n_action_steps" and self.delay is not None:  # LeRobot's d <= s <= H - d
                 value = min(max(value, self.delay), CHUNK - self.delay)
             settings[knob.field] = int(value) if isinstance(knob.default, int) else float(value)
+            if knob.field == "intent_refresh_steps":
+                settings["intent_refresh_steps"] = self._runnable_refresh(settings)
+        if NATIVE_REFRESH % settings.get("n_action_steps", NATIVE_REFRESH):
+            # a replan stride that does not divide the native refresh: replan refreshes its intent every call
+            # whatever intent_refresh_steps says, which must only be a multiple of the stride
+            stride = settings["n_action_steps"]
+            settings["intent_refresh_steps"] = stride * math.ceil(NATIVE_REFRESH / stride)
         return settings
 
 

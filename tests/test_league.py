@@ -404,8 +404,8 @@ def test_the_plateau_check_s_test_episodes_wait_for_its_validation_cells(tmp_pat
         league.evaluate(PRESETS["league_plateau"], tmp_path, "cpu", "test")
 
 
-def _async(method, delay=4, retrained=False):
-    return league.LeagueCell(method, "hard", "async", delay=delay, retrained=retrained)
+def _async(method, delay=4, retrained=False, serial=False):
+    return league.LeagueCell(method, "hard", "async", delay=delay, retrained=retrained, serial=serial)
 
 
 COMMITTED = Path(__file__).parents[1] / "docs" / "results" / "league"
@@ -550,6 +550,16 @@ def test_every_method_s_knob_is_tuned_over_as_many_values_at_the_claims_delay_be
     assert _async("async_chunking", delay=6).policy_settings({"async_chunking": 12})["n_action_steps"] == 10
     assert _async("tidal_skip").policy_settings(tuned)["intent_refresh_steps"] == 8
     assert _async("tidal_skip").policy_settings()["intent_refresh_steps"] == 16  # untuned: the default
+    # a tuned value a cell cannot run is raised by N until it can: one accelerator keeps up with a backbone
+    # call of 8 steps every 12, not every 8; an asynchronous refresh's swap (12 calls under heavy) comes first
+    assert league.LeagueCell("async_chunking", "hard", "async", delay=4, knob=6).policy_settings() == {
+        **_async("async_chunking").policy_settings(),
+        "n_action_steps": 6,
+        "intent_refresh_steps": 18,  # replan refreshes every call; the field must be a multiple of s
+    }
+    assert _async("tidal_skip", delay=8, serial=True).policy_settings(tuned)["intent_refresh_steps"] == 12
+    heavy = league.LeagueCell("tidal_async_refresh", "hard", "sync", "heavy")
+    assert heavy.policy_settings({"tidal_async_refresh": 12})["intent_refresh_steps"] == 16
 
 
 def test_the_committed_prefix_cost_table_is_what_its_command_makes_of_the_committed_run(tmp_path):
