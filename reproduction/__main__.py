@@ -72,6 +72,12 @@ def main(argv: list[str] | None = None) -> None:
         "ran there instead of evaluating them again",
     )
     parser.add_argument(
+        "--cells",
+        default=None,
+        help="preset league, stage tune: comma-separated validation cell names to evaluate, and nothing "
+        "else (no tuning is written): a check of a few rows",
+    )
+    parser.add_argument(
         "--report-only",
         action="store_true",
         help="rebuild tables.md and the figures in --out from its results.json; runs nothing",
@@ -110,6 +116,16 @@ def main(argv: list[str] | None = None) -> None:
                 f"seeds {list(preset.seeds)}, e.g. --seeds {','.join(map(str, preset.seeds[:3]))}"
             )
         preset = dataclasses.replace(preset, seeds=tuple(map(int, seeds)))
+    cells = None
+    if args.cells is not None:
+        known = {c.name: c for c in league.cells_of(preset, "validation")} if is_league else {}
+        unknown = [name for name in args.cells.split(",") if name not in known]
+        if not is_league or unknown:
+            parser.error(
+                f"--cells: {unknown or args.cells} are not validation cells of preset {args.preset!r} with "
+                f"these recipes (e.g. {', '.join(list(known)[:3]) or 'none: use --preset league'})"
+            )
+        cells = [known[name] for name in args.cells.split(",")]
     out = (args.out or Path("results") / args.preset).resolve()
     suffix = "" if args.split == "test" else f"-{args.split}"
     publish = (args.publish or Path("docs") / "results" / f"{args.preset}{suffix}").resolve()
@@ -140,7 +156,9 @@ def main(argv: list[str] | None = None) -> None:
     }
     if is_league:
         run |= {
-            "tune": partial(league.tune, device=device),
+            "tune": partial(league.tune, device=device)
+            if cells is None
+            else partial(league.evaluate, device=device, split="validation", cells=cells),
             "eval": partial(league.evaluate, device=device, split="test"),
         }
     times = out / "stage_times.json"

@@ -183,6 +183,15 @@ def pushed(hub, intercept_shaped_dataset, tmp_path_factory):
     return proc.stdout + proc.stderr, tmp / "out" / "checkpoints" / "last" / "pretrained_model"
 
 
+def _weights(data: bytes) -> tuple[dict, dict]:
+    """A safetensors file's metadata and each tensor's bytes."""
+    from safetensors.torch import load
+
+    header = json.loads(data[8 : 8 + int.from_bytes(data[:8], "little")])
+    tensors = {name: t.numpy().tobytes() for name, t in load(data).items()}
+    return header.get("__metadata__", {}), tensors
+
+
 def test_push_uploads_config_weights_processors_and_model_card(hub, pushed):
     log, checkpoint = pushed
     assert f"Model pushed to {hub.url}/{REPO_ID}" in log
@@ -196,9 +205,11 @@ def test_push_uploads_config_weights_processors_and_model_card(hub, pushed):
         "Upload DataProcessorPipeline",
         "Upload model card and train config",
     ]
-    assert files["model.safetensors"] == (checkpoint / "model.safetensors").read_bytes()
+    # The same tensors and metadata (safetensors writes its metadata map in no fixed order, so the header's
+    # bytes may differ between two saves of one model).
+    assert _weights(files["model.safetensors"]) == _weights((checkpoint / "model.safetensors").read_bytes())
     assert json.loads(files["config.json"]) == json.loads((checkpoint / "config.json").read_text())
-    for name in PUSHED - {"README.md", "train_config.json"}:
+    for name in PUSHED - {"README.md", "train_config.json", "model.safetensors"}:
         assert files[name] == (checkpoint / name).read_bytes(), name
 
     card = files["README.md"].decode()

@@ -578,3 +578,22 @@ def test_the_committed_prefix_cost_table_is_what_its_command_makes_of_the_commit
     a = [{"seed": 0, "episode_seeds": [1, 2, 3], "successes": [1, 0, 1]}]
     b = [{"seed": 0, "episode_seeds": [2, 3], "successes": [1, 1]}]
     assert prefix_cost.paired(a, b).tolist() == [-0.5]  # episodes 2 and 3 only
+
+
+def test_the_tune_stage_can_evaluate_a_few_named_validation_cells_and_refuses_unknown_ones(tmp_path):
+    from reproduction.__main__ import main
+
+    with pytest.raises(SystemExit):
+        main(
+            [
+                "--preset",
+                "league",
+                "--stages",
+                "tune",
+                "--cells",
+                "vlash-hard-async-d9",
+                "--out",
+                str(tmp_path),
+            ]
+        )
+    assert not (tmp_path / "league-tuning.json").exists()
