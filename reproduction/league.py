@@ -1199,6 +1199,20 @@ def render_league(results: dict, dest: Path) -> None:
         "|---|---|---|---|",
     ]
     lines += [f"| {' | '.join(row)} |" for row in budget_rows(results)]
+    if not results.get("tuning"):  # a check (--cells): the validation cells it ran beyond the budget check
+        budget = {
+            budget_cell(m, c).name for m in BUDGET_METHODS for c in ("last", half_budget(preset["save_freq"]))
+        }
+        ran = [c for c in results["validation_cells"] if c["seeds"] and c["name"] not in budget]
+        if ran:
+            lines += [
+                "",
+                "## Validation cells checked (no tuning written)",
+                "",
+                "| cell | success |",
+                "|---|---|",
+            ]
+            lines += [f"| `{c['name']}` | {_fmt_rate(c['seeds'])} |" for c in ran]
     if results.get("tuning"):
         weights = ", ".join(f"{METHODS[m].row}: {w:g}" for m, w in results["tuning"]["rtc_weights"].items())
         val = {c["name"]: c["seeds"] for c in results["validation_cells"]}
