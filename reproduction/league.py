@@ -1256,7 +1256,7 @@ def render_league(results: dict, dest: Path) -> None:
                 continue
             row = [cells.get(LeagueCell(name, tier, "paused").name)]
             row += [cells.get(LeagueCell(name, tier, "sync", p).name) for p in SYNC_PROFILES]
-            if not any(row):  # a method the run did not evaluate
+            if not any(c and c["seeds"] for c in row):  # a method the run did not evaluate
                 continue
             lines.append(
                 f"| {method.row} | " + " | ".join(_fmt_rate(c["seeds"] if c else None) for c in row) + " |"
@@ -1273,7 +1273,9 @@ def render_league(results: dict, dest: Path) -> None:
             "|---|" + "---|" * len(delays),
         ]
         for name, method in METHODS.items():
-            evaluated = any(cells.get(LeagueCell(name, tier, "async", delay=d).name) for d in delays)
+            evaluated = any(
+                (cells.get(LeagueCell(name, tier, "async", delay=d).name) or {}).get("seeds") for d in delays
+            )
             if "async" in method.protocols and tier in method.tiers and evaluated:
                 lines.append(
                     f"| {method.row} | "
@@ -1288,7 +1290,7 @@ def render_league(results: dict, dest: Path) -> None:
                 serial = [
                     cells.get(LeagueCell(name, tier, "async", delay=d, serial=True).name) for d in delays
                 ]
-                if any(serial):  # at d = 0 no call computes: one accelerator is the same cell
+                if any(c and c["seeds"] for c in serial):  # at d = 0 one accelerator is the same cell
                     row = [
                         c or (cells.get(LeagueCell(name, tier, "async", delay=0).name) if d == 0 else None)
                         for d, c in zip(delays, serial)
