@@ -278,11 +278,8 @@ def side_by_side(rows: list[dict], seeds: list[int], path: Path) -> dict:
         with av.open(str(video)) as container:
             frames = [frame.to_image() for frame in container.decode(video=0)]
         frames = [f.resize((ZOOM * f.width, ZOOM * f.height), Image.Resampling.NEAREST) for f in frames]
-        held = next(
-            json.loads(line)["held"]
-            for line in (row["eval_dir"] / "held.jsonl").read_text().splitlines()
-            if json.loads(line)["seed"] == seeds[episode]
-        )
+        logged = map(json.loads, (row["eval_dir"] / "held.jsonl").read_text().splitlines())
+        held = next(record["held"] for record in logged if record["seed"] == seeds[episode])
         # frame 0: after reset; frame k: after call k - 1, which covered held[k - 1] + 1 control steps
         steps = [0] + [k + 1 for k, h in enumerate(held) for _ in range(h + 1)]
         timelines.append([frames[min(k, len(frames) - 1)] for k in steps])

@@ -826,6 +826,7 @@ def evaluate(
     (reproduction.eval_worker); the test split needs the tuned RTC weights."""
     from reproduction.stages import finished, run_eval_workers
 
+    todo = pending(preset, out, split, cells)
     rtc_weights, knobs = None, None
     if preset.budget_of is not None:
         if split == "test" and (checked := pending(preset, out, "validation")):
@@ -842,15 +843,12 @@ def evaluate(
             )
         tuning = json.loads(tuning_file(out).read_text())
         rtc_weights, knobs = tuning["rtc_weights"], tuning.get("knobs", {})
-        untuned = sorted(
-            {c.method for c, _ in pending(preset, out, split, cells) if c.spec.knob} - set(knobs)
-        )
+        untuned = sorted({c.method for c, _ in todo if c.spec.knob} - set(knobs))
         if untuned:
             raise RuntimeError(
                 f"eval: {tuning_file(out)} has no tuned knob for {untuned}; run the tune stage again "
                 "(validation episodes) before the test episodes"
             )
-    todo = pending(preset, out, split, cells)
     missing = sorted(
         {
             str(model_path(out, c.spec.recipe, s, c.checkpoint))
@@ -1422,7 +1420,7 @@ def budget_claim_cells(preset: Preset) -> list[LeagueCell]:
     return list(dict.fromkeys(c for claim in budget_claims(preset) for c in (claim.a, claim.b)))
 
 
-def _on_episodes_of(cell: list[dict] | None, like: list[dict] | None) -> list[dict] | None:
+def on_episodes_of(cell: list[dict] | None, like: list[dict] | None) -> list[dict] | None:
     """`cell`'s records of the training seeds `like` has, each on the episodes `like`'s record of that seed
     ran (the longer budget runs a claim's cells on more episodes than the league's budget cells, the league's
     first)."""
@@ -1506,11 +1504,11 @@ def plateau_rows(results: dict) -> list[dict]:
         if name not in ours:
             continue
         longer, league_full = ours[name] or None, theirs.get(name) or None
-        longer = _on_episodes_of(longer, league_full)
+        longer = on_episodes_of(longer, league_full)
         v = stats.verdict(
             "within",
             longer,
-            _on_episodes_of(league_full, longer),
+            on_episodes_of(league_full, longer),
             results["margin"],
             min_seeds=PLATEAU_MIN_SEEDS,
             min_episodes=PLATEAU_MIN_SEEDS * TUNING_EPISODES,

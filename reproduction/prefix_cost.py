@@ -17,20 +17,15 @@ from pathlib import Path
 import numpy as np
 
 from reproduction import stats
-from reproduction.league import DELAYS, LeagueCell
+from reproduction.league import DELAYS, LeagueCell, on_episodes_of
 
 
 def paired(a: list[dict], b: list[dict]) -> np.ndarray:
     """Per training seed: the mean of a - b over the episode seeds both cells ran."""
-    out = []
-    for ra, rb in zip(a, b, strict=True):
-        if ra["seed"] != rb["seed"]:
-            raise ValueError(f"training seeds differ: {ra['seed']} and {rb['seed']}")
-        other = dict(zip(rb["episode_seeds"], rb["successes"]))
-        out.append(
-            np.mean([x - other[s] for s, x in zip(ra["episode_seeds"], ra["successes"]) if s in other])
-        )
-    return np.array(out)
+    if [r["seed"] for r in a] != [r["seed"] for r in b]:
+        raise ValueError(f"training seeds differ: {[r['seed'] for r in a]} and {[r['seed'] for r in b]}")
+    both = stats.paired_differences(on_episodes_of(a, b), on_episodes_of(b, a), 1.0)
+    return np.array([d.mean() for d in both])
 
 
 def prefix_cost(results: dict) -> list[dict]:
@@ -44,8 +39,7 @@ def prefix_cost(results: dict) -> list[dict]:
         if d:
             pooled.append(per_seed)
     for row in rows:
-        values = np.array(row["per_seed"])
-        row["ci95"] = stats.t_interval(values, 0.95) if values.std() > 0 else [row["mean"], row["mean"]]
+        row["ci95"] = stats.t_interval(np.array(row["per_seed"]), 0.95)
     over = np.mean(pooled, axis=0)
     rows.append(
         dict(delay="2-8", per_seed=over.tolist(), mean=float(over.mean()), ci95=stats.t_interval(over, 0.95))

@@ -92,7 +92,7 @@ def _index(cell, name: str) -> dict:
     return out
 
 
-def _differences(a, b, scale_b: float) -> list[np.ndarray]:
+def paired_differences(a, b, scale_b: float) -> list[np.ndarray]:
     """Per training seed (in a's order), a - scale_b * b over episodes matched by episode seed (in a's
     order)."""
     ia, ib = _index(a, "a"), _index(b, "b")
@@ -116,7 +116,7 @@ def _differences(a, b, scale_b: float) -> list[np.ndarray]:
 def bootstrap_paired(a, b, *, scale_b: float = 1.0, resamples: int = 10_000, seed: int = 0) -> dict:
     """Paired difference a - scale_b * b, matched by (training seed, episode seed), with a two-level bootstrap
     95 % interval that draws the same seeds and episodes from both cells."""
-    diffs = _differences(a, b, float(scale_b))
+    diffs = paired_differences(a, b, float(scale_b))
     lo, hi = _two_level(diffs, resamples, seed)
     return {
         "mean": float(np.mean([d.mean() for d in diffs])),
@@ -129,7 +129,7 @@ def t_paired(a, b, *, scale_b: float = 1.0, level: float = 0.95) -> dict:
     """Paired difference a - scale_b * b, matched by (training seed, episode seed): the mean over training
     seeds of the per-seed mean differences, with a Student t interval over seeds (n - 1 degrees of
     freedom)."""
-    per_seed = np.array([d.mean() for d in _differences(a, b, float(scale_b))])
+    per_seed = np.array([d.mean() for d in paired_differences(a, b, float(scale_b))])
     if per_seed.size < 2:
         raise ValueError(f"a t interval needs at least 2 training seeds, got {per_seed.size}")
     return {
@@ -211,7 +211,7 @@ def verdict(
         result.update(verdict="too few episodes", reason="; ".join(reasons))
         return result
     if kind == "ratio_at_least" and result["b"] == 0:
-        _differences(a, b, 1.0)  # the cells must still pair
+        paired_differences(a, b, 1.0)  # the cells must still pair
         result.update(verdict="not defined", reason="b's success rate is 0")
         return result
     scale_b = threshold if kind == "ratio_at_least" else 1.0

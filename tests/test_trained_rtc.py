@@ -238,7 +238,7 @@ def test_lerobot_eval_runs_trained_rtc_under_async_delay_with_the_prefix_each_ca
     assert episode["held"] == [delays[i % len(delays)] for i in range(len(episode["held"]))]
 
 
-def test_training_time_rtc_matches_lerobots_pi05_on_one_shared_case(synthetic_dataset):
+def test_training_time_rtc_matches_lerobots_pi05_on_one_shared_case(synthetic_dataset, monkeypatch):
     """One shared small case through this policy's training-time RTC and LeRobot 0.7's pi0.5 implementation
     (its private helpers, which follow the paper): the same prefix lengths from the same generator, the same
     noised chunk and per-action flow time (pi0.5 runs noise at flow time 1, so its time is 1 - ours and its
@@ -293,11 +293,8 @@ def test_training_time_rtc_matches_lerobots_pi05_on_one_shared_case(synthetic_da
         seen.update(v=v, x0=x0, x1=x1)
         return loss_function(v, x0, x1, weights, **kwargs)
 
-    modeling_tidal.flow_matching_loss = spy
-    try:
-        loss, _ = policy.forward(data)
-    finally:
-        modeling_tidal.flow_matching_loss = loss_function
+    monkeypatch.setattr(modeling_tidal, "flow_matching_loss", spy)
+    loss, _ = policy.forward(data)
     prefix_mask = seen["tau"] == 1.0
     loss_mask = prefix_mask | data["action_is_pad"][:, :chunk]  # pi0.5: prefix or padded
     assert prefix_mask.any() and data["action_is_pad"][:, :chunk].any()  # both kinds occur in this case
